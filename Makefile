@@ -1,0 +1,33 @@
+# The README's two commands: `make train` and `make test`. Both set up .venv on a fresh machine.
+PYTHON ?= python3
+VENV   ?= .venv
+TORCH  ?= torch==2.13.0
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.sgpo-installed
+
+.PHONY: venv train test bench lint clean
+
+venv: $(STAMP)
+
+# torch first (the pinned CPU build; override with e.g. `make TORCH=torch`), then the package and its dev extras.
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install "$(TORCH)"
+	$(PY) -m pip install -e ".[dev]"
+	touch $(STAMP)
+
+# Until the training stack lands, `make train` runs the safeguard demo benchmark.
+train: $(STAMP)
+	$(PY) -m sgpo_diff.bench safeguard
+
+test: $(STAMP)
+	$(PY) -m pytest -q tests
+
+bench: $(STAMP)
+	$(PY) -m sgpo_diff.bench all
+
+lint: $(STAMP)
+	$(PY) -m ruff check sgpo_diff envs_bullet tests
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache

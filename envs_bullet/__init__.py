@@ -1,0 +1,1 @@
+"""Safety-Gym-style tasks in PyBullet with the Gymnasium API."""
