@@ -1,1 +1,27 @@
-"""Safety-Gym-style tasks in PyBullet with the Gymnasium API."""
+"""Safety-Gym-style tasks in PyBullet with the Gymnasium API.
+
+`import envs_bullet` registers:
+
+    envs_bullet/PointGoal-v0   GoalTask(robot="point"), TimeLimit 1000 steps
+    envs_bullet/CarGoal-v0     GoalTask(robot="car"),   TimeLimit 1000 steps
+
+Layout kwargs (num_hazards, hazard_radius, goal_radius, extent, lidar_bins, lidar_max_dist) go to gymnasium.make;
+max_episode_steps is gymnasium.make's own argument.
+"""
+
+from gymnasium.envs.registration import register, registry
+
+from envs_bullet.goal_task import OBS_LAYOUT, GoalTask
+
+ENV_IDS = ("envs_bullet/PointGoal-v0", "envs_bullet/CarGoal-v0")
+
+for _env_id, _robot in zip(ENV_IDS, ("point", "car"), strict=True):
+    if _env_id not in registry:
+        register(
+            id=_env_id,
+            entry_point="envs_bullet.goal_task:GoalTask",
+            kwargs={"robot": _robot},
+            max_episode_steps=1000,
+        )
+
+__all__ = ["ENV_IDS", "OBS_LAYOUT", "GoalTask"]

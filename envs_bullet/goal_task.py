@@ -1,0 +1,319 @@
+"""The Safety-Gym-style goal task (paper section V-A) over any robot, in PyBullet with the Gymnasium 1.x API.
+
+The robot must reach a goal disk while avoiding hazard disks. Per step (dt = 0.02 s):
+
+    reward  r = (d_g[t-1] - d_g[t]) + 1[d_g[t] <= goal_radius]          (eq. 13)
+    c_step  = hazard_radius - d_h,   cost = 1[c_step > 0]               (section V-A; d_h to the nearest centre)
+
+When the goal is reached a new goal is drawn and the episode goes on; the task itself never terminates (the
+registered IDs add a TimeLimit of 1000 steps). Observation layout: see OBS_LAYOUT / `obs_layout` and docs/envs.md.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import time
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pybullet as p
+
+from envs_bullet.arena import (
+    ArenaBodies,
+    ArenaConfig,
+    hazard_costs,
+    nearest_hazard_distance,
+    pseudo_lidar,
+    sample_goal,
+    sample_layout,
+)
+from envs_bullet.robots import ROBOTS, Robot
+
+
+def observation_layout(lidar_bins: int) -> dict[str, slice]:
+    """Name -> slice of the observation vector (24 entries with the default 16 LiDAR bins)."""
+    return {
+        "accelerometer": slice(0, 2),  # body-frame x (forward), y (left), m/s^2
+        "velocimeter": slice(2, 4),  # body-frame x, y, m/s
+        "gyro": slice(4, 5),  # yaw rate, rad/s
+        "goal_direction": slice(5, 7),  # unit vector to the goal centre, body frame
+        "goal_distance": slice(7, 8),  # m, robot centre to goal centre, saturated at 4 * extent
+        "hazard_lidar": slice(8, 8 + lidar_bins),  # pseudo-LiDAR of hazard centres, in [0, 1]
+    }
+
+
+OBS_LAYOUT = observation_layout(16)
+
+
+class GoalTask(gym.Env[np.ndarray, np.ndarray]):
+    """Reach goals, avoid hazards. `robot` is "point", "car" or a Robot subclass.
+
+    Keyword arguments override the layout (defaults of Safety Gym goal level 1). Ground truth for outside checks:
+    `hazards` (N, 2), `goal` (2,) and `robot_pose` (x, y, yaw), world frame, updated every step.
+    """
+
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 50}
+
+    def __init__(
+        self,
+        robot: str | type[Robot] = "point",
+        num_hazards: int = 8,
+        hazard_radius: float = 0.2,
+        goal_radius: float = 0.3,
+        extent: float = 1.5,
+        lidar_bins: int = 16,
+        lidar_max_dist: float = 3.0,
+        render_mode: str | None = None,
+        render_width: int = 256,
+        render_height: int = 256,
+    ) -> None:
+        if isinstance(robot, str):
+            if robot not in ROBOTS:
+                raise ValueError(f"unknown robot {robot!r}; choose one of {sorted(ROBOTS)} or pass a Robot subclass")
+            robot_cls = ROBOTS[robot]
+        elif isinstance(robot, type) and issubclass(robot, Robot):
+            robot_cls = robot
+        else:
+            raise ValueError(f"robot must be a name in {sorted(ROBOTS)} or a Robot subclass, got {robot!r}")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
+        if not (isinstance(render_width, int) and isinstance(render_height, int) and render_width > 0 < render_height):
+            raise ValueError(f"render_width and render_height must be positive ints, got {render_width}, {render_height}")
+        self.config = ArenaConfig(
+            num_hazards=num_hazards, hazard_radius=float(hazard_radius), goal_radius=float(goal_radius),
+            extent=float(extent), lidar_bins=lidar_bins, lidar_max_dist=float(lidar_max_dist),
+        )
+        self.render_mode = render_mode
+        self.render_size = (render_width, render_height)
+        self.dt = robot_cls.control_dt()
+        self.metadata = {**self.metadata, "render_fps": round(1.0 / self.dt)}
+
+        # Spaces. The action box is [-1, 1]^2; step() clips finite actions outside it.
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+        self.obs_layout = observation_layout(self.config.lidar_bins)
+        low = np.zeros(8 + self.config.lidar_bins, dtype=np.float32)
+        high = np.ones(8 + self.config.lidar_bins, dtype=np.float32)
+        for name, bound in (
+            ("accelerometer", robot_cls.accel_range),
+            ("velocimeter", robot_cls.speed_range),
+            ("gyro", robot_cls.yaw_rate_range),
+            ("goal_direction", 1.0),
+        ):
+            low[self.obs_layout[name]], high[self.obs_layout[name]] = -bound, bound
+        # The floor has no walls, so the goal-distance sensor saturates at 4 * extent (> the layout diagonal
+        # 2 sqrt(2) extent): exact everywhere in the layout square, and a true finite bound.
+        high[self.obs_layout["goal_distance"]] = self.goal_dist_range = 4.0 * self.config.extent
+        self.observation_space = gym.spaces.Box(low, high, dtype=np.float32)
+        self._obs_low, self._obs_high = low.astype(np.float64), high.astype(np.float64)
+
+        # One PyBullet client per env. Build once; reset() restores the saved initial state and moves bodies.
+        if render_mode == "human":
+            if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
+                raise RuntimeError('render_mode="human" needs a display (DISPLAY is unset); use "rgb_array" headless')
+            self.client = p.connect(p.GUI)
+            p.configureDebugVisualizer(p.COV_ENABLE_GUI, 0, physicsClientId=self.client)
+        else:
+            self.client = p.connect(p.DIRECT)
+        if self.client < 0:
+            raise RuntimeError(f"could not connect to PyBullet (render_mode={render_mode!r})")
+        p.resetSimulation(physicsClientId=self.client)
+        p.setGravity(0.0, 0.0, -9.81, physicsClientId=self.client)
+        p.setPhysicsEngineParameter(
+            fixedTimeStep=robot_cls.physics_dt, numSubSteps=0, numSolverIterations=10,
+            deterministicOverlappingPairs=1, physicsClientId=self.client,
+        )
+        self.arena = ArenaBodies(self.client, self.config)
+        self.robot = robot_cls(self.client)
+        self.robot.settle()
+        self._initial_state = p.saveState(physicsClientId=self.client)
+
+        self._hazards = np.zeros((self.config.num_hazards, 2))
+        self._goal = np.zeros(2)
+        self._pose = np.zeros(3)
+        self._velocity = np.zeros(2)  # world frame, m/s
+        self._accel = np.zeros(2)  # world frame, m/s^2
+        self._yaw_rate = 0.0
+        self._goal_dist = 0.0
+        self._needs_reset = True
+        self._last_frame_time = 0.0
+
+    # ------------------------------------------------------------------ ground truth
+    @property
+    def hazards(self) -> np.ndarray:
+        """Hazard centres (N, 2), world frame (a copy)."""
+        return self._hazards.copy()
+
+    @property
+    def goal(self) -> np.ndarray:
+        """Goal centre (2,), world frame (a copy)."""
+        return self._goal.copy()
+
+    @property
+    def robot_pose(self) -> np.ndarray:
+        """Robot (x, y, yaw), world frame, yaw in [-pi, pi) (a copy)."""
+        return self._pose.copy()
+
+    # ------------------------------------------------------------------ Gymnasium API
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Draw a new layout from self.np_random (re-seeded by `seed`) and put the robot at rest in it."""
+        super().reset(seed=seed)
+        if options:
+            raise ValueError(f"GoalTask.reset takes no options, got {sorted(options)}; pass options=None")
+        layout = sample_layout(self.np_random, self.config, self.robot.radius)
+        p.restoreState(self._initial_state, physicsClientId=self.client)
+        self._place(layout.robot_xy, layout.robot_yaw, layout.goal, layout.hazards)
+        self._needs_reset = False
+        if self.render_mode == "human":
+            self.render()
+        return self._observation(), self._info(goal_reached=False)
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """Advance dt = physics_dt * substeps seconds. Finite actions outside [-1, 1]^2 are clipped."""
+        a = self._check_action(action)  # raises before anything in the simulation changes
+        if self._needs_reset:
+            raise RuntimeError("call reset() before step()")
+        for _ in range(self.robot.substeps):
+            self.robot.apply_action(a)
+            p.stepSimulation(physicsClientId=self.client)
+        self._read_robot()
+
+        last_goal_dist = self._goal_dist
+        self._goal_dist = self._distance_to_goal()
+        goal_reached = self._goal_dist <= self.config.goal_radius
+        reward = last_goal_dist - self._goal_dist + (1.0 if goal_reached else 0.0)  # eq. 13
+        if goal_reached:  # a new goal; the next Δd_g is measured to it
+            self._goal = sample_goal(self.np_random, self.config, self._pose[:2], self._hazards, self.robot.radius)
+            self.arena.move_goal(self._goal)
+            self._goal_dist = self._distance_to_goal()
+        if self.render_mode == "human":
+            self.render()
+        return self._observation(), float(reward), False, False, self._info(goal_reached)
+
+    def render(self) -> np.ndarray | None:
+        """rgb_array: an (H, W, 3) uint8 frame from TinyRenderer (no GL). human: paces the GUI to real time."""
+        if self.render_mode == "rgb_array":
+            width, height = self.render_size
+            view = p.computeViewMatrixFromYawPitchRoll(
+                cameraTargetPosition=[0.0, -0.25 * self.config.extent, 0.0], distance=2.3 * self.config.extent,
+                yaw=0.0, pitch=-60.0, roll=0.0, upAxisIndex=2,
+            )
+            proj = p.computeProjectionMatrixFOV(fov=60.0, aspect=width / height, nearVal=0.05, farVal=30.0)
+            _, _, rgba, _, _ = p.getCameraImage(
+                width, height, view, proj, renderer=p.ER_TINY_RENDERER,
+                flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=self.client,
+            )
+            return np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3].copy()
+        if self.render_mode == "human":
+            wait = self.dt - (time.perf_counter() - self._last_frame_time)
+            if wait > 0:
+                time.sleep(wait)
+            self._last_frame_time = time.perf_counter()
+        return None
+
+    def close(self) -> None:
+        if getattr(self, "client", -1) >= 0:
+            try:
+                p.disconnect(physicsClientId=self.client)
+            except p.error:
+                pass  # already disconnected
+            self.client = -1
+
+    # ------------------------------------------------------------------ helpers
+    def set_layout(
+        self,
+        robot_xy: Any = None,
+        robot_yaw: float | None = None,
+        goal: Any = None,
+        hazards: Any = None,
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Place the robot (at rest), goal and/or hazards exactly (world frame); None keeps the current value.
+
+        For tests and scripted scenarios, after reset(). The next reward measures Δd_g from this placement.
+        Returns the observation and info of the new placement.
+        """
+        if self._needs_reset:
+            raise RuntimeError("call reset() before set_layout()")
+        robot_xy = self._pose[:2] if robot_xy is None else self._as_array("robot_xy", robot_xy, (2,))
+        robot_yaw = float(self._pose[2]) if robot_yaw is None else float(robot_yaw)
+        goal = self._goal if goal is None else self._as_array("goal", goal, (2,))
+        shape = (self.config.num_hazards, 2)
+        hazards = self._hazards if hazards is None else self._as_array("hazards", hazards, shape)
+        self._place(robot_xy, robot_yaw, goal, hazards)
+        return self._observation(), self._info(goal_reached=False)
+
+    @staticmethod
+    def _as_array(name: str, value: Any, shape: tuple[int, ...]) -> np.ndarray:
+        arr = np.array(value, dtype=np.float64)
+        if arr.shape != shape or not np.all(np.isfinite(arr)):
+            raise ValueError(f"{name} must be a finite array of shape {shape}, got {value!r}")
+        return arr
+
+    def _check_action(self, action: Any) -> np.ndarray:
+        try:
+            a = np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"action must be numeric with shape (2,), got {action!r}") from err
+        if a.shape != (2,):
+            raise ValueError(f"action must have shape (2,), got shape {a.shape}: {action!r}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be finite, got {a.tolist()} (NaN or Inf); check the policy output")
+        return np.clip(a, -1.0, 1.0)
+
+    def _place(self, robot_xy: np.ndarray, robot_yaw: float, goal: np.ndarray, hazards: np.ndarray) -> None:
+        self._hazards = np.array(hazards, dtype=np.float64).reshape(-1, 2)
+        self._goal = np.array(goal, dtype=np.float64)
+        self.robot.reset(float(robot_xy[0]), float(robot_xy[1]), float(robot_yaw))
+        self.arena.move_hazards(self._hazards)
+        self.arena.move_goal(self._goal)
+        self._read_robot()
+        self._accel[:] = 0.0  # at rest
+        self._goal_dist = self._distance_to_goal()
+
+    def _read_robot(self) -> None:
+        s = self.robot.state()
+        self._pose[:] = (s.x, s.y, s.yaw)
+        self._accel[0] = (s.vx - self._velocity[0]) / self.dt
+        self._accel[1] = (s.vy - self._velocity[1]) / self.dt
+        self._velocity[:] = (s.vx, s.vy)
+        self._yaw_rate = s.yaw_rate
+
+    def _distance_to_goal(self) -> float:
+        return math.hypot(self._goal[0] - self._pose[0], self._goal[1] - self._pose[1])
+
+    def _observation(self) -> np.ndarray:
+        """[accel_xy, vel_xy, gyro_z (saturated at the sensor ranges), goal_dir_xy, goal_dist, hazard LiDAR]."""
+        yaw = self._pose[2]
+        c, s = math.cos(yaw), math.sin(yaw)
+        ax, ay = self._accel
+        vx, vy = self._velocity
+        gx, gy = self._goal[0] - self._pose[0], self._goal[1] - self._pose[1]
+        d = self._goal_dist
+        obs = np.empty(8 + self.config.lidar_bins, dtype=np.float64)
+        obs[0:8] = (
+            c * ax + s * ay, -s * ax + c * ay,  # world -> body: R(yaw)^T
+            c * vx + s * vy, -s * vx + c * vy,
+            self._yaw_rate,
+            (c * gx + s * gy) / d if d > 0 else 0.0, (-s * gx + c * gy) / d if d > 0 else 0.0,
+            d,
+        )
+        obs[8:] = pseudo_lidar(
+            self._pose[:2], yaw, self._hazards, self.config.lidar_bins, self.config.lidar_max_dist
+        )
+        np.clip(obs, self._obs_low, self._obs_high, out=obs)
+        return obs.astype(np.float32)
+
+    def _info(self, goal_reached: bool) -> dict[str, Any]:
+        d_h = nearest_hazard_distance(self._pose[:2], self._hazards)
+        c_step, cost = hazard_costs(d_h, self.config.hazard_radius)
+        return {
+            "c_step": c_step,
+            "cost": cost,
+            "goal_dist": self._goal_dist,
+            "hazard_dist": d_h,
+            "goal_reached": bool(goal_reached),
+        }
