@@ -47,6 +47,7 @@ class Robot(ABC):
 
     def settle(self) -> None:
         """Called once after construction, before the task saves the initial simulation state (default: nothing)."""
+        return None
 
     @abstractmethod
     def reset(self, x: float, y: float, yaw: float) -> None:
