@@ -115,6 +115,10 @@ class GoalTask(gym.Env[np.ndarray, np.ndarray]):
                 raise RuntimeError('render_mode="human" needs a display (DISPLAY is unset); use "rgb_array" headless')
             self.client = p.connect(p.GUI)
             p.configureDebugVisualizer(p.COV_ENABLE_GUI, 0, physicsClientId=self.client)
+            p.resetDebugVisualizerCamera(
+                cameraDistance=2.3 * self.config.extent, cameraYaw=0.0, cameraPitch=-60.0,
+                cameraTargetPosition=[0.0, -0.25 * self.config.extent, 0.0], physicsClientId=self.client,
+            )
         else:
             self.client = p.connect(p.DIRECT)
         if self.client < 0:

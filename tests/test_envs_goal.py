@@ -314,6 +314,24 @@ def test_documented_speeds_and_sensors(robot: str) -> None:
 
 
 @pytest.mark.parametrize("robot", ["point", "car"])
+def test_sensor_ranges_are_not_reached_in_hard_driving(robot: str) -> None:
+    """The accelerometer/velocimeter/gyro bounds are saturation limits; bang-bang driving stays well inside them."""
+    env = GoalTask(robot=robot)
+    env.reset(seed=0)
+    lay, high = env.obs_layout, env.observation_space.high
+    rng = np.random.default_rng(0)
+    peak = np.zeros(5)
+    for t in range(600):
+        action = rng.choice([-1.0, 1.0], size=2) if t % 200 < 100 else np.array([1.0, -1.0 if t % 40 < 20 else 1.0])
+        obs, *_ = env.step(action)
+        peak = np.maximum(peak, np.abs(obs[:5]))
+    for name in ("accelerometer", "velocimeter", "gyro"):
+        assert np.all(peak[lay[name]] < 0.7 * high[lay[name]]), f"{name} peak {peak[lay[name]]} vs {high[lay[name]]}"
+    assert peak[lay["velocimeter"]].max() > 0.5 and peak[lay["gyro"]].max() > 1.0  # it did drive and turn
+    env.close()
+
+
+@pytest.mark.parametrize("robot", ["point", "car"])
 def test_scripted_controller_reaches_goal_1p5m_away(robot: str) -> None:
     """The gains make a 1.5 m goal reachable in well under an episode (measured: 70-135 steps of 1000)."""
     env = GoalTask(robot=robot)

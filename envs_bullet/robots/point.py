@@ -31,7 +31,7 @@ HEIGHT = 0.101  # sphere centre height: 1 mm above the floor, so it slides witho
 class PointRobot(Robot):
     name = "point"
     radius = 0.1
-    accel_range = 10.0  # physical bound ~ (FORCE + DRAG * 1 m/s) / MASS + centripetal 3 m/s^2 < 7 m/s^2
+    accel_range = 10.0  # physical bound (FORCE + DRAG * 1 m/s) / 1.02 kg < 4 m/s^2
     speed_range = 2.0  # physical bound 1 m/s
     yaw_rate_range = 6.0  # physical bound 3 rad/s
 
