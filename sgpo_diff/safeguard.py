@@ -1,0 +1,703 @@
+"""The safeguard of SGPO: Algorithm 1, the projection of eq. 8, as an exact differentiable layer.
+
+Given a sampled action ``a`` and look-ahead rows ``G_i a* <= h_i`` (nearest horizon first; for SGPO
+``G_i = g_i(s)`` and ``h_i = d_step - c_step(s) - b_i(s)``, see :func:`safeguard_rows`), the safeguard returns
+
+    k*  = the largest k such that  P_k = {x : G_i x <= h_i for i < k,  low <= x <= high}  is non-empty
+    a*  = argmin_{x in P_k*} ||x - a||^2                                   (eq. 8 over the kept prefix)
+
+Rows i >= k* are dropped, farthest horizon first (Algorithm 1, lines 3-9). The box is never dropped; with
+every row dropped, a* is ``a`` clipped to the box. The KKT conditions of the kept problem read
+
+    2 (a* - a) + sum_i lam_i G_i + sum_j (mu_high_j - mu_low_j) e_j = 0,   lam, mu >= 0,
+    lam_i (G_i a* - h_i) = 0,   mu_low_j (low_j - a*_j) = 0,   mu_high_j (a*_j - high_j) = 0.
+
+Two methods solve the same problem:
+
+* ``method="exact"`` enumerates active sets. The optimum of a strictly convex QP over a polyhedron is the
+  projection onto the affine hull of some set S of at most m active constraints with linearly independent
+  normals, ``x_S = a - A_S^T (A_S A_S^T)^{-1} (A_S a - b_S)``. Every such S is a *candidate*; a candidate
+  that satisfies all constraints of P_k is a point of P_k, the optimum is a candidate, so the optimum is the
+  feasible candidate of smallest distance (ties broken towards non-negative multipliers). The same candidates
+  decide feasibility: P_k is non-empty iff some candidate using rows < k satisfies rows < k and the box, so
+  k* = max over candidates of the index of their first violated row. The selection runs in vectorised numpy
+  without autograd; the chosen active set is then re-solved in torch so that gradients with respect to
+  ``a``, ``G``, ``h``, ``low`` and ``high`` are exact (the Jacobian of the projection on its active face).
+  With numpy inputs the whole path stays in numpy: the batch-1 rollout path with no torch overhead.
+* ``method="cvxpylayers"`` solves the kept problem with a DPP ``CvxpyLayer`` (built once per shape, cached).
+  The prefix k* is decided *before* the layer solves, by LP feasibility checks (scipy's HiGHS), because an
+  infeasible instance makes the conic solver return garbage and can fail a whole batch; dropped rows are
+  replaced by the trivially satisfied row ``0 . x <= 1``. The returned actions are checked for feasibility.
+  Multipliers are recovered from the solution by non-negative least squares on the stationarity condition
+  (no gradient flows through them).
+"""
+
+from __future__ import annotations
+
+import functools
+import itertools
+import operator
+from dataclasses import dataclass
+from math import comb
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+__all__ = ["ProjectionResult", "SafeguardLayer", "num_active_sets", "project", "safeguard_rows"]
+
+METHODS = ("exact", "cvxpylayers")
+MAX_ACTIVE_SETS = 5000  # beyond this the enumeration is too slow; use method="cvxpylayers"
+_CHUNK_ELEMENTS = 1 << 21  # candidates x constraints x batch elements per vectorised chunk
+_SMALL_BATCH = 8  # numpy batches with at most this many hard instances use the dual active-set method
+_DUAL_PENALTY = 1e30  # added to a candidate's distance when its multipliers are negative (a tie-break)
+
+
+@dataclass
+class ProjectionResult:
+    """Output of :func:`project`. Arrays are torch tensors for torch input, numpy arrays for numpy input."""
+
+    action: Any  # (B, m) corrected actions a*
+    multipliers: Any  # (B, K) KKT multipliers of the look-ahead rows (0 for dropped rows)
+    box_multipliers: Any  # (B, m, 2) multipliers of the low [..., 0] and high [..., 1] bounds
+    num_kept: Any  # (B,) length of the kept prefix of rows, 0..K
+
+
+def safeguard_rows(g: torch.Tensor, b: torch.Tensor, c_step: torch.Tensor, d_step: float):
+    """Rows of eq. 8, ``g_i(s)^T a* + b_i(s) + c_step(s) <= d_step``, as ``G a* <= h``.
+
+    ``g``: (B, K, m) look-ahead gradients, ``b``: (B, K) offsets, ``c_step``: (B,). Returns ``(G, h)``.
+    """
+    return g, d_step - c_step[..., None] - b
+
+
+# --------------------------------------------------------------------------------------------------------
+# Input checking
+
+
+def _shape_error(name: str, got: tuple, expected: str) -> ValueError:
+    return ValueError(f"{name} has shape {tuple(got)}; expected {expected}")
+
+
+def _check_finite(name: str, x: np.ndarray, expected: str) -> None:
+    finite = np.isfinite(x)
+    if not finite.all():
+        bad = int(np.flatnonzero(~finite.reshape(x.shape[0], -1).all(axis=1))[0]) if x.ndim > 1 else 0
+        raise ValueError(f"{name} contains NaN or Inf at batch index {bad} ({name} must be finite, shape {expected})")
+
+
+def _validate(a: np.ndarray, G: np.ndarray, h: np.ndarray, low, high) -> tuple:
+    """Check shapes and values; return low/high broadcast to (B, m) (or None)."""
+    if a.ndim != 2:
+        raise _shape_error("a", a.shape, "(B, m): a batch of B actions of dimension m")
+    B, m = a.shape
+    if m == 0:
+        raise _shape_error("a", a.shape, "(B, m) with m >= 1")
+    if G.ndim != 3 or G.shape[0] != B or G.shape[2] != m:
+        raise _shape_error("G", G.shape, f"(B, K, m) = ({B}, K, {m}) to match a of shape {a.shape}")
+    K = G.shape[1]
+    if h.shape != (B, K):
+        raise _shape_error("h", h.shape, f"(B, K) = ({B}, {K}) to match G of shape {G.shape}")
+    _check_finite("a", a, f"(B, m) = ({B}, {m})")
+    _check_finite("G", G, f"(B, K, m) = ({B}, {K}, {m})")
+    _check_finite("h", h, f"(B, K) = ({B}, {K})")
+    bounds = []
+    for name, v in (("low", low), ("high", high)):
+        if v is None:
+            bounds.append(None)
+            continue
+        if v.shape == (m,):
+            v = v[None] if B == 1 else np.broadcast_to(v, (B, m))
+        elif v.shape != (B, m):
+            raise _shape_error(name, v.shape, f"(m,) = ({m},) or (B, m) = ({B}, {m})")
+        _check_finite(name, v, f"(m,) or (B, m) = ({B}, {m})")
+        bounds.append(v)
+    low, high = bounds
+    if low is not None and high is not None:
+        bad = low > high
+        if bad.any():
+            i, j = (int(t[0]) for t in np.nonzero(bad))
+            raise ValueError(
+                f"low > high at batch index {i}, coordinate {j} (low={low[i, j]!r}, high={high[i, j]!r}); "
+                "the action box must satisfy low <= high"
+            )
+    return low, high
+
+
+# --------------------------------------------------------------------------------------------------------
+# Active-set enumeration (method="exact")
+
+
+@dataclass(frozen=True)
+class _ActiveSets:
+    """Every candidate active set for (m, K, box), as constraint indices padded to length m.
+
+    Constraint order: look-ahead rows 0..K-1, then ``x_j <= high_j``, then ``-x_j <= -low_j``. Slot k of a
+    set of size s < m is padded with index n + k, a virtual constraint whose unit normal is orthogonal to
+    all others and whose residual is zero, so a padded slot gets a zero multiplier.
+    """
+
+    support: np.ndarray  # (C, m) constraint indices of each candidate, slot k padded with n + k
+    maxrow: np.ndarray  # (C,) largest look-ahead row index in the candidate, -1 if none
+    n: int  # number of real constraints
+
+
+def num_active_sets(m: int, K: int, has_low: bool = True, has_high: bool = True) -> int:
+    """Number of candidate active sets the exact method enumerates (44 for m=2, K=5 and a box).
+
+    All subsets of at most m of the K + (box) constraints, less those holding both bounds of a coordinate
+    (their normals are parallel). Counting those too gives the 46 of a naive count for m=2, K=5.
+    """
+    n_other = K + m * (has_low != has_high)  # constraints outside any {low_j, high_j} pair
+    pairs = m if (has_low and has_high) else 0
+    # choose p pairs that contribute one member each (2 ways), the rest from the other constraints
+    return sum(comb(pairs, p) * 2**p * comb(n_other, s - p) for s in range(m + 1) for p in range(min(s, pairs) + 1))
+
+
+@functools.lru_cache(maxsize=64)
+def _active_sets(m: int, K: int, has_low: bool, has_high: bool) -> _ActiveSets:
+    count = num_active_sets(m, K, has_low, has_high)
+    if count > MAX_ACTIVE_SETS:
+        raise ValueError(
+            f"method='exact' would enumerate {count} active sets for m={m} actions and K={K} rows "
+            f"(limit {MAX_ACTIVE_SETS}); use method='cvxpylayers' for problems this large"
+        )
+    n = K + m * (has_low + has_high)
+    opposite = {K + j: K + m + j for j in range(m)} if (has_low and has_high) else {}
+    support, maxrow = [], []
+    for s in range(m + 1):
+        for c in itertools.combinations(range(n), s):
+            if any(opposite.get(i) in c for i in c):
+                continue
+            support.append(list(c) + [n + k for k in range(s, m)])
+            maxrow.append(max([i for i in c if i < K], default=-1))
+    assert len(support) == count
+    return _ActiveSets(np.array(support, dtype=np.int64).reshape(-1, m), np.array(maxrow, dtype=np.int64), n)
+
+
+def _constraints(G, h, low, high):
+    """Stack rows and box as A x <= b: A (B, n, m), b (B, n). Works for numpy arrays and torch tensors."""
+    B, K, m = G.shape
+    if isinstance(G, torch.Tensor):
+        eye, cat = torch.eye(m, dtype=G.dtype, device=G.device).expand(B, m, m), torch.cat
+    else:
+        eye, cat = np.broadcast_to(np.eye(m, dtype=G.dtype), (B, m, m)), np.concatenate
+    A, b = [G], [h]
+    if high is not None:
+        A.append(eye)
+        b.append(high)
+    if low is not None:
+        A.append(-eye)
+        b.append(-low)
+    return cat(A, 1), cat(b, 1)
+
+
+def _spd_solve(M: list, r: list, eps: float) -> tuple[list, np.ndarray]:
+    """Solve M nu = r for a small SPD system of arrays, by unrolled Cholesky (batch dimensions last).
+
+    ``M[i][j]`` and ``r[i]`` are arrays of the batch shape. Returns ``(nu, ok)``; ``ok`` is False where a
+    pivot (for unit rows: the squared sine of the angle between a normal and the span of the previous
+    ones) is below ``eps``, i.e. the normals are linearly dependent.
+    """
+    s = len(r)
+    L = [[None] * s for _ in range(s)]
+    ok = np.ones(r[0].shape, dtype=bool)
+    for j in range(s):
+        d = M[j][j] - sum(L[j][k] * L[j][k] for k in range(j)) if j else M[j][j]
+        ok &= d > eps
+        L[j][j] = np.sqrt(np.where(d > eps, d, 1.0))
+        for i in range(j + 1, s):
+            dot = M[i][j] - sum(L[i][k] * L[j][k] for k in range(j)) if j else M[i][j]
+            L[i][j] = dot / L[j][j]
+    y = [None] * s
+    for i in range(s):
+        y[i] = (r[i] - sum(L[i][k] * y[k] for k in range(i))) / L[i][i] if i else r[i] / L[i][i]
+    nu = [None] * s
+    for i in reversed(range(s)):
+        rest = sum(L[k][i] * nu[k] for k in range(i + 1, s)) if i + 1 < s else 0.0
+        nu[i] = (y[i] - rest) / L[i][i]
+    return nu, ok
+
+
+def _default_tol(dtype) -> float:
+    return 1e-9 if np.dtype(dtype) == np.float64 else 1e-5
+
+
+def _select(a: np.ndarray, A: np.ndarray, b: np.ndarray, K: int, sets: _ActiveSets, tol: float):
+    """Algorithm 1 by active-set enumeration over a batch (numpy, no autograd).
+
+    Everything is expressed through P = A A^T and r = A a - b of the unit-normalised rows: a candidate S
+    solves  P[S, S] nu = r[S]  and has  x_S = a - A_S^T nu,  residuals  A x_S - b = r - P[:, S] nu  and
+    ||x_S - a||^2 = nu . r[S].  Arrays keep the batch as their last axis so every operation runs over long
+    contiguous loops. Returns the chosen candidate (B,), the kept prefix k* (B,), a* (B, m) and the
+    multipliers (B, m) of the chosen support (0 on padding), rescaled to the original rows.
+    """
+    B, n, m = A.shape
+    dtype = a.dtype
+    norms = np.sqrt(np.einsum("bnm,bnm->bn", A, A))
+    safe = np.where(norms > 0, norms, 1.0)
+    An, bn = A / safe[..., None], b / safe  # projection is invariant to row scaling (zero rows stay zero)
+    P = np.zeros((n + m, n + m, B), dtype=dtype)  # indices n.. : the virtual padding constraints
+    P[:n, :n] = (An @ np.swapaxes(An, 1, 2)).transpose(1, 2, 0)
+    P[range(n, n + m), range(n, n + m)] = 1.0
+    r = np.zeros((n + m, B), dtype=dtype)
+    r[:n] = (np.einsum("bnm,bm->bn", An, a) - bn).T
+    slack = (tol * (1.0 + np.abs(bn))).T  # (n, B)
+
+    sup = sets.support
+    M = [[P[sup[:, i], sup[:, j]] for j in range(m)] for i in range(m)]  # (C, B) each
+    rS = [r[sup[:, i]] for i in range(m)]
+    nu, independent = _spd_solve(M, rS, 1e-12 if dtype == np.float64 else 1e-6)
+    resid = r[None, :n] - nu[0][:, None, :] * P[sup[:, 0], :n]  # (C, n, B): A x_S - b
+    for k in range(1, m):
+        resid -= nu[k][:, None, :] * P[sup[:, k], :n]
+
+    # Violations coded as the bits of one number per candidate: row j < K weighs 2^(K-1-j), every box bound
+    # 2^K. Then  box satisfied  <=>  code < 2^K,  and the first violated row is  K - bitlength(code mod 2^K).
+    weights = np.concatenate([2.0 ** np.arange(K - 1, -1, -1), np.full(n - K, 2.0**K)]).astype(dtype)
+    code = np.matmul(weights, (resid > slack).astype(dtype))  # (C, B)
+    first_bad = K - np.frexp(np.fmod(code, 2.0**K))[1]
+    usable = independent & (code < 2.0**K) & (first_bad > sets.maxrow[:, None])
+    kstar = np.where(usable, first_bad, -1).max(axis=0)  # the longest feasible prefix, >= 0
+
+    # among candidates feasible for the kept prefix, the nearest is a*; ties prefer non-negative duals
+    dist2 = sum(nu[k] * rS[k] for k in range(m))
+    dual_ok = functools.reduce(np.minimum, nu) >= -10 * tol * (1.0 + np.sqrt(np.abs(dist2)))
+    key = np.where(usable & (first_bad == kstar), dist2 + np.where(dual_ok, 0.0, _DUAL_PENALTY), np.inf)
+    best = key.argmin(axis=0)
+    cols = np.arange(B)
+    nu_best = np.stack([v[best, cols] for v in nu], axis=1)  # (B, m) multipliers of the unit rows
+    sup_best = sup[best]
+    An_pad = np.concatenate([An, np.zeros((B, m, m), dtype=dtype)], axis=1)
+    action = a - np.einsum("bk,bkm->bm", nu_best, An_pad[cols[:, None], sup_best])
+    safe_pad = np.concatenate([safe, np.ones((B, m), dtype=dtype)], axis=1)
+    return best, kstar.astype(np.int64), action, nu_best / safe_pad[cols[:, None], sup_best]
+
+
+def _select_batch(a, A, b, K, sets, tol):
+    """:func:`_select` over the batch in chunks that keep the candidate arrays in cache."""
+    B, n, _ = A.shape
+    chunk = max(1, _CHUNK_ELEMENTS // (len(sets.maxrow) * n))
+    if B <= chunk:
+        return _select(a, A, b, K, sets, tol)
+    parts = [_select(a[i : i + chunk], A[i : i + chunk], b[i : i + chunk], K, sets, tol) for i in range(0, B, chunk)]
+    return tuple(np.concatenate(p) for p in zip(*parts))
+
+
+def _split_multipliers(lam_full, K: int, m: int, has_low: bool, has_high: bool):
+    """(B, n) multipliers of A x <= b -> rows (B, K) and box (B, m, 2) [low, high]."""
+    if isinstance(lam_full, torch.Tensor):
+        zeros, stack = lam_full.new_zeros((lam_full.shape[0], m)), torch.stack
+    else:
+        zeros, stack = np.zeros((lam_full.shape[0], m), dtype=lam_full.dtype), np.stack
+    high_l = lam_full[:, K : K + m] if has_high else zeros
+    start = K + m * has_high
+    low_l = lam_full[:, start : start + m] if has_low else zeros
+    return lam_full[:, :K], stack([low_l, high_l], -1)
+
+
+def _fast_path(a, G, h, low, high, tol):
+    """The common case: clip(a) satisfies every row, so it is the projection (k* = K)."""
+    x = a.copy()
+    if low is not None:
+        np.maximum(x, low, out=x)
+    if high is not None:
+        np.minimum(x, high, out=x)
+    norms = np.sqrt((G * G).sum(axis=-1))
+    slack = tol * (np.where(norms > 0, norms, 1.0) + np.abs(h))  # the same test as _select, unnormalised
+    ok = (np.einsum("bkm,bm->bk", G, x) - h <= slack).all(axis=1)
+    return x, ok
+
+
+def _dot(u, v) -> float:
+    return sum(map(operator.mul, u, v))
+
+
+def _solve_small(M: list, c: list) -> list:
+    """Gaussian elimination with partial pivoting on a tiny dense system (plain Python lists)."""
+    s = len(c)
+    if s == 1:
+        return [c[0] / M[0][0]]
+    if s == 2:
+        det = M[0][0] * M[1][1] - M[0][1] * M[1][0]
+        return [(c[0] * M[1][1] - c[1] * M[0][1]) / det, (c[1] * M[0][0] - c[0] * M[1][0]) / det]
+    T = [list(row) + [ci] for row, ci in zip(M, c)]
+    for j in range(s):
+        p = max(range(j, s), key=lambda i: abs(T[i][j]))
+        T[j], T[p] = T[p], T[j]
+        for i in range(j + 1, s):
+            f = T[i][j] / T[j][j]
+            T[i] = [tij - f * tjj for tij, tjj in zip(T[i], T[j])]
+    x = [0.0] * s
+    for i in reversed(range(s)):
+        x[i] = (T[i][s] - sum(T[i][k] * x[k] for k in range(i + 1, s))) / T[i][i]
+    return x
+
+
+def _dual_active_set(a: list, A: list, b: list, K: int, tol: float, max_iter: int = 200):
+    """Algorithm 1 for one instance by the dual active-set method of Goldfarb and Idnani (plain Python).
+
+    Solves  min 1/2 ||x - a||^2  over the box, then adds the look-ahead rows one by one, nearest horizon
+    first, re-optimising from the previous optimum (dual feasibility is kept throughout). Adding a violated
+    row p moves along  z = n_p - N (N^T N)^{-1} N^T n_p  (N: active normals) while the multipliers change by
+    -(N^T N)^{-1} N^T n_p; when z = 0 and no multiplier can decrease, row p is inconsistent with the
+    active constraints, so the prefix that ends with p is infeasible and the previous optimum is the
+    answer. ``A`` rows are unit vectors (zero rows allowed), constraints K.. are the box faces.
+    Returns ``(x, active, u, kept)`` with multipliers ``u`` of 1/2 ||x - a||^2 on the ``active`` indices.
+    """
+    n = len(A)
+    slack = [tol * (1.0 + abs(bi)) for bi in b]  # the feasibility test of the batched path
+    x, active, u = list(a), [], []
+    for i in range(K, n):  # the box: its projection is the clip, multipliers from 2 (x - a) = -mu n
+        j = next(k for k, v in enumerate(A[i]) if v != 0.0)
+        over = A[i][j] * a[j] - b[i]
+        if over > 0:
+            x[j] = b[i] * A[i][j]
+            active.append(i)
+            u.append(over)
+    considered = list(range(K, n))
+    for k in range(K + 1):
+        if k == K:
+            return x, active, u, K
+        if not any(A[k]):  # a zero row: satisfied iff 0 <= h
+            if -b[k] > slack[k]:
+                return x, active, u, k
+            continue
+        considered.append(k)
+        if _dot(A[k], x) - b[k] <= slack[k]:
+            continue  # the previous optimum satisfies row k: it stays optimal
+        saved = (list(x), list(active), list(u))
+        if not _dual_active_set_solve(x, active, u, A, b, considered, slack, max_iter):
+            return (*saved, k)
+    raise AssertionError("unreachable")
+
+
+def _dual_active_set_solve(x, active, u, A, b, considered, slack, max_iter) -> bool:
+    """Goldfarb-Idnani iterations over ``considered`` (in place). False when they are infeasible."""
+    for _ in range(max_iter):
+        p, worst = -1, 0.0
+        for i in considered:
+            v = sum(map(operator.mul, A[i], x)) - b[i]
+            if v > worst and v > slack[i] and i not in active:
+                p, worst = i, v
+        if p < 0:
+            return True
+        n_p, u_p = A[p], 0.0
+        while True:
+            if active:
+                N = [A[i] for i in active]
+                r = _solve_small([[_dot(Ni, Nj) for Nj in N] for Ni in N], [_dot(Ni, n_p) for Ni in N])
+                z = [n_p[c] - sum(ri * Ni[c] for ri, Ni in zip(r, N)) for c in range(len(x))]
+            else:
+                r, z = [], list(n_p)
+            zz = _dot(z, z)
+            t2 = (_dot(n_p, x) - b[p]) / zz if zz > 1e-12 else float("inf")  # full step: row p active
+            t1, drop = float("inf"), -1  # partial step: an active multiplier reaches zero
+            for q, rq in enumerate(r):
+                if rq > 1e-12 and u[q] / rq < t1:
+                    t1, drop = u[q] / rq, q
+            if t1 == float("inf") and t2 == float("inf"):
+                return False  # n_p is a non-positive combination of active normals: infeasible
+            t = min(t1, t2)
+            if t2 < float("inf"):
+                for c in range(len(x)):
+                    x[c] -= t * z[c]
+            for q in range(len(u)):
+                u[q] -= t * r[q]
+            u_p += t
+            if t2 <= t1:
+                active.append(p)
+                u.append(u_p)
+                break
+            del active[drop], u[drop]
+    raise RuntimeError("the dual active-set method did not converge; use the batched exact path")
+
+
+def _project_small(a, G, h, low, high, tol, lam_rows, lam_box):
+    """Instances one by one with the dual active-set method.
+
+    Returns ``(actions, kept, support)`` (support padded like :class:`_ActiveSets`) and fills the
+    multiplier arrays in place.
+    """
+    B, K, m = G.shape
+    n = K + m * ((low is not None) + (high is not None))
+    actions, kept = np.empty_like(a), np.empty(B, dtype=np.int64)
+    support = np.tile(np.arange(n, n + m), (B, 1))
+    norms = np.sqrt(np.einsum("bkm,bkm->bk", G, G))
+    scale = np.where(norms > 0, norms, 1.0)  # unit rows; zero rows stay zero
+    rows_all, rhs_all, scale_all = (G / scale[..., None]).tolist(), (h / scale).tolist(), scale.tolist()
+    high_all = high.tolist() if high is not None else [[]] * B
+    neg_low_all = (-low).tolist() if low is not None else [[]] * B
+    eye = [[float(j == c) for c in range(m)] for j in range(m)]
+    box_rows = (eye if high is not None else []) + ([[-v for v in e] for e in eye] if low is not None else [])
+    for i in range(B):
+        rhs = rhs_all[i] + high_all[i] + neg_low_all[i]
+        x, active, u, k = _dual_active_set(a[i].tolist(), rows_all[i] + box_rows, rhs, K, tol)
+        actions[i], kept[i] = x, k
+        support[i, : len(active)] = active
+        lam_full = [0.0] * len(rhs)
+        for q, uq in zip(active, u):
+            lam_full[q] = 2 * uq / (scale_all[i][q] if q < K else 1.0)
+        lam_rows[i] = lam_full[:K]
+        if high is not None:
+            lam_box[i, :, 1] = lam_full[K : K + m]
+        if low is not None:
+            start = K + m * (high is not None)
+            lam_box[i, :, 0] = lam_full[start : start + m]
+    return actions, kept, support
+
+
+def _project_numpy(a, G, h, low, high, tol) -> ProjectionResult:
+    B, K, m = G.shape
+    has_low, has_high = low is not None, high is not None
+    if B <= _SMALL_BATCH:  # the rollout path: plain Python, no vectorisation overhead
+        _active_sets(m, K, has_low, has_high)  # the same size limit as the batched path
+        lam_rows, lam_box = np.zeros((B, K), dtype=a.dtype), np.zeros((B, m, 2), dtype=a.dtype)
+        action, num_kept, _ = _project_small(a, G, h, low, high, tol, lam_rows, lam_box)
+        return ProjectionResult(action, lam_rows, lam_box, num_kept)
+    action, easy = _fast_path(a, G, h, low, high, tol)
+    lam_rows = np.zeros((B, K), dtype=a.dtype)
+    lam_box = np.zeros((B, m, 2), dtype=a.dtype)
+    if has_low:
+        lam_box[..., 0] = 2 * np.maximum(low - a, 0)  # stationarity of the clip: 2 (a* - a) = mu_low
+    if has_high:
+        lam_box[..., 1] = 2 * np.maximum(a - high, 0)
+    num_kept = np.full(B, K, dtype=np.int64)
+    if easy.all():
+        return ProjectionResult(action, lam_rows, lam_box, num_kept)
+    hard = np.flatnonzero(~easy)
+    lo_h, hi_h = (low[hard] if has_low else None), (high[hard] if has_high else None)
+    sets = _active_sets(m, K, has_low, has_high)
+    A, b = _constraints(G[hard], h[hard], lo_h, hi_h)
+    best, kstar, x, nu = _select_batch(a[hard], A, b, K, sets, tol)
+    lam_full = np.zeros((x.shape[0], sets.n + m), dtype=a.dtype)
+    np.put_along_axis(lam_full, sets.support[best], 2 * nu, axis=1)  # padding lands in columns n..
+    action[hard] = x
+    lam_rows[hard], lam_box[hard] = _split_multipliers(lam_full[:, : sets.n], K, m, has_low, has_high)
+    num_kept[hard] = kstar
+    return ProjectionResult(action, lam_rows, lam_box, num_kept)
+
+
+def _project_exact_torch(a, G, h, low, high, tol) -> ProjectionResult:
+    """Select the active set in numpy, then re-solve it in torch so autograd gives the exact Jacobian."""
+    B, K, m = G.shape
+    has_low, has_high = low is not None, high is not None
+    host = lambda t: None if t is None else t.detach().cpu().numpy()  # noqa: E731
+    sets = _active_sets(m, K, has_low, has_high)
+    if B <= _SMALL_BATCH:
+        lam_rows, lam_box = np.zeros((B, K)), np.zeros((B, m, 2))
+        _, kstar, support = _project_small(host(a), host(G), host(h), host(low), host(high), tol, lam_rows, lam_box)
+    else:
+        best, kstar, _, _ = _select_batch(host(a), *_constraints(host(G), host(h), host(low), host(high)), K, sets, tol)
+        support = sets.support[best]
+
+    A, b = _constraints(G, h, low, high)  # (B, n, m), (B, n) with autograd
+    sup = torch.from_numpy(support).to(a.device)  # (B, m), padded with n..n+m-1
+    mask = (sup < sets.n).to(a.dtype)
+    idx = torch.where(sup < sets.n, sup, torch.zeros_like(sup))
+    AS = torch.gather(A, 1, idx[..., None].expand(B, m, m)) * mask[..., None]  # active normals (rows)
+    bS = torch.gather(b, 1, idx) * mask
+    # x = a - A_S^T nu  with  (A_S A_S^T) nu = A_S a - b_S;  padded slots solve nu = 0
+    M = AS @ AS.transpose(1, 2) + torch.diag_embed(1.0 - mask)
+    nu = torch.linalg.solve(M, (AS @ a[..., None])[..., 0] - bS) * mask
+    action = a - (AS.transpose(1, 2) @ nu[..., None])[..., 0]
+    lam_full = torch.zeros(B, sets.n, dtype=a.dtype, device=a.device).scatter_add(1, idx, 2 * nu)
+    lam_rows, lam_box = _split_multipliers(lam_full, K, m, has_low, has_high)
+    return ProjectionResult(action, lam_rows, lam_box, torch.from_numpy(kstar).to(a.device))
+
+
+# --------------------------------------------------------------------------------------------------------
+# cvxpylayers (method="cvxpylayers")
+
+
+@functools.lru_cache(maxsize=32)
+def _layer(m: int, K: int, has_low: bool, has_high: bool):
+    """The DPP problem  min ||x - a||^2  s.t.  G x <= h, low <= x <= high  as a cached CvxpyLayer."""
+    import cvxpy as cp
+    from cvxpylayers.torch import CvxpyLayer
+
+    x, a = cp.Variable(m), cp.Parameter(m)
+    G, h = cp.Parameter((K, m)), cp.Parameter(K)
+    params, cons = [a, G, h], [G @ x <= h]
+    if has_low:
+        low = cp.Parameter(m)
+        params.append(low)
+        cons.append(x >= low)
+    if has_high:
+        high = cp.Parameter(m)
+        params.append(high)
+        cons.append(x <= high)
+    problem = cp.Problem(cp.Minimize(cp.sum_squares(x - a)), cons)
+    assert problem.is_dpp()
+    return CvxpyLayer(problem, parameters=params, variables=[x])
+
+
+def _prefix_feasible(G: np.ndarray, h: np.ndarray, low, high) -> bool:
+    """Is {G x <= h, low <= x <= high} non-empty? An LP feasibility check with HiGHS."""
+    from scipy.optimize import linprog
+
+    m = G.shape[1]
+    if G.shape[0] == 0:
+        return True
+    bounds = [(None if low is None else low[j], None if high is None else high[j]) for j in range(m)]
+    res = linprog(np.zeros(m), A_ub=G, b_ub=h, bounds=bounds, method="highs")
+    if res.status not in (0, 2):
+        raise RuntimeError(f"LP feasibility check failed: {res.message}")
+    return res.status == 0
+
+
+def _kept_prefix_lp(G, h, low, high) -> np.ndarray:
+    """k* for each instance by binary search over prefixes (feasibility is monotone in k)."""
+    B, K, _ = G.shape
+    out = np.empty(B, dtype=np.int64)
+    for i in range(B):
+        lo_i = None if low is None else low[i]
+        hi_i = None if high is None else high[i]
+        if _prefix_feasible(G[i], h[i], lo_i, hi_i):
+            out[i] = K
+            continue
+        good, bad = 0, K  # prefix `good` is feasible, prefix `bad` is not
+        while bad - good > 1:
+            mid = (good + bad) // 2
+            if _prefix_feasible(G[i, :mid], h[i, :mid], lo_i, hi_i):
+                good = mid
+            else:
+                bad = mid
+        out[i] = good
+    return out
+
+
+def _multipliers_nnls(a, x, A, b, tol=1e-6):
+    """Recover KKT multipliers from a solution: min ||A_act^T lam - 2 (a - x)||, lam >= 0 (NNLS)."""
+    from scipy.optimize import nnls
+
+    B, n, _ = A.shape
+    lam = np.zeros((B, n))
+    slack = b - np.einsum("bnm,bm->bn", A, x)
+    for i in range(B):
+        act = np.flatnonzero((slack[i] <= tol * (1 + np.abs(b[i]))) & (np.abs(A[i]).sum(-1) > 0))
+        if act.size:
+            lam[i, act] = nnls(A[i, act].T, 2 * (a[i] - x[i]))[0]
+    return lam
+
+
+def _project_cvxpylayers(a, G, h, low, high, solver_args) -> ProjectionResult:
+    B, K, m = G.shape
+    has_low, has_high = low is not None, high is not None
+    dtype = a.dtype
+    to64 = lambda t: None if t is None else t.to(torch.float64)  # noqa: E731
+    a64, G64, h64, low64, high64 = map(to64, (a, G, h, low, high))
+    Gn, hn = G64.detach().cpu().numpy(), h64.detach().cpu().numpy()
+    lon = None if low is None else low64.detach().cpu().numpy()
+    hin = None if high is None else high64.detach().cpu().numpy()
+    kstar = _kept_prefix_lp(Gn, hn, lon, hin)
+
+    keep = torch.from_numpy(np.arange(K)[None, :] < kstar[:, None]).to(a.device)
+    G_kept = torch.where(keep[..., None], G64, torch.zeros_like(G64))  # dropped row: 0 . x <= 1
+    h_kept = torch.where(keep, h64, torch.ones_like(h64))
+    params = [a64, G_kept, h_kept] + [t for t in (low64, high64) if t is not None]
+    args = {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iters": 100_000}
+    args.update(solver_args or {})
+    (x,) = _layer(m, K, has_low, has_high)(*params, solver_args=args)
+
+    xn = x.detach().cpu().numpy()
+    A, b = _constraints(G_kept.detach().cpu().numpy(), h_kept.detach().cpu().numpy(), lon, hin)
+    viol = np.einsum("bnm,bm->bn", A, xn) - b
+    bad = ~np.isfinite(xn).all(axis=1) | (viol > 1e-5 * (1 + np.abs(b))).any(axis=1)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise RuntimeError(
+            f"cvxpylayers returned an infeasible or non-finite action at batch index {i} "
+            f"(max violation {viol[i].max():.3g}); try tighter solver_args or method='exact'"
+        )
+    lam_full = _multipliers_nnls(a64.detach().cpu().numpy(), xn, A, b)
+    lam_rows, lam_box = _split_multipliers(lam_full, K, m, has_low, has_high)
+    as_t = lambda v: torch.as_tensor(v, dtype=dtype, device=a.device)  # noqa: E731
+    return ProjectionResult(x.to(dtype), as_t(lam_rows), as_t(lam_box), torch.from_numpy(kstar).to(a.device))
+
+
+# --------------------------------------------------------------------------------------------------------
+# Public API
+
+
+def project(
+    a,
+    G,
+    h,
+    low=None,
+    high=None,
+    method: str = "exact",
+    *,
+    tol: float | None = None,
+    solver_args: dict | None = None,
+) -> ProjectionResult:
+    """The safeguard projection of Algorithm 1 / eq. 8 (see the module docstring for the maths).
+
+    Args:
+        a: (B, m) sampled actions.
+        G: (B, K, m) look-ahead rows, nearest horizon first; row i reads ``G[:, i] @ a* <= h[:, i]``.
+        h: (B, K) right-hand sides.
+        low, high: optional (m,) or (B, m) action box, never dropped.
+        method: ``"exact"`` (active-set enumeration, autograd) or ``"cvxpylayers"``.
+        tol: feasibility tolerance of the exact method, relative to ``1 + |h|`` for unit-norm rows
+            (default 1e-9 in float64, 1e-5 in float32).
+        solver_args: extra solver arguments for ``method="cvxpylayers"``.
+
+    Torch tensors in give torch tensors out (differentiable in a, G, h, low, high). Numpy arrays in run
+    the exact method entirely in numpy (the fast batch-1 rollout path) and give numpy arrays out.
+    """
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
+    if isinstance(a, torch.Tensor):
+        return _project_torch(a, G, h, low, high, method, tol, solver_args)
+    a = np.asarray(a)
+    if not np.issubdtype(a.dtype, np.floating):
+        a = a.astype(np.float64)
+    if method == "cvxpylayers":
+        res = _project_torch(torch.from_numpy(np.ascontiguousarray(a)), G, h, low, high, method, tol, solver_args)
+        return ProjectionResult(*(v.numpy() for v in (res.action, res.multipliers, res.box_multipliers, res.num_kept)))
+    conv = lambda v: None if v is None else np.asarray(v, dtype=a.dtype)  # noqa: E731
+    G, h, low, high = map(conv, (G, h, low, high))
+    low, high = _validate(a, G, h, low, high)
+    return _project_numpy(a, G, h, low, high, _default_tol(a.dtype) if tol is None else tol)
+
+
+def _project_torch(a, G, h, low, high, method, tol, solver_args) -> ProjectionResult:
+    if not a.is_floating_point():
+        a = a.to(torch.get_default_dtype())
+    conv = lambda v: None if v is None else torch.as_tensor(v, dtype=a.dtype, device=a.device)  # noqa: E731
+    G, h, low, high = map(conv, (G, h, low, high))
+    lo_np, hi_np = _validate(
+        *(None if v is None else v.detach().cpu().numpy() for v in (a, G, h, low, high))
+    )
+    B, m = a.shape
+    if low is not None and low.shape == (m,):
+        low = low.expand(B, m)
+    if high is not None and high.shape == (m,):
+        high = high.expand(B, m)
+    if method == "cvxpylayers":
+        return _project_cvxpylayers(a, G, h, low, high, solver_args)
+    tol = _default_tol(a.detach().cpu().numpy().dtype) if tol is None else tol
+    return _project_exact_torch(a, G, h, low, high, tol)
+
+
+class SafeguardLayer(nn.Module):
+    """The safeguard (Algorithm 1) as a module: ``layer(a, G, h) -> ProjectionResult``.
+
+    The action box is a fixed buffer of the module; ``method`` picks the exact solver or cvxpylayers.
+    """
+
+    def __init__(self, low=None, high=None, method: str = "exact", tol: float | None = None) -> None:
+        super().__init__()
+        if method not in METHODS:
+            raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
+        self.method, self.tol = method, tol
+        self.register_buffer("low", None if low is None else torch.as_tensor(low, dtype=torch.get_default_dtype()))
+        self.register_buffer("high", None if high is None else torch.as_tensor(high, dtype=torch.get_default_dtype()))
+
+    def forward(self, a: torch.Tensor, G: torch.Tensor, h: torch.Tensor) -> ProjectionResult:
+        return project(a, G, h, self.low, self.high, method=self.method, tol=self.tol)
+
+    def extra_repr(self) -> str:
+        return f"method={self.method!r}"
