@@ -115,6 +115,13 @@ def test_same_seed_same_actions_identical_and_reset_reseeds(env_id: str) -> None
         second.step(-a)
     assert_same_rollout(reference, rollout(second, 7, actions))
     assert_same_rollout(reference, rollout(first, 7, actions))  # same env, reset again with the seed
+    # A few steps from the very same start leave the car's contact points (warm-start impulses) in place; without
+    # restoring the saved state on reset this diverges (checked: it does for the car after 2 and 5 steps).
+    for k in (2, 5):
+        second.reset(seed=7)
+        for a in actions[:k]:
+            second.step(a)
+        assert_same_rollout(reference, rollout(second, 7, actions))
     # Unseeded resets continue the seeded generator identically.
     first.reset(seed=11)
     second.reset(seed=11)
@@ -167,6 +174,11 @@ def test_layout_kwargs_and_bad_kwargs() -> None:
     assert obs.shape == (16,) and env.unwrapped.hazards.shape == (3, 2)
     assert env.unwrapped.obs_layout["hazard_lidar"] == slice(8, 16)
     assert math.isclose(info["c_step"], 0.25 - info["hazard_dist"])
+    env.close()
+    env = gym.make("envs_bullet/CarGoal-v0", num_hazards=0)
+    obs, info = env.reset(seed=0)
+    assert env.unwrapped.hazards.shape == (0, 2) and not np.any(obs[8:])
+    assert info["hazard_dist"] == math.inf and info["c_step"] == -math.inf and info["cost"] == 0.0
     env.close()
     for bad in ({"num_hazards": -1}, {"lidar_bins": 0}, {"hazard_radius": 0.0}, {"robot": "tank"}):
         with pytest.raises(ValueError, match=next(iter(bad))):
@@ -346,7 +358,9 @@ def test_scripted_controller_reaches_goal_1p5m_away(robot: str) -> None:
 # ---------------------------------------------------------------- actions: clipping and validation
 @pytest.mark.parametrize("env_id", IDS)
 def test_out_of_box_actions_are_clipped(env_id: str) -> None:
-    big = np.array([[5.0, -7.0], [-2.0, 1.5], [0.3, 40.0]] * 10)
+    # Sustained: unclipped commands would push/spin the motors past their top speed (servos saturate on torque
+    # for short bursts either way, so alternating actions alone would not tell).
+    big = np.array([[3.0, 2.0]] * 60 + [[-5.0, 0.5]] * 30 + [[0.3, 40.0]] * 30)
     a, b = gym.make(env_id), gym.make(env_id)
     assert_same_rollout(rollout(a, 2, big), rollout(b, 2, np.clip(big, -1, 1)))
 
