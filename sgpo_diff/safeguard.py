@@ -451,8 +451,8 @@ def _project_small(a, G, h, low, high, tol, lam_rows, lam_box):
 def _project_numpy(a, G, h, low, high, tol) -> ProjectionResult:
     B, K, m = G.shape
     has_low, has_high = low is not None, high is not None
+    sets = _active_sets(m, K, has_low, has_high)  # also enforces the size limit on every path
     if B <= _SMALL_BATCH:  # the rollout path: plain Python, no vectorisation overhead
-        _active_sets(m, K, has_low, has_high)  # the same size limit as the batched path
         lam_rows, lam_box = np.zeros((B, K), dtype=a.dtype), np.zeros((B, m, 2), dtype=a.dtype)
         action, num_kept, _ = _project_small(a, G, h, low, high, tol, lam_rows, lam_box)
         return ProjectionResult(action, lam_rows, lam_box, num_kept)
@@ -468,7 +468,6 @@ def _project_numpy(a, G, h, low, high, tol) -> ProjectionResult:
         return ProjectionResult(action, lam_rows, lam_box, num_kept)
     hard = np.flatnonzero(~easy)
     lo_h, hi_h = (low[hard] if has_low else None), (high[hard] if has_high else None)
-    sets = _active_sets(m, K, has_low, has_high)
     A, b = _constraints(G[hard], h[hard], lo_h, hi_h)
     best, kstar, x, nu = _select_batch(a[hard], A, b, K, sets, tol)
     lam_full = np.zeros((x.shape[0], sets.n + m), dtype=a.dtype)
