@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import functools
 import itertools
+import math
 import operator
 from dataclasses import dataclass
 from math import comb
@@ -49,7 +50,7 @@ __all__ = ["ProjectionResult", "SafeguardLayer", "num_active_sets", "project", "
 
 METHODS = ("exact", "cvxpylayers")
 MAX_ACTIVE_SETS = 5000  # beyond this the enumeration is too slow; use method="cvxpylayers"
-_CHUNK_ELEMENTS = 1 << 21  # candidates x constraints x batch elements per vectorised chunk
+_CHUNK_ELEMENTS = 1 << 18  # candidates x constraints x batch elements per vectorised chunk
 _SMALL_BATCH = 8  # numpy batches with at most this many hard instances use the dual active-set method
 _DUAL_PENALTY = 1e30  # added to a candidate's distance when its multipliers are negative (a tie-break)
 
@@ -80,11 +81,14 @@ def _shape_error(name: str, got: tuple, expected: str) -> ValueError:
     return ValueError(f"{name} has shape {tuple(got)}; expected {expected}")
 
 
-def _check_finite(name: str, x: np.ndarray, expected: str) -> None:
+def _check_finite(name: str, x: np.ndarray, dims: str, sizes: tuple) -> None:
+    """Raise naming ``name``, the first offending batch index and the expected shape ``dims = sizes``."""
+    if math.isfinite(x.sum()):  # NaN or Inf anywhere makes the sum non-finite (overflow: check properly)
+        return
     finite = np.isfinite(x)
     if not finite.all():
         bad = int(np.flatnonzero(~finite.reshape(x.shape[0], -1).all(axis=1))[0]) if x.ndim > 1 else 0
-        raise ValueError(f"{name} contains NaN or Inf at batch index {bad} ({name} must be finite, shape {expected})")
+        raise ValueError(f"{name} contains NaN or Inf at batch index {bad} ({name} must be finite, shape {dims} = {sizes})")
 
 
 def _validate(a: np.ndarray, G: np.ndarray, h: np.ndarray, low, high) -> tuple:
@@ -99,9 +103,9 @@ def _validate(a: np.ndarray, G: np.ndarray, h: np.ndarray, low, high) -> tuple:
     K = G.shape[1]
     if h.shape != (B, K):
         raise _shape_error("h", h.shape, f"(B, K) = ({B}, {K}) to match G of shape {G.shape}")
-    _check_finite("a", a, f"(B, m) = ({B}, {m})")
-    _check_finite("G", G, f"(B, K, m) = ({B}, {K}, {m})")
-    _check_finite("h", h, f"(B, K) = ({B}, {K})")
+    _check_finite("a", a, "(B, m)", (B, m))
+    _check_finite("G", G, "(B, K, m)", (B, K, m))
+    _check_finite("h", h, "(B, K)", (B, K))
     bounds = []
     for name, v in (("low", low), ("high", high)):
         if v is None:
@@ -111,7 +115,7 @@ def _validate(a: np.ndarray, G: np.ndarray, h: np.ndarray, low, high) -> tuple:
             v = v[None] if B == 1 else np.broadcast_to(v, (B, m))
         elif v.shape != (B, m):
             raise _shape_error(name, v.shape, f"(m,) = ({m},) or (B, m) = ({B}, {m})")
-        _check_finite(name, v, f"(m,) or (B, m) = ({B}, {m})")
+        _check_finite(name, v, "(m,) or (B, m)", (B, m))
         bounds.append(v)
     low, high = bounds
     if low is not None and high is not None:
@@ -221,7 +225,7 @@ def _spd_solve(M: list, r: list, eps: float) -> tuple[list, np.ndarray]:
 
 
 def _default_tol(dtype) -> float:
-    return 1e-9 if np.dtype(dtype) == np.float64 else 1e-5
+    return 1e-9 if dtype == np.float64 else 1e-5
 
 
 def _select(a: np.ndarray, A: np.ndarray, b: np.ndarray, K: int, sets: _ActiveSets, tol: float):
@@ -350,7 +354,7 @@ def _dual_active_set(a: list, A: list, b: list, K: int, tol: float, max_iter: in
     slack = [tol * (1.0 + abs(bi)) for bi in b]  # the feasibility test of the batched path
     x, active, u = list(a), [], []
     for i in range(K, n):  # the box: its projection is the clip, multipliers from 2 (x - a) = -mu n
-        j = next(k for k, v in enumerate(A[i]) if v != 0.0)
+        j = (i - K) % len(a)  # face i bounds coordinate j, with normal +e_j (high) or -e_j (low)
         over = A[i][j] * a[j] - b[i]
         if over > 0:
             x[j] = b[i] * A[i][j]
@@ -414,38 +418,37 @@ def _dual_active_set_solve(x, active, u, A, b, considered, slack, max_iter) -> b
     raise RuntimeError("the dual active-set method did not converge; use the batched exact path")
 
 
-def _project_small(a, G, h, low, high, tol, lam_rows, lam_box):
-    """Instances one by one with the dual active-set method.
+def _project_small(a, G, h, low, high, tol):
+    """Instances one by one with the dual active-set method, in plain Python lists.
 
-    Returns ``(actions, kept, support)`` (support padded like :class:`_ActiveSets`) and fills the
-    multiplier arrays in place.
+    Returns ``(actions, kept, support, lam_rows, lam_box)``, the support padded like :class:`_ActiveSets`.
     """
     B, K, m = G.shape
     n = K + m * ((low is not None) + (high is not None))
-    actions, kept = np.empty_like(a), np.empty(B, dtype=np.int64)
-    support = np.tile(np.arange(n, n + m), (B, 1))
-    norms = np.sqrt(np.einsum("bkm,bkm->bk", G, G))
-    scale = np.where(norms > 0, norms, 1.0)  # unit rows; zero rows stay zero
-    rows_all, rhs_all, scale_all = (G / scale[..., None]).tolist(), (h / scale).tolist(), scale.tolist()
-    high_all = high.tolist() if high is not None else [[]] * B
-    neg_low_all = (-low).tolist() if low is not None else [[]] * B
     eye = [[float(j == c) for c in range(m)] for j in range(m)]
     box_rows = (eye if high is not None else []) + ([[-v for v in e] for e in eye] if low is not None else [])
-    for i in range(B):
-        rhs = rhs_all[i] + high_all[i] + neg_low_all[i]
-        x, active, u, k = _dual_active_set(a[i].tolist(), rows_all[i] + box_rows, rhs, K, tol)
-        actions[i], kept[i] = x, k
-        support[i, : len(active)] = active
-        lam_full = [0.0] * len(rhs)
+    high_l = high.tolist() if high is not None else [[]] * B
+    neg_low_l = (-low).tolist() if low is not None else [[]] * B
+    actions, kept, support, lam_all = [], [], [], []
+    for a_i, G_i, h_i, hi_i, nlo_i in zip(a.tolist(), G.tolist(), h.tolist(), high_l, neg_low_l):
+        rows, rhs, scale = [], [], []
+        for g, hk in zip(G_i, h_i):
+            nk = math.hypot(*g)  # unit rows; a zero row stays zero
+            rows.append([v / nk for v in g] if nk > 0 else g)
+            rhs.append(hk / nk if nk > 0 else hk)
+            scale.append(nk if nk > 0 else 1.0)
+        x, active, u, k = _dual_active_set(a_i, rows + box_rows, rhs + hi_i + nlo_i, K, tol)
+        lam = [0.0] * n
         for q, uq in zip(active, u):
-            lam_full[q] = 2 * uq / (scale_all[i][q] if q < K else 1.0)
-        lam_rows[i] = lam_full[:K]
-        if high is not None:
-            lam_box[i, :, 1] = lam_full[K : K + m]
-        if low is not None:
-            start = K + m * (high is not None)
-            lam_box[i, :, 0] = lam_full[start : start + m]
-    return actions, kept, support
+            lam[q] = 2 * uq / (scale[q] if q < K else 1.0)
+        actions.append(x)
+        kept.append(k)
+        support.append(active + list(range(n + len(active), n + m)))
+        lam_all.append(lam)
+    lam_full = np.array(lam_all, dtype=a.dtype).reshape(B, n)
+    lam_rows, lam_box = _split_multipliers(lam_full, K, m, low is not None, high is not None)
+    actions = np.array(actions, dtype=a.dtype).reshape(B, m)
+    return actions, np.array(kept, dtype=np.int64), np.array(support, dtype=np.int64), lam_rows, lam_box
 
 
 def _project_numpy(a, G, h, low, high, tol) -> ProjectionResult:
@@ -453,8 +456,7 @@ def _project_numpy(a, G, h, low, high, tol) -> ProjectionResult:
     has_low, has_high = low is not None, high is not None
     sets = _active_sets(m, K, has_low, has_high)  # also enforces the size limit on every path
     if B <= _SMALL_BATCH:  # the rollout path: plain Python, no vectorisation overhead
-        lam_rows, lam_box = np.zeros((B, K), dtype=a.dtype), np.zeros((B, m, 2), dtype=a.dtype)
-        action, num_kept, _ = _project_small(a, G, h, low, high, tol, lam_rows, lam_box)
+        action, num_kept, _, lam_rows, lam_box = _project_small(a, G, h, low, high, tol)
         return ProjectionResult(action, lam_rows, lam_box, num_kept)
     action, easy = _fast_path(a, G, h, low, high, tol)
     lam_rows = np.zeros((B, K), dtype=a.dtype)
@@ -485,8 +487,7 @@ def _project_exact_torch(a, G, h, low, high, tol) -> ProjectionResult:
     host = lambda t: None if t is None else t.detach().cpu().numpy()  # noqa: E731
     sets = _active_sets(m, K, has_low, has_high)
     if B <= _SMALL_BATCH:
-        lam_rows, lam_box = np.zeros((B, K)), np.zeros((B, m, 2))
-        _, kstar, support = _project_small(host(a), host(G), host(h), host(low), host(high), tol, lam_rows, lam_box)
+        _, kstar, support, _, _ = _project_small(host(a), host(G), host(h), host(low), host(high), tol)
     else:
         best, kstar, _, _ = _select_batch(host(a), *_constraints(host(G), host(h), host(low), host(high)), K, sets, tol)
         support = sets.support[best]
@@ -651,7 +652,7 @@ def project(
     if isinstance(a, torch.Tensor):
         return _project_torch(a, G, h, low, high, method, tol, solver_args)
     a = np.asarray(a)
-    if not np.issubdtype(a.dtype, np.floating):
+    if a.dtype.kind != "f":
         a = a.astype(np.float64)
     if method == "cvxpylayers":
         res = _project_torch(torch.from_numpy(np.ascontiguousarray(a)), G, h, low, high, method, tol, solver_args)

@@ -1,0 +1,159 @@
+"""Benchmarks: ``python -m sgpo_diff.bench {safeguard,envs,all}``.
+
+Speed is measured here, never asserted in tests. Each figure is the median over repeats of the wall time
+per action (or per env step) on this machine; the table says what was measured.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from sgpo_diff.safeguard import project
+
+
+def _time(fn: Callable[[], object], min_seconds: float = 0.3, repeats: int = 5) -> float:
+    """Median seconds per call of ``fn`` over ``repeats`` runs of at least ``min_seconds / repeats`` each."""
+    fn()  # warm up (caches, lazy imports)
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < min_seconds / repeats or n < 1:
+        fn()
+        n += 1
+    samples = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        samples.append((time.perf_counter() - t0) / n)
+    return statistics.median(samples)
+
+
+def safeguard_instances(B: int, seed: int = 0, m: int = 2, K: int = 5, kind: str = "random"):
+    """Benchmark instances for m=2, K=5 (the paper's horizons {1, 6, 11, 16, 21}) with the box [-1, 1]^m.
+
+    ``random``: G ~ N(0, 1), h ~ N(0, 0.7^2), a ~ N(0, 1.5^2): nearly every action is corrected and about
+    half of the instances drop rows -- the hard case. ``rollout``: every row holds with slack at some point
+    of the box and a ~ N(0, 0.5^2), so most actions pass unchanged, as in a rollout.
+    """
+    rng = np.random.default_rng(seed)
+    G = rng.normal(size=(B, K, m))
+    if kind == "random":
+        a = rng.normal(size=(B, m)) * 1.5
+        h = rng.normal(size=(B, K)) * 0.7
+    elif kind == "rollout":
+        a = rng.normal(size=(B, m)) * 0.5
+        x0 = rng.uniform(-0.5, 0.5, size=(B, m))
+        h = np.einsum("bkm,bm->bk", G, x0) + rng.uniform(0.0, 1.5, size=(B, K))
+    else:
+        raise ValueError(f"unknown instance kind {kind!r}; choose 'random' or 'rollout'")
+    return a, G, h, -np.ones(m), np.ones(m)
+
+
+def bench_safeguard(quick: bool = False) -> str:
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    rows: list[tuple[str, str, str, float, str]] = []
+    budget = 0.2 if quick else 1.0
+
+    def add(method, batch, what, seconds, B, note=""):
+        rows.append((method, batch, what, seconds / B * 1e6, note))
+
+    # batch-1 rollout path (numpy in, numpy out: plain-Python dual active-set method)
+    for kind in ("random", "rollout"):
+        a, G, h, lo, hi = safeguard_instances(2000, seed=1, kind=kind)
+        items = [(a[i : i + 1], G[i : i + 1], h[i : i + 1]) for i in range(len(a))]
+        it = iter(range(10**9))
+
+        def one(items=items, it=it, lo=lo, hi=hi):
+            a1, G1, h1 = items[next(it) % len(items)]
+            return project(a1, G1, h1, lo, hi)
+
+        res = project(a, G, h, lo, hi)
+        corrected = float((np.abs(res.action - a).max(axis=1) > 1e-12).mean())
+        dropped = float((res.num_kept < G.shape[1]).mean())
+        add("exact numpy", "1", "forward", _time(one, budget), 1,
+            f"{kind} instances: {corrected:.0%} corrected, {dropped:.0%} drop rows")
+
+    # batched torch path, float32 (the default dtype of policies)
+    a, G, h, lo, hi = safeguard_instances(65536, seed=2)
+    for B in (64, 1024, 65536):
+        f32 = lambda v, B=B: torch.tensor(v[:B] if v.ndim > 1 else v, dtype=torch.float32)
+        at, Gt, ht, lot, hit = f32(a), f32(G), f32(h), f32(lo), f32(hi)
+        add("exact torch f32", str(B), "forward", _time(lambda: project(at, Gt, ht, lot, hit), budget), B)
+        at.requires_grad_(True)
+        Gt.requires_grad_(True)
+        ht.requires_grad_(True)
+
+        def fwd_bwd(at=at, Gt=Gt, ht=ht, lot=lot, hit=hit):
+            project(at, Gt, ht, lot, hit).action.sum().backward()
+
+        add("exact torch f32", str(B), "forward+backward", _time(fwd_bwd, budget), B)
+
+    # exact vs cvxpylayers on the same float64 instances
+    f64 = lambda v, B: torch.tensor(v[:B] if v.ndim > 1 else v, dtype=torch.float64)
+    ratio_note = {}
+    for B in (1, 64):
+        args = [f64(v, B) for v in (a, G, h, lo, hi)]
+        t_ex = _time(lambda args=args: project(*args), budget)
+        t_cl = _time(lambda args=args: project(*args, method="cvxpylayers"), budget, repeats=3)
+        add("exact torch f64", str(B), "forward", t_ex, B)
+        add("cvxpylayers", str(B), "forward", t_cl, B)
+        ratio_note[B] = t_cl / t_ex
+    args = [f64(v, 64).requires_grad_(v.ndim > 1) for v in (a, G, h, lo, hi)]
+
+    def cl_fwd_bwd():
+        project(*args, method="cvxpylayers").action.sum().backward()
+
+    add("cvxpylayers", "64", "forward+backward", _time(cl_fwd_bwd, budget, repeats=3), 64)
+
+    # disagreement: exact vs cvxpylayers (actions, multipliers), numpy vs torch
+    args = [f64(v, 256) for v in (a, G, h, lo, hi)]
+    ex, cl = project(*args), project(*args, method="cvxpylayers")
+    d_act = float((ex.action - cl.action).abs().max())
+    d_lam = float((ex.multipliers - cl.multipliers).abs().max())
+    d_kept = int((ex.num_kept != cl.num_kept).sum())
+    npres = project(*(v.numpy() for v in args))
+    d_np = float(np.abs(npres.action - ex.action.numpy()).max())
+
+    lines = [
+        "| method | batch | pass | µs per action | note |",
+        "|---|---:|---|---:|---|",
+    ]
+    for method, batch, what, us, note in rows:
+        lines.append(f"| {method} | {batch} | {what} | {us:,.2f} | {note} |")
+    lines += [
+        "",
+        f"speed ratio cvxpylayers / exact (float64, forward): B=1 {ratio_note[1]:,.0f}x, B=64 {ratio_note[64]:,.0f}x",
+        f"max disagreement on 256 instances: exact vs cvxpylayers actions {d_act:.2e}, multipliers {d_lam:.2e}, "
+        f"kept prefixes differing {d_kept}; numpy vs torch actions {d_np:.2e}",
+        f"torch threads: {torch.get_num_threads()}",
+    ]
+    return "\n".join(lines)
+
+
+def bench_envs(quick: bool = False) -> str:
+    from envs_bullet import benchmark
+
+    return benchmark.run(seconds=0.5 if quick else 2.0)
+
+
+BENCHES = {"safeguard": bench_safeguard, "envs": bench_envs}
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m sgpo_diff.bench", description=__doc__.splitlines()[0])
+    parser.add_argument("which", choices=[*BENCHES, "all"], help="what to benchmark")
+    parser.add_argument("--quick", action="store_true", help="shorter timings (noisier), for smoke runs")
+    args = parser.parse_args(argv)
+    for name in BENCHES if args.which == "all" else [args.which]:
+        print(f"## {name}\n")
+        print(BENCHES[name](quick=args.quick))
+        print()
+
+
+if __name__ == "__main__":
+    main()
