@@ -83,7 +83,8 @@ def bench_safeguard(quick: bool = False) -> str:
     for B in (64, 1024, 65536):
         f32 = lambda v, B=B: torch.tensor(v[:B] if v.ndim > 1 else v, dtype=torch.float32)
         at, Gt, ht, lot, hit = f32(a), f32(G), f32(h), f32(lo), f32(hi)
-        add("exact torch f32", str(B), "forward", _time(lambda: project(at, Gt, ht, lot, hit), budget), B)
+        fwd = lambda at=at, Gt=Gt, ht=ht, lot=lot, hit=hit: project(at, Gt, ht, lot, hit)
+        add("exact torch f32", str(B), "forward", _time(fwd, budget), B)
         at.requires_grad_(True)
         Gt.requires_grad_(True)
         ht.requires_grad_(True)
