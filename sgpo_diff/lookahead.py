@@ -1,0 +1,178 @@
+"""Look-ahead cost networks of SGPO (eq. 7) and their L1 training (eq. 12).
+
+For every horizon i in M (default {1, 6, 11, 16, 21}) the networks predict the change of the step cost i steps
+ahead, linearised in the action taken now:
+
+    c_step(s_{t+i}) - c_step(s_t)  ~=  g_i(s_t)^T a_t + b_i(s_t),      g_i(s) in R^m, b_i(s) in R      (eq. 7)
+
+and are fitted on the epoch's transitions by the L1 loss
+
+    L = sum_i E | g_i(s_t)^T a_t + b_i(s_t) + c_step(s_t) - c_step(s_{t+i}) |                          (eq. 12)
+
+``a_t`` is the action the environment actually executed (the safeguard's a*, not the sampled a): the networks
+model the environment under the executed actions, which is what the safeguard constrains next time.
+
+Each horizon has its own parameters (theta_g^i, theta_b^i in the paper), evaluated together as one batched
+ensemble. The output layer starts at zero, so before any data ``g = b = 0`` and the safeguard's rows read
+``0 . a* <= d_step - c_step(s)``: satisfied where the state is already safe, an infeasible zero row (dropped by
+the prefix rule) where it is not. An untrained safeguard therefore never changes an action.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+__all__ = ["LookaheadNet", "fit_lookahead", "lookahead_loss", "lookahead_targets"]
+
+
+class _EnsembleLinear(nn.Module):
+    """K independent linear layers applied at once: (K, B, n_in) -> (K, B, n_out)."""
+
+    def __init__(self, k: int, n_in: int, n_out: int, zero: bool = False) -> None:
+        super().__init__()
+        bound = 1.0 / np.sqrt(n_in)
+        self.weight = nn.Parameter(torch.empty(k, n_in, n_out).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(k, 1, n_out).uniform_(-bound, bound))
+        if zero:
+            nn.init.zeros_(self.weight)
+            nn.init.zeros_(self.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class LookaheadNet(nn.Module):
+    """g_i(s), b_i(s) for every horizon i (eq. 7), one MLP per horizon evaluated as a batched ensemble."""
+
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        horizons: Sequence[int] = (1, 6, 11, 16, 21),
+        hidden: Sequence[int] = (64, 64),
+    ) -> None:
+        super().__init__()
+        horizons = tuple(int(i) for i in horizons)
+        if not horizons or any(i < 1 for i in horizons) or list(horizons) != sorted(set(horizons)):
+            raise ValueError(f"horizons must be increasing integers >= 1 (nearest first), got {horizons}")
+        self.horizons, self.obs_dim, self.act_dim = horizons, obs_dim, act_dim
+        K, sizes = len(horizons), [obs_dim, *hidden]
+        self.hidden = nn.ModuleList(_EnsembleLinear(K, a, b) for a, b in zip(sizes[:-1], sizes[1:]))
+        self.out = _EnsembleLinear(K, sizes[-1], act_dim + 1, zero=True)  # untrained: g = b = 0
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """obs (B, n) -> g (B, K, m), b (B, K)."""
+        if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
+            raise ValueError(f"obs has shape {tuple(obs.shape)}; expected (B, {self.obs_dim})")
+        x = obs.unsqueeze(0).expand(len(self.horizons), -1, -1)
+        for layer in self.hidden:
+            x = torch.tanh(layer(x))
+        out = self.out(x).permute(1, 0, 2)  # (B, K, m + 1)
+        return out[..., : self.act_dim], out[..., self.act_dim]
+
+    def predict(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """Predicted c_step(s_{t+i}) - c_step(s_t) for every horizon: (B, K) = g . a + b."""
+        g, b = self(obs)
+        return torch.einsum("bkm,bm->bk", g, act) + b
+
+
+def lookahead_targets(
+    c_step: np.ndarray,
+    c_step_next: np.ndarray,
+    terminated: np.ndarray,
+    truncated: np.ndarray,
+    horizons: Sequence[int],
+) -> tuple[np.ndarray, np.ndarray]:
+    """Targets c_step(s_{t+i}) - c_step(s_t) of eq. 12 and where they are defined.
+
+    Inputs are (T, N) arrays over T steps of N environments: ``c_step[t]`` of the state s_t the action was
+    taken in, ``c_step_next[t]`` of the state reached (the final state when the episode ended there), and the
+    episode-end flags of step t. Returns ``(targets, valid)`` of shape (T, N, K).
+
+    Windows that cross an episode end: after a *truncation* the future is unknown, so the window is dropped
+    (valid = False); after a *termination* the terminal state is absorbing, so c_step stays at its terminal
+    value (a crash stays a crash). Windows that run past the end of the batch are dropped.
+    """
+    c_step, c_step_next = np.asarray(c_step, np.float64), np.asarray(c_step_next, np.float64)
+    terminated, truncated = np.asarray(terminated, bool), np.asarray(truncated, bool)
+    T, N = c_step.shape
+    for name, x in (("c_step_next", c_step_next), ("terminated", terminated), ("truncated", truncated)):
+        if x.shape != (T, N):
+            raise ValueError(f"{name} has shape {x.shape}; expected (T, N) = {(T, N)} like c_step")
+    def ahead(x: np.ndarray, j: int, fill) -> np.ndarray:  # row t holds x[t + j] (fill past the batch)
+        out = np.full_like(x, fill)
+        out[: T - j] = x[j:]
+        return out
+
+    targets = np.zeros((T, N, len(horizons)))
+    valid = np.zeros((T, N, len(horizons)), dtype=bool)
+    for k, i in enumerate(horizons):
+        value, ok = np.zeros((T, N)), np.zeros((T, N), dtype=bool)
+        open_ = np.ones((T, N), dtype=bool)  # no episode end and no batch end yet within the window
+        for j in range(i):  # transition t + j reaches s_{t+j+1}
+            inside = ahead(np.ones((T, N), dtype=bool), j, False)
+            reached = ahead(c_step_next, j, np.nan)
+            if j == i - 1:  # s_{t+i} itself was observed
+                last = open_ & inside
+                value, ok = np.where(last, reached, value), ok | last
+                break
+            end_term, end_trunc = ahead(terminated, j, False), ahead(truncated, j, False)
+            absorbed = open_ & inside & end_term  # terminal state: c_step stays at its final value
+            value, ok = np.where(absorbed, reached, value), ok | absorbed
+            open_ &= inside & ~end_term & ~end_trunc  # a truncation (or the batch end) drops the window
+        targets[..., k] = np.where(ok, value - c_step, 0.0)
+        valid[..., k] = ok
+    return targets, valid
+
+
+def lookahead_loss(
+    net: LookaheadNet, obs: torch.Tensor, act: torch.Tensor, targets: torch.Tensor, valid: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The L1 loss of eq. 12 (summed over horizons) and the mean absolute error per horizon (K,)."""
+    err = (net.predict(obs, act) - targets).abs() * valid
+    per_horizon = err.sum(0) / valid.sum(0).clamp(min=1)
+    return per_horizon.sum(), per_horizon
+
+
+def fit_lookahead(
+    net: LookaheadNet,
+    optimizer: torch.optim.Optimizer,
+    obs: torch.Tensor,
+    act: torch.Tensor,
+    targets: torch.Tensor,
+    valid: torch.Tensor,
+    iters: int = 200,
+    batch_size: int = 1024,
+    holdout: float = 0.1,
+    generator: torch.Generator | None = None,
+) -> dict[str, np.ndarray]:
+    """Fit the networks on one epoch's data by minibatch Adam steps on eq. 12.
+
+    A random ``holdout`` fraction of the samples is kept out of training; returns the mean absolute error per
+    horizon on it before and after fitting (``l1_before``, ``l1_after``) and the final training loss.
+    """
+    n = obs.shape[0]
+    for name, x, shape in (("act", act, (n, net.act_dim)), ("targets", targets, (n, len(net.horizons))),
+                           ("valid", valid, (n, len(net.horizons)))):
+        if tuple(x.shape) != shape:
+            raise ValueError(f"{name} has shape {tuple(x.shape)}; expected {shape} to match obs")
+    perm = torch.randperm(n, generator=generator)
+    n_hold = int(round(holdout * n)) if n > 1 else 0
+    hold, train = perm[:n_hold], perm[n_hold:]
+    valid = valid.to(obs.dtype)
+    with torch.no_grad():
+        before = lookahead_loss(net, obs[hold], act[hold], targets[hold], valid[hold])[1]
+    loss = torch.zeros(())
+    for _ in range(iters):
+        idx = train[torch.randint(len(train), (min(batch_size, len(train)),), generator=generator)]
+        loss, _ = lookahead_loss(net, obs[idx], act[idx], targets[idx], valid[idx])
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    with torch.no_grad():
+        after = lookahead_loss(net, obs[hold], act[hold], targets[hold], valid[hold])[1]
+    return {"l1_before": before.numpy(), "l1_after": after.numpy(), "train_loss": float(loss.detach())}
