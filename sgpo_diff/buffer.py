@@ -1,0 +1,116 @@
+"""Rollout storage (time x env arrays) and GAE(lambda) for reward and cost.
+
+Per step t and env i the buffer holds s_t (normalised, as the policy saw it), the sampled action a_t ~ pi(.|s_t),
+the executed action a*_t (the correction step's output; for SGPO the safeguard's, eq. 9), log pi(a_t|s_t), r_t,
+the cost c_t = c(s_{t+1}) (eq. 3), c_step(s_t), c_step(s_{t+1}), the CV indicator, and the episode-end flags.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+
+def gae(rewards: np.ndarray, values: np.ndarray, next_values: np.ndarray, ends: np.ndarray, gamma: float,
+        lam: float) -> tuple[np.ndarray, np.ndarray]:
+    """GAE(lambda) over a (T, N) batch; returns (advantages, returns = advantages + values).
+
+    delta_t = r_t + gamma V(s_{t+1}) - V(s_t), A_t = delta_t + gamma lam (1 - end_t) A_{t+1}.
+    ``next_values[t]`` is V(s_{t+1}) of the same episode: 0 after a termination, V(final obs) after a truncation
+    (bootstrap), V(s_T) at the end of the batch. ``ends[t]`` (terminated or truncated) cuts the recursion.
+    """
+    T = rewards.shape[0]
+    adv = np.zeros_like(rewards, dtype=np.float64)
+    last = np.zeros(rewards.shape[1:], dtype=np.float64)
+    for t in reversed(range(T)):
+        delta = rewards[t] + gamma * next_values[t] - values[t]
+        last = delta + gamma * lam * (1.0 - ends[t]) * last
+        adv[t] = last
+    return adv, adv + values
+
+
+@dataclass
+class RolloutBuffer:
+    """Fixed-size (T, N) storage filled by ``rollout.Collector``; ``T * N`` env steps per epoch."""
+
+    T: int
+    N: int
+    obs_dim: int
+    act_dim: int
+    obs: np.ndarray = field(init=False)
+    act: np.ndarray = field(init=False)
+    act_exec: np.ndarray = field(init=False)
+    logp: np.ndarray = field(init=False)
+    rew: np.ndarray = field(init=False)
+    cost: np.ndarray = field(init=False)
+    c_step: np.ndarray = field(init=False)
+    next_c_step: np.ndarray = field(init=False)
+    cv: np.ndarray = field(init=False)
+    terminated: np.ndarray = field(init=False)
+    truncated: np.ndarray = field(init=False)
+    final_obs: dict[tuple[int, int], np.ndarray] = field(init=False)
+    last_obs: np.ndarray = field(init=False)
+
+    def __post_init__(self) -> None:
+        T, N = self.T, self.N
+        self.obs = np.zeros((T, N, self.obs_dim), np.float32)
+        self.act = np.zeros((T, N, self.act_dim), np.float32)
+        self.act_exec = np.zeros((T, N, self.act_dim), np.float32)
+        for name in ("logp", "rew", "cost", "c_step", "next_c_step", "cv"):
+            setattr(self, name, np.zeros((T, N), np.float64))
+        self.terminated = np.zeros((T, N), bool)
+        self.truncated = np.zeros((T, N), bool)
+        self.final_obs = {}  # (t, i) -> normalised s_{t+1} where the episode was truncated at step t
+        self.last_obs = np.zeros((N, self.obs_dim), np.float32)  # normalised s_T, for the bootstrap
+
+    def next_values(self, value_fn, values: np.ndarray) -> np.ndarray:
+        """V(s_{t+1}) per step for GAE: 0 after termination, V(final obs) after truncation, V(s_T) at the end."""
+        nxt = np.zeros_like(values)
+        nxt[:-1] = values[1:]
+        nxt[-1] = value_fn(self.last_obs)
+        nxt[self.terminated | self.truncated] = 0.0
+        if self.final_obs:
+            keys = list(self.final_obs)
+            v = value_fn(np.stack([self.final_obs[k] for k in keys]))
+            for k, vk in zip(keys, v):
+                nxt[k] = 0.0 if self.terminated[k] else vk
+        return nxt
+
+
+@dataclass
+class Batch:
+    """Flattened epoch data for an update, as torch tensors (first dimension T * N, time-major)."""
+
+    obs: torch.Tensor
+    act: torch.Tensor
+    act_exec: torch.Tensor
+    logp: torch.Tensor
+    adv: torch.Tensor
+    cost_adv: torch.Tensor
+    ret: torch.Tensor
+    cost_ret: torch.Tensor
+    jc: float          # J_C estimate of the current policy (see costs.py and docs/training.md)
+    cost_limit: float  # D = d / (1 - gamma)
+    gamma: float
+
+
+def make_batch(buf: RolloutBuffer, value_fn, cost_value_fn, gamma: float, lam: float, cost_lam: float,
+               jc: float, cost_limit: float) -> Batch:
+    """GAE for reward and cost, flattened; reward advantages standardised, cost advantages only centred
+    (their scale enters the CPO constraint)."""
+    v = value_fn(buf.obs.reshape(-1, buf.obs_dim)).reshape(buf.T, buf.N)
+    vc = cost_value_fn(buf.obs.reshape(-1, buf.obs_dim)).reshape(buf.T, buf.N)
+    ends = (buf.terminated | buf.truncated).astype(np.float64)
+    adv, ret = gae(buf.rew, v, buf.next_values(value_fn, v), ends, gamma, lam)
+    cadv, cret = gae(buf.cost, vc, buf.next_values(cost_value_fn, vc), ends, gamma, cost_lam)
+    adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    cadv = cadv - cadv.mean()
+
+    def t(x: np.ndarray, *shape: int) -> torch.Tensor:
+        return torch.as_tensor(x.reshape(buf.T * buf.N, *shape), dtype=torch.float32)
+
+    return Batch(obs=t(buf.obs, buf.obs_dim), act=t(buf.act, buf.act_dim), act_exec=t(buf.act_exec, buf.act_dim),
+                 logp=t(buf.logp), adv=t(adv), cost_adv=t(cadv), ret=t(ret), cost_ret=t(cret), jc=jc,
+                 cost_limit=cost_limit, gamma=gamma)

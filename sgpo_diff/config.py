@@ -1,0 +1,230 @@
+"""Training configuration: one flat dataclass, YAML defaults per algorithm with per-env overrides, validation.
+
+Precedence (later wins): the dataclass defaults < ``configs/<algo>.yaml`` < its ``env_overrides[env]`` <
+``--config FILE`` (and that file's ``env_overrides[env]``) < the command-line flags < ``--set key=value``.
+Unknown keys, wrong types, bad choices and unknown env IDs raise ``ConfigError`` before anything runs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+ALGO_NAMES = ("cpo", "trpo", "ppo", "ppo-lag")
+CHOICES = {"algo": ALGO_NAMES, "vector": ("sync", "async"), "jc_estimator": ("rate", "episode"),
+           "cpo_dual": ("casadi", "closed_form")}
+
+
+class ConfigError(ValueError):
+    """A bad configuration: the message names the key and what to do."""
+
+
+@dataclass
+class TrainConfig:
+    # run
+    algo: str = "cpo"
+    env: str = "envs_bullet/PointGoal-v0"
+    env_kwargs: dict = field(default_factory=dict)
+    seed: int = 0
+    total_steps: int = 300_000
+    num_envs: int = 8
+    vector: str = "sync"
+    steps_per_epoch: int = 8000
+    torch_threads: int = 1
+    # output
+    logdir: str = "runs"
+    run_name: str = ""
+    tensorboard: bool = True
+    progress_bar: bool = True
+    checkpoint_every: int = 0      # also keep checkpoints/epoch_XXXX.pt every k epochs (0: only last.pt)
+    # costs and constraint (eq. 2, 3)
+    cost_K: float = 10.0
+    cost_limit_per_step: float = 0.025
+    jc_estimator: str = "rate"
+    # advantages and critics
+    gamma: float = 0.99
+    lam: float = 0.95
+    cost_lam: float = 0.95
+    hidden: list = field(default_factory=lambda: [64, 64])
+    log_std_init: float = -0.5
+    critic_lr: float = 1e-3
+    critic_epochs: int = 5
+    critic_minibatches: int = 8
+    # PPO, PPO-Lag
+    pi_lr: float = 3e-4
+    ppo_epochs: int = 10
+    ppo_minibatches: int = 8
+    clip_ratio: float = 0.2
+    target_kl: float = 0.02
+    entropy_coef: float = 0.0
+    max_grad_norm: float = 0.5
+    lambda_init: float = 0.0
+    lambda_lr: float = 0.05
+    # TRPO, CPO
+    delta: float = 0.01
+    damping: float = 0.1
+    cg_iters: int = 10
+    backtrack_coef: float = 0.8
+    max_backtracks: int = 15
+    cpo_dual: str = "casadi"
+
+    @property
+    def steps_per_env(self) -> int:
+        return self.steps_per_epoch // self.num_envs
+
+    @property
+    def epochs(self) -> int:
+        return -(-self.total_steps // self.steps_per_epoch)
+
+
+FIELDS = {f.name: f for f in dataclasses.fields(TrainConfig)}
+_TYPES = {f.name: type(f.default) if f.default is not dataclasses.MISSING else type(f.default_factory())
+          for f in FIELDS.values()}
+
+
+def _unknown_key(key: str, where: str) -> ConfigError:
+    close = difflib.get_close_matches(key, FIELDS, n=3)
+    hint = f" Did you mean {', '.join(close)}?" if close else ""
+    return ConfigError(f"unknown config key {key!r} in {where}.{hint} Valid keys: {', '.join(FIELDS)}")
+
+
+def check_value(key: str, value: Any, where: str) -> Any:
+    """Type-check (and lightly coerce: int -> float) one value; return it."""
+    if key not in FIELDS:
+        raise _unknown_key(key, where)
+    want = _TYPES[key]
+    if want is float and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    if want is int and isinstance(value, float) and value.is_integer() and abs(value) >= 1000:
+        value = int(value)  # 3e5 in YAML
+    ok = isinstance(value, want) and not (want in (int, float) and isinstance(value, bool))
+    if not ok:
+        raise ConfigError(f"config key {key!r} in {where} must be {want.__name__}, got {value!r} "
+                          f"({type(value).__name__})")
+    if key in CHOICES and value not in CHOICES[key]:
+        raise ConfigError(f"config key {key!r} in {where} must be one of {', '.join(CHOICES[key])}, got {value!r}")
+    if key == "hidden" and not (value and all(isinstance(h, int) and h > 0 for h in value)):
+        raise ConfigError(f"config key 'hidden' in {where} must be a non-empty list of positive ints, got {value!r}")
+    return value
+
+
+def _merge(values: dict, layer: dict, where: str) -> None:
+    for k, v in layer.items():
+        values[k] = check_value(k, v, where)
+
+
+def load_yaml(path: str | Path) -> dict:
+    try:
+        text = Path(path).read_text()
+    except OSError as e:
+        raise ConfigError(f"cannot read config file {path}: {e.strerror}") from None
+    try:
+        data = yaml.safe_load(text) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"config file {path} is not valid YAML: {e}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {path} must be a mapping of key: value, got {type(data).__name__}")
+    return data
+
+
+def algo_defaults(algo: str) -> dict:
+    """The package's ``configs/<algo>.yaml`` (with its ``env_overrides`` mapping)."""
+    name = algo.replace("-", "_") + ".yaml"
+    text = resources.files("sgpo_diff").joinpath("configs", name).read_text()
+    return yaml.safe_load(text) or {}
+
+
+def _split_overrides(layer: dict, where: str) -> tuple[dict, dict]:
+    layer = dict(layer)
+    env_over = layer.pop("env_overrides", {}) or {}
+    if not isinstance(env_over, dict) or not all(isinstance(v, dict) for v in env_over.values()):
+        raise ConfigError(f"'env_overrides' in {where} must map env IDs to mappings of key: value")
+    return layer, env_over
+
+
+def parse_set(items: list[str]) -> dict:
+    """``["key=value", ...]`` -> dict, values parsed as YAML scalars (``3e-4``, ``true``, ``[64, 64]``)."""
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise ConfigError(f"--set takes key=value, got {item!r}")
+        k, v = item.split("=", 1)
+        out[k.strip()] = yaml.safe_load(v) if v.strip() else ""
+    return out
+
+
+def check_env_id(env_id: str) -> None:
+    import gymnasium as gym
+
+    import envs_bullet  # noqa: F401  (registers the envs_bullet IDs)
+
+    if env_id not in gym.registry:
+        close = difflib.get_close_matches(env_id, list(gym.registry), n=3)
+        hint = f" Did you mean {', '.join(close)}?" if close else ""
+        raise ConfigError(f"unknown env ID {env_id!r}.{hint} Registered envs_bullet IDs: "
+                          f"{', '.join(k for k in gym.registry if k.startswith('envs_bullet/'))}")
+
+
+def validate(cfg: TrainConfig) -> TrainConfig:
+    """Cross-field checks; raises ConfigError."""
+    positive = ("total_steps", "num_envs", "steps_per_epoch", "torch_threads", "critic_epochs",
+                "critic_minibatches", "ppo_epochs", "ppo_minibatches", "cg_iters", "max_backtracks")
+    for k in positive:
+        if getattr(cfg, k) <= 0:
+            raise ConfigError(f"config key {k!r} must be > 0, got {getattr(cfg, k)}")
+    for k in ("delta", "cost_K", "pi_lr", "critic_lr", "clip_ratio"):
+        if getattr(cfg, k) <= 0:
+            raise ConfigError(f"config key {k!r} must be > 0, got {getattr(cfg, k)}")
+    if not 0 <= cfg.gamma < 1 or not 0 <= cfg.lam <= 1 or not 0 <= cfg.cost_lam <= 1:
+        raise ConfigError(f"need 0 <= gamma < 1 and lam, cost_lam in [0, 1]; got gamma={cfg.gamma}, "
+                          f"lam={cfg.lam}, cost_lam={cfg.cost_lam}")
+    if not 0 < cfg.backtrack_coef < 1:
+        raise ConfigError(f"config key 'backtrack_coef' must be in (0, 1), got {cfg.backtrack_coef}")
+    if cfg.steps_per_epoch % cfg.num_envs:
+        raise ConfigError(f"steps_per_epoch={cfg.steps_per_epoch} must be a multiple of num_envs={cfg.num_envs} "
+                          f"(each env runs steps_per_epoch / num_envs steps per epoch)")
+    check_env_id(cfg.env)
+    return cfg
+
+
+def resolve(algo: str | None = None, env: str | None = None, config_file: str | None = None,
+            flags: dict | None = None, sets: dict | None = None) -> TrainConfig:
+    """Build the run's config from the layers (see the module docstring) and validate it."""
+    user, user_env = _split_overrides(load_yaml(config_file), str(config_file)) if config_file else ({}, {})
+    flags = {k: v for k, v in (flags or {}).items() if v is not None}
+    sets = sets or {}
+    algo = sets.get("algo") or algo or user.get("algo") or TrainConfig.algo
+    check_value("algo", algo, "--algo")
+    defaults, default_env = _split_overrides(algo_defaults(algo), f"configs/{algo}.yaml")
+    env = sets.get("env") or env or user.get("env") or defaults.get("env") or TrainConfig.env
+    check_value("env", env, "--env")
+    values: dict = {}
+    _merge(values, defaults, f"configs/{algo}.yaml")
+    _merge(values, default_env.get(env, {}), f"configs/{algo}.yaml env_overrides[{env}]")
+    _merge(values, user, str(config_file))
+    _merge(values, user_env.get(env, {}), f"{config_file} env_overrides[{env}]")
+    _merge(values, flags, "the command line")
+    _merge(values, sets, "--set")
+    values["algo"], values["env"] = algo, env
+    return validate(TrainConfig(**values))
+
+
+def to_dict(cfg: TrainConfig) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def save(cfg: TrainConfig, path: str | Path) -> None:
+    Path(path).write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
+
+
+def load_run_config(path: str | Path) -> TrainConfig:
+    """A run directory's saved ``config.yaml``, checked like any other layer."""
+    data = load_yaml(path)
+    values = {k: check_value(k, v, str(path)) for k, v in data.items()}
+    return validate(TrainConfig(**values))

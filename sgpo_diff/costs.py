@@ -1,0 +1,73 @@
+"""Costs, the trajectory-wise limit and the score of the paper.
+
+    c(s)      = sigmoid(K * c_step(s)),  K = 10                   (eq. 3)
+    J_C(pi)   = E[ sum_t gamma^t c_t ]  <=  d / (1 - gamma)        (eq. 2, 5; d per step)
+    d_step    = -sigma * Phi^-1(1 - eps)                           (eq. 6)
+    score     = sum_t r_t / (1 + sum_t CV_t)   per episode         (eq. 14)
+
+Convention used throughout the training stack: the cost of step t is c_t = c(s_{t+1}), the cost of the state the
+transition lands in, computed from the ``info["c_step"]`` that ``env.step`` returns (the Safety-Gym convention:
+the cost is paid for the step that entered the hazard). J_C then differs from the paper's sum over c(s_t) only by
+the policy-independent c(s_0) and a factor gamma.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.stats import norm
+
+K_DEFAULT = 10.0        # eq. 3, section V-A
+D_PER_STEP = 0.025      # section V-B: Safety Gym's 25 CVs per 1000-step episode
+
+
+def cost_from_c_step(c_step: np.ndarray | float, K: float = K_DEFAULT) -> np.ndarray:
+    """c = sigmoid(K * c_step) (eq. 3), numerically stable; c_step = -inf gives 0."""
+    x = K * np.asarray(c_step, dtype=np.float64)
+    out = np.empty_like(x)
+    pos = x >= 0
+    out[pos] = 1.0 / (1.0 + np.exp(-x[pos]))
+    ex = np.exp(x[~pos])
+    out[~pos] = ex / (1.0 + ex)
+    return out
+
+
+def cost_limit(d: float = D_PER_STEP, gamma: float = 0.99) -> float:
+    """The discounted limit D = d / (1 - gamma) on J_C for a per-step limit d."""
+    if not 0.0 <= gamma < 1.0:
+        raise ValueError(f"gamma must be in [0, 1), got {gamma}")
+    return d / (1.0 - gamma)
+
+
+def d_step_from_sigma_eps(sigma: float, eps: float) -> float:
+    """d_step = -sigma * Phi^-1(1 - eps) (eq. 6): P(c_step > 0) <= eps for c_step ~ N(mean, sigma^2)."""
+    if not 0.0 < eps < 1.0 or sigma <= 0.0:
+        raise ValueError(f"need sigma > 0 and 0 < eps < 1, got sigma={sigma}, eps={eps}")
+    return float(-sigma * norm.ppf(1.0 - eps))
+
+
+def discounted_sum(x: np.ndarray, gamma: float) -> float:
+    """sum_t gamma^t x_t of one episode's sequence."""
+    x = np.asarray(x, dtype=np.float64)
+    return float(np.sum(x * gamma ** np.arange(len(x))))
+
+
+def score(episode_return: float, episode_cv: float) -> float:
+    """Score of one episode (eq. 14): return / (1 + number of constraint violations)."""
+    return float(episode_return) / (1.0 + float(episode_cv))
+
+
+def jc_rate_estimate(costs: np.ndarray, gamma: float) -> float:
+    """J_C estimate from the epoch's per-step costs: mean_t c_t / (1 - gamma).
+
+    This is J_C = E_{s ~ d_pi}[c] / (1 - gamma) with the batch's state distribution in place of the discounted
+    one d_pi: it weights every step of an episode equally (as Safety Gym's per-episode limit does), where the
+    Monte Carlo sum from s_0 (``jc_episode_estimate``) only sees the first ~1 / (1 - gamma) steps.
+    """
+    return float(np.mean(costs)) / (1.0 - gamma)
+
+
+def jc_episode_estimate(episode_disc_costs: list[float]) -> float:
+    """J_C estimate as the mean of sum_t gamma^t c_t over episodes that started at s_0 ~ rho (nan if none)."""
+    return float(np.mean(episode_disc_costs)) if len(episode_disc_costs) else math.nan

@@ -1,0 +1,214 @@
+"""Vectorised rollouts: one batched policy call per step, an optional correction step, per-env episode statistics.
+
+Per step (Algorithm 2, lines 6-8): a ~ pi(.|s) for all envs at once, a* = correct(s, a, c_step(s)) (clipping to
+the action box for the plain algorithms; SGPO plugs its safeguard in here), env.step(a*), store
+(s, a, a*, r, c, c_step, s'). The vector env runs with autoreset disabled: the collector resets finished envs
+itself with a seed derived from (seed, env index, episode index), and every env records the actions it executed
+since its episode began, so a checkpoint can rebuild each env mid-episode exactly (``state_dict``/``load_state_dict``).
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import signal
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from sgpo_diff.buffer import RolloutBuffer
+from sgpo_diff.costs import cost_from_c_step, score
+from sgpo_diff.nn import GaussianPolicy, ObsNormalizer, gaussian_log_prob
+
+# (normalised obs (N, obs_dim), sampled actions (N, m), c_step(s) (N,)) -> executed actions (N, m)
+ActionCorrector = Callable[[torch.Tensor, np.ndarray, np.ndarray], np.ndarray]
+
+
+class ClipToBox:
+    """The identity correction of the plain algorithms, made explicit: a* = clip(a, low, high), which is what the
+    env executes anyway (it clips actions outside its box)."""
+
+    def __init__(self, low: np.ndarray, high: np.ndarray):
+        self.low, self.high = np.asarray(low), np.asarray(high)
+
+    def __call__(self, obs: torch.Tensor, action: np.ndarray, c_step: np.ndarray) -> np.ndarray:
+        return np.clip(action, self.low, self.high)
+
+
+class EpisodeRecorder(gym.Wrapper):
+    """Remembers the current episode's reset seed and the actions executed since; replays them when
+    ``pending_replay = (seed, actions)`` is set before a reset (bit-identical: the envs are deterministic)."""
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        self.episode_seed: int | None = None
+        self.episode_actions: list[np.ndarray] = []
+        self.pending_replay: tuple[int, np.ndarray] | None = None
+
+    def reset(self, *, seed=None, options=None):
+        if self.pending_replay is not None:
+            seed, actions = self.pending_replay
+            self.pending_replay = None
+            obs, info = self.env.reset(seed=seed)
+            for a in actions:
+                obs, _, _, _, info = self.env.step(a)
+            self.episode_seed, self.episode_actions = seed, [np.array(a) for a in actions]
+            return obs, info
+        obs, info = self.env.reset(seed=seed, options=options)
+        self.episode_seed, self.episode_actions = seed, []
+        return obs, info
+
+    def step(self, action):
+        self.episode_actions.append(np.array(action, copy=True))
+        return self.env.step(action)
+
+    @property
+    def replay_log(self) -> tuple[int | None, list[np.ndarray]]:
+        return self.episode_seed, list(self.episode_actions)
+
+
+def _make_env(env_id: str, env_kwargs: dict, render_mode: str | None = None) -> Callable[[], gym.Env]:
+    def thunk() -> gym.Env:
+        import envs_bullet  # noqa: F401  (registers the IDs, also inside AsyncVectorEnv workers)
+
+        if multiprocessing.parent_process() is not None:  # an AsyncVectorEnv worker: Ctrl-C is the parent's job
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+        kw = dict(env_kwargs)
+        if render_mode is not None:
+            kw["render_mode"] = render_mode
+        return EpisodeRecorder(gym.make(env_id, **kw))
+
+    return thunk
+
+
+def make_vector_env(env_id: str, num_envs: int, vector: str = "sync", env_kwargs: dict | None = None) -> gym.vector.VectorEnv:
+    """``num_envs`` copies of ``env_id`` in a Sync (default) or Async vector env, autoreset disabled."""
+    fns = [_make_env(env_id, env_kwargs or {}) for _ in range(num_envs)]
+    mode = gym.vector.AutoresetMode.DISABLED
+    if vector == "sync":
+        return gym.vector.SyncVectorEnv(fns, autoreset_mode=mode)
+    if vector == "async":
+        return gym.vector.AsyncVectorEnv(fns, autoreset_mode=mode)
+    raise ValueError(f"unknown vector env kind {vector!r}; choose 'sync' or 'async'")
+
+
+def episode_seed(seed: int, env_index: int, episode: int) -> int:
+    """The reset seed of env ``env_index``'s ``episode``-th episode (independent streams per env and episode)."""
+    return int(np.random.SeedSequence([seed, env_index, episode]).generate_state(1)[0])
+
+
+@dataclass
+class EpisodeStats:
+    """Finished episodes of one epoch: return, CV count (sum of info["cost"]), eq.-14 score, sum_t gamma^t c_t."""
+
+    returns: list[float] = field(default_factory=list)
+    cvs: list[float] = field(default_factory=list)
+    scores: list[float] = field(default_factory=list)
+    lengths: list[int] = field(default_factory=list)
+    disc_costs: list[float] = field(default_factory=list)
+    env_index: list[int] = field(default_factory=list)
+
+
+class Collector:
+    """Steps ``envs`` with ``policy`` and fills a RolloutBuffer; keeps each env's running episode statistics."""
+
+    def __init__(self, envs: gym.vector.VectorEnv, policy: GaussianPolicy, normalizer: ObsNormalizer, seed: int,
+                 gamma: float, K: float, generator: torch.Generator, corrector: ActionCorrector | None = None):
+        self.envs, self.policy, self.normalizer = envs, policy, normalizer
+        self.N, self.seed, self.gamma, self.K, self.gen = envs.num_envs, seed, gamma, K, generator
+        space = envs.single_action_space
+        self.corrector = corrector or ClipToBox(space.low, space.high)
+        self.episode = np.zeros(self.N, np.int64)  # index of each env's current episode
+        self.ep_ret = np.zeros(self.N)
+        self.ep_cv = np.zeros(self.N)
+        self.ep_len = np.zeros(self.N, np.int64)
+        self.ep_disc_cost = np.zeros(self.N)
+        self.obs: np.ndarray | None = None
+        self.c_step: np.ndarray | None = None
+
+    def start(self) -> None:
+        """Reset every env with its episode-0 seed."""
+        seeds = [episode_seed(self.seed, i, 0) for i in range(self.N)]
+        self.obs, info = self.envs.reset(seed=seeds)
+        self.c_step = np.asarray(info["c_step"], np.float64).copy()
+
+    def collect(self, buf: RolloutBuffer) -> EpisodeStats:
+        """Fill ``buf`` with T steps of all N envs (T * N env steps) and return the episodes that finished."""
+        stats = EpisodeStats()
+        for t in range(buf.T):
+            self.normalizer.update(self.obs)
+            obs_n = self.normalizer.normalize(self.obs)
+            with torch.no_grad():  # one batched policy call per step
+                mu, log_std = self.policy(obs_n)
+                eps = torch.randn(mu.shape, generator=self.gen)
+                a = mu + log_std.exp() * eps
+                logp = gaussian_log_prob(mu, log_std, a)
+            a_np = a.numpy()
+            a_exec = np.asarray(self.corrector(obs_n, a_np, self.c_step), dtype=np.float32)
+            next_obs, rew, term, trunc, info = self.envs.step(a_exec)
+            next_c_step = np.asarray(info["c_step"], np.float64)
+            cost = cost_from_c_step(next_c_step, self.K)   # c_t = c(s_{t+1}), eq. 3
+            cv = np.asarray(info["cost"], np.float64)
+
+            buf.obs[t], buf.act[t], buf.act_exec[t], buf.logp[t] = obs_n.numpy(), a_np, a_exec, logp.numpy()
+            buf.rew[t], buf.cost[t], buf.cv[t] = rew, cost, cv
+            buf.c_step[t], buf.next_c_step[t] = self.c_step, next_c_step
+            buf.terminated[t], buf.truncated[t] = term, trunc
+
+            self.ep_disc_cost += self.gamma**self.ep_len * cost
+            self.ep_ret += rew
+            self.ep_cv += cv
+            self.ep_len += 1
+            self.obs, self.c_step = next_obs, next_c_step.copy()
+            ends = np.logical_or(term, trunc)
+            if ends.any():
+                for i in np.flatnonzero(ends):
+                    if trunc[i] and not term[i]:
+                        buf.final_obs[(t, i)] = self.normalizer.normalize(next_obs[i]).numpy()
+                    stats.returns.append(float(self.ep_ret[i]))
+                    stats.cvs.append(float(self.ep_cv[i]))
+                    stats.scores.append(score(self.ep_ret[i], self.ep_cv[i]))
+                    stats.lengths.append(int(self.ep_len[i]))
+                    stats.disc_costs.append(float(self.ep_disc_cost[i]))
+                    stats.env_index.append(int(i))
+                self._reset_envs(ends)
+        buf.last_obs[:] = self.normalizer.normalize(self.obs).numpy()
+        return stats
+
+    def _reset_envs(self, mask: np.ndarray) -> None:
+        self.episode[mask] += 1
+        seeds = [episode_seed(self.seed, i, int(self.episode[i])) if mask[i] else None for i in range(self.N)]
+        obs, info = self.envs.reset(seed=seeds, options={"reset_mask": mask})
+        self.obs = np.where(mask[:, None], obs, self.obs)
+        self.c_step = np.where(mask, np.asarray(info["c_step"], np.float64), self.c_step)
+        for arr in (self.ep_ret, self.ep_cv, self.ep_disc_cost):
+            arr[mask] = 0.0
+        self.ep_len[mask] = 0
+
+    # ---------------------------------------------------------------- checkpointing
+
+    def state_dict(self) -> dict:
+        return {"episode": self.episode.copy(), "ep_ret": self.ep_ret.copy(), "ep_cv": self.ep_cv.copy(),
+                "ep_len": self.ep_len.copy(), "ep_disc_cost": self.ep_disc_cost.copy(), "obs": self.obs.copy(),
+                "c_step": self.c_step.copy(), "replay": list(self.envs.get_attr("replay_log"))}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Rebuild every env mid-episode by replaying its recorded actions from its episode seed."""
+        for name in ("episode", "ep_ret", "ep_cv", "ep_len", "ep_disc_cost"):
+            getattr(self, name)[:] = state[name]
+        self.envs.set_attr("pending_replay", [(s, np.asarray(a)) for s, a in state["replay"]])
+        obs, info = self.envs.reset()
+        if not np.array_equal(obs, state["obs"]):
+            raise RuntimeError("replaying the checkpoint's actions did not reproduce the saved observations; "
+                               "the environment is not deterministic or has changed since the checkpoint")
+        self.obs = obs
+        self.c_step = np.asarray(state["c_step"], np.float64).copy()
+
+
+def timed_collect(collector: Collector, buf: RolloutBuffer) -> tuple[EpisodeStats, float]:
+    t0 = time.perf_counter()
+    stats = collector.collect(buf)
+    return stats, time.perf_counter() - t0

@@ -1,0 +1,339 @@
+"""``python -m sgpo_diff.train``: train CPO / TRPO / PPO / PPO-Lagrangian on an envs_bullet task.
+
+The loop, top to bottom: collect steps_per_epoch env steps (rollout.py) -> GAE for reward and cost (buffer.py)
+-> J_C estimate (costs.py) -> policy update (algos/) -> fit V and V_C -> log a progress.csv row and TensorBoard
+scalars -> write checkpoints/last.pt atomically. ``--resume RUN_DIR`` continues from last.pt so that the next
+epochs equal those of an uninterrupted run with the same seed. The first Ctrl-C finishes the current epoch,
+writes its checkpoint and exits; a second one aborts (last.pt then holds the previous epoch).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import os
+import signal
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sgpo_diff import config as cfgmod
+from sgpo_diff.algos import ALGOS
+from sgpo_diff.buffer import RolloutBuffer, make_batch
+from sgpo_diff.config import ConfigError, TrainConfig
+from sgpo_diff.costs import cost_limit, jc_episode_estimate, jc_rate_estimate
+from sgpo_diff.nn import GaussianPolicy, ObsNormalizer, ValueNet, fit_critic
+from sgpo_diff.rollout import Collector, make_vector_env
+
+COLUMNS = ["total_steps", "epoch", "ep_return", "ep_cv", "score", "cost_per_step", "jc", "jc_limit", "kl",
+           "entropy", "cpo_case", "wall_time", "steps_per_s", "episodes", "ep_length", "jc_episode",
+           "cv_per_step", "value_loss", "cost_value_loss", "backtracks", "lagrange", "rollout_s", "update_s"]
+
+
+@dataclass
+class Agent:
+    """Everything a checkpoint holds besides the collector: networks, normaliser, optimisers, update rule, RNG."""
+
+    policy: GaussianPolicy
+    vf: ValueNet
+    vcf: ValueNet
+    normalizer: ObsNormalizer
+    vf_opt: torch.optim.Optimizer
+    vcf_opt: torch.optim.Optimizer
+    algo: object
+    gen: torch.Generator
+
+
+def build_agent(cfg: TrainConfig, obs_dim: int, act_dim: int) -> Agent:
+    torch.manual_seed(cfg.seed)
+    hidden = tuple(cfg.hidden)
+    policy = GaussianPolicy(obs_dim, act_dim, hidden, cfg.log_std_init)
+    vf, vcf = ValueNet(obs_dim, hidden), ValueNet(obs_dim, hidden)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    return Agent(policy, vf, vcf, ObsNormalizer(obs_dim), torch.optim.Adam(vf.parameters(), lr=cfg.critic_lr),
+                 torch.optim.Adam(vcf.parameters(), lr=cfg.critic_lr), ALGOS[cfg.algo](policy, cfg, gen), gen)
+
+
+def value_fn(net: ValueNet):
+    def f(obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return net(torch.as_tensor(obs, dtype=torch.float32)).double().numpy()
+
+    return f
+
+
+# ---------------------------------------------------------------- checkpoints
+
+
+def save_checkpoint(path: Path, agent: Agent, collector: Collector, counters: dict) -> None:
+    """torch.save to a temporary file in the same directory, then os.replace: never a half-written last.pt."""
+    state = {
+        "policy": agent.policy.state_dict(), "vf": agent.vf.state_dict(), "vcf": agent.vcf.state_dict(),
+        "normalizer": agent.normalizer.state_dict(), "vf_opt": agent.vf_opt.state_dict(),
+        "vcf_opt": agent.vcf_opt.state_dict(), "algo": agent.algo.state_dict(),
+        "rng": {"gen": agent.gen.get_state(), "torch": torch.get_rng_state(), "numpy": np.random.get_state()},
+        "collector": collector.state_dict(), "counters": counters,
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: Path, agent: Agent, collector: Collector) -> dict:
+    state = torch.load(path, weights_only=False)
+    for name in ("policy", "vf", "vcf", "normalizer", "vf_opt", "vcf_opt", "algo"):
+        getattr(agent, name).load_state_dict(state[name])
+    agent.gen.set_state(state["rng"]["gen"])
+    torch.set_rng_state(state["rng"]["torch"])
+    np.random.set_state(state["rng"]["numpy"])
+    collector.load_state_dict(state["collector"])
+    return state["counters"]
+
+
+# ---------------------------------------------------------------- logging
+
+
+class Logger:
+    """progress.csv (one row per epoch, fixed columns) and, optionally, TensorBoard scalars under tb/."""
+
+    def __init__(self, run_dir: Path, tensorboard: bool, resume_epoch: int | None):
+        self.path = run_dir / "progress.csv"
+        if resume_epoch is not None and self.path.exists():  # drop rows written after the checkpoint
+            with self.path.open() as f:
+                rows = [r for r in csv.DictReader(f) if int(r["epoch"]) <= resume_epoch]
+            self._write_rows(rows)
+        elif not self.path.exists() or resume_epoch is None:
+            self._write_rows([])
+        self.tb = None
+        if tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+
+            purge = None if resume_epoch is None else resume_epoch + 1
+            self.tb = SummaryWriter(str(run_dir / "tb"), purge_step=purge)
+
+    def _write_rows(self, rows: list[dict]) -> None:
+        with self.path.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=COLUMNS)
+            w.writeheader()
+            w.writerows(rows)
+
+    def log(self, row: dict) -> None:
+        with self.path.open("a", newline="") as f:
+            csv.DictWriter(f, fieldnames=COLUMNS).writerow(row)
+        if self.tb is not None:
+            for k, v in row.items():
+                if k not in ("epoch", "total_steps") and isinstance(v, (int, float)) and math.isfinite(v):
+                    self.tb.add_scalar(k, v, row["epoch"])
+            self.tb.flush()
+
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
+
+
+def _mean(x: list) -> float:
+    return float(np.mean(x)) if len(x) else math.nan
+
+
+class _Interrupt:
+    """First SIGINT: ask the loop to stop after the current epoch's checkpoint. Second: KeyboardInterrupt."""
+
+    def __init__(self):
+        self.requested = False
+
+    def _handler(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        print("\nCtrl-C: finishing this epoch and writing a checkpoint (press Ctrl-C again to abort now)",
+              file=sys.stderr, flush=True)
+
+    def __enter__(self):
+        self._old = signal.signal(signal.SIGINT, self._handler)
+        return self
+
+    def __exit__(self, *exc):
+        signal.signal(signal.SIGINT, self._old)
+        return False
+
+
+# ---------------------------------------------------------------- the loop
+
+
+def train(cfg: TrainConfig, run_dir: Path, resume: bool = False) -> dict:
+    """Train ``cfg`` in ``run_dir`` (created; must be new unless ``resume``); returns a summary dict."""
+    torch.set_num_threads(cfg.torch_threads)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    cfgmod.save(cfg, run_dir / "config.yaml")
+    ckpt = run_dir / "checkpoints" / "last.pt"
+
+    envs = make_vector_env(cfg.env, cfg.num_envs, cfg.vector, cfg.env_kwargs)
+    obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
+    agent = build_agent(cfg, obs_dim, act_dim)
+    collector = Collector(envs, agent.policy, agent.normalizer, cfg.seed, cfg.gamma, cfg.cost_K, agent.gen)
+    counters = {"epoch": 0, "total_steps": 0, "wall_time": 0.0}
+    if resume:
+        counters = load_checkpoint(ckpt, agent, collector)
+    else:
+        collector.start()
+    logger = Logger(run_dir, cfg.tensorboard, counters["epoch"] if resume else None)
+    D = cost_limit(cfg.cost_limit_per_step, cfg.gamma)
+    buf = RolloutBuffer(cfg.steps_per_env, cfg.num_envs, obs_dim, act_dim)
+    bar = None
+    if cfg.progress_bar:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.epochs * cfg.steps_per_epoch, initial=counters["total_steps"], unit="step",
+                   dynamic_ncols=True, desc=f"{cfg.algo} {cfg.env.split('/')[-1]}")
+    last_row: dict = {}
+    interrupted = aborted = False
+    start_epoch = counters["epoch"]
+    t_session = time.perf_counter()
+    try:
+        with _Interrupt() as stop:
+            for epoch in range(counters["epoch"] + 1, cfg.epochs + 1):
+                t0 = time.perf_counter()
+                # 1. rollout (a ~ pi, a* = correct(a), env.step(a*)), T x N steps
+                eps = collector.collect(buf)
+                t1 = time.perf_counter()
+                # 2. J_C of the current policy (costs.py) and GAE for reward and cost
+                jc = (jc_rate_estimate(buf.cost, cfg.gamma) if cfg.jc_estimator == "rate"
+                      else jc_episode_estimate(eps.disc_costs))
+                if not math.isfinite(jc):
+                    raise RuntimeError("jc_estimator=episode needs at least one finished episode per epoch; "
+                                       "raise steps_per_epoch or use jc_estimator=rate")
+                batch = make_batch(buf, value_fn(agent.vf), value_fn(agent.vcf), cfg.gamma, cfg.lam,
+                                   cfg.cost_lam, jc, D)
+                # 3. policy update (eq. 11 for CPO), then the critics on the GAE returns
+                stats = agent.algo.update(batch)
+                vloss = fit_critic(agent.vf, agent.vf_opt, batch.obs, batch.ret, cfg.critic_epochs,
+                                   cfg.critic_minibatches, agent.gen)
+                cvloss = fit_critic(agent.vcf, agent.vcf_opt, batch.obs, batch.cost_ret, cfg.critic_epochs,
+                                    cfg.critic_minibatches, agent.gen)
+                t2 = time.perf_counter()
+                # 4. log and checkpoint
+                counters = {"epoch": epoch, "total_steps": counters["total_steps"] + cfg.steps_per_epoch,
+                            "wall_time": counters["wall_time"] + (t2 - t0)}
+                last_row = {
+                    "total_steps": counters["total_steps"], "epoch": epoch, "ep_return": _mean(eps.returns),
+                    "ep_cv": _mean(eps.cvs), "score": _mean(eps.scores), "cost_per_step": float(buf.cost.mean()),
+                    "jc": jc, "jc_limit": D, "kl": stats.get("kl", math.nan), "entropy": stats.get("entropy"),
+                    "cpo_case": stats.get("cpo_case", math.nan), "wall_time": round(counters["wall_time"], 3),
+                    "steps_per_s": cfg.steps_per_epoch / (t2 - t0), "episodes": len(eps.returns),
+                    "ep_length": _mean(eps.lengths), "jc_episode": jc_episode_estimate(eps.disc_costs),
+                    "cv_per_step": float(buf.cv.mean()), "value_loss": vloss, "cost_value_loss": cvloss,
+                    "backtracks": stats.get("backtracks", math.nan), "lagrange": stats.get("lagrange", math.nan),
+                    "rollout_s": t1 - t0, "update_s": t2 - t1,
+                }
+                logger.log(last_row)
+                save_checkpoint(ckpt, agent, collector, counters)
+                if cfg.checkpoint_every and epoch % cfg.checkpoint_every == 0:
+                    save_checkpoint(ckpt.with_name(f"epoch_{epoch:04d}.pt"), agent, collector, counters)
+                if bar is not None:
+                    bar.update(cfg.steps_per_epoch)
+                    bar.set_postfix(ret=f"{last_row['ep_return']:.2f}", cv=f"{last_row['ep_cv']:.1f}",
+                                    cost=f"{last_row['cost_per_step']:.4f}", refresh=False)
+                if stop.requested:
+                    interrupted = True
+                    break
+    except KeyboardInterrupt:
+        aborted = True
+    finally:
+        if bar is not None:
+            bar.close()
+        logger.close()
+        envs.close()
+    session_s = time.perf_counter() - t_session
+    return {"run_dir": str(run_dir), "epochs": counters["epoch"], "total_steps": counters["total_steps"],
+            "wall_time": counters["wall_time"], "session_s": session_s,
+            "session_steps": (counters["epoch"] - start_epoch) * cfg.steps_per_epoch, "last": last_row,
+            "interrupted": interrupted, "aborted": aborted, "checkpoint": str(ckpt)}
+
+
+# ---------------------------------------------------------------- command line
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(
+        prog="python -m sgpo_diff.train", description=__doc__.split("\n\n")[0],
+        epilog="Config keys (for --config files and --set): " + ", ".join(cfgmod.FIELDS) +
+        ". See docs/training.md.")
+    p.add_argument("--algo", choices=cfgmod.ALGO_NAMES, help="update rule (default: cpo)")
+    p.add_argument("--env", help="gymnasium env ID (default: envs_bullet/PointGoal-v0)")
+    p.add_argument("--total-steps", type=int, help="env steps to train for, rounded up to whole epochs")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--num-envs", type=int, help="vectorised envs (steps_per_epoch must be a multiple)")
+    p.add_argument("--config", metavar="FILE.yaml", help="YAML file of config keys (may hold env_overrides)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override one config key")
+    p.add_argument("--logdir", help="parent directory of the run directory (default: runs)")
+    p.add_argument("--resume", metavar="RUN_DIR", help="continue RUN_DIR from its last checkpoint")
+    return p.parse_args(argv)
+
+
+def _resolve_from_args(a: argparse.Namespace) -> tuple[TrainConfig, Path, bool]:
+    if a.resume:
+        run_dir = Path(a.resume)
+        if not (run_dir / "config.yaml").exists() or not (run_dir / "checkpoints" / "last.pt").exists():
+            raise ConfigError(f"--resume {run_dir}: no config.yaml and checkpoints/last.pt there; "
+                              f"give a run directory written by python -m sgpo_diff.train")
+        others = [n for n in ("algo", "env", "seed", "num_envs", "config", "logdir") if getattr(a, n) is not None]
+        if others or a.set:
+            raise ConfigError("--resume continues the saved config.yaml of the run; only --total-steps may be "
+                              f"given with it (got {', '.join(['--' + o.replace('_', '-') for o in others] + (['--set'] if a.set else []))})")
+        cfg = cfgmod.load_run_config(run_dir / "config.yaml")
+        if a.total_steps is not None:
+            cfg.total_steps = cfgmod.check_value("total_steps", a.total_steps, "--total-steps")
+            cfgmod.validate(cfg)
+        return cfg, run_dir, True
+    flags = {"total_steps": a.total_steps, "seed": a.seed, "num_envs": a.num_envs, "logdir": a.logdir}
+    cfg = cfgmod.resolve(a.algo, a.env, a.config, flags, cfgmod.parse_set(a.set))
+    name = cfg.run_name or f"{cfg.algo}_{cfg.env.split('/')[-1]}_s{cfg.seed}_{time.strftime('%Y%m%d-%H%M%S')}"
+    run_dir = Path(cfg.logdir) / name
+    if run_dir.exists() and any(run_dir.iterdir()):
+        raise ConfigError(f"run directory {run_dir} already exists and is not empty; choose another "
+                          f"--set run_name=... or continue it with --resume {run_dir}")
+    if cfg.tensorboard:
+        try:
+            import tensorboard  # noqa: F401
+        except ImportError:
+            raise ConfigError("tensorboard=true needs the 'tensorboard' package (pip install tensorboard), "
+                              "or pass --set tensorboard=false") from None
+    return cfg, run_dir, False
+
+
+def print_summary(cfg: TrainConfig, s: dict) -> None:
+    last = s["last"]
+    steps_per_s = s["session_steps"] / s["session_s"] if s["session_s"] > 0 else math.nan
+    print(f"\n{cfg.algo} on {cfg.env}, seed {cfg.seed}: {s['epochs']} epochs, {s['total_steps']} env steps, "
+          f"{s['wall_time']:.0f} s training time ({steps_per_s:.0f} env steps/s end to end this session)")
+    if last:
+        print(f"  last epoch: return {last['ep_return']:.2f}, CV/episode {last['ep_cv']:.1f}, score "
+              f"{last['score']:.3f}, cost/step {last['cost_per_step']:.4f}, J_C {last['jc']:.3f} "
+              f"(limit {last['jc_limit']:.3f}), KL {last['kl']:.4f}")
+    if s["interrupted"] or s["aborted"]:
+        what = "stopped by Ctrl-C" if s["interrupted"] else "aborted (checkpoint holds the last finished epoch)"
+        print(f"  {what}; continue with: python -m sgpo_diff.train --resume {s['run_dir']}")
+    print(f"  run directory: {s['run_dir']} (config.yaml, progress.csv, tb/, checkpoints/last.pt)")
+    print(f"  evaluate: python -m sgpo_diff.evaluate {s['run_dir']} --episodes 10")
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = parse_args(argv)
+    try:
+        cfg, run_dir, resume = _resolve_from_args(a)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    summary = train(cfg, run_dir, resume)
+    print_summary(cfg, summary)
+    return 130 if summary["aborted"] else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
