@@ -68,6 +68,19 @@ def _degenerate(q: float, r: float, s: float, c: float, delta: float, eps: float
     return None
 
 
+def _parallel(q: float, r: float, s: float, c: float, delta: float) -> CPOStep | None:
+    """b = kappa g with kappa > 0 (r^2 = q s, r > 0): the dual optimum sits at lam -> 0 and the formulas above
+    cancel catastrophically. The step is x = t H^-1 g with t = min(sqrt(2 delta / q), -c / r): as far along g as
+    the trust region or the halfspace allows. When the halfspace binds first the trust region is slack (lam = 0,
+    nu = q / r)."""
+    if r <= 0 or q * s - r * r > 1e-10 * q * s:
+        return None
+    t_tr, t_lin = math.sqrt(2 * delta / q), -c / r
+    if t_tr <= t_lin:
+        return CPOStep(t_tr, 0.0, "inactive", 1 / t_tr, 0.0)
+    return CPOStep(t_lin, 0.0, "active", 0.0, q / r)
+
+
 def _recovery(s: float, c: float, delta: float) -> CPOStep | None:
     if c > 0 and c * c / s - 2 * delta >= 0:
         return CPOStep(0.0, -math.sqrt(2 * delta / s), "recovery", math.nan, math.nan)
@@ -75,12 +88,14 @@ def _recovery(s: float, c: float, delta: float) -> CPOStep | None:
 
 
 def _from_duals(lam: float, nu: float, tol: float = 1e-9) -> CPOStep:
-    return CPOStep(1 / lam, -nu / lam, "active" if nu > tol else "inactive", lam, nu)
+    if nu <= tol:  # the linear constraint does not bind (an interior-point solver returns nu ~ 1e-9, not 0)
+        return CPOStep(1 / lam, 0.0, "inactive", lam, 0.0)
+    return CPOStep(1 / lam, -nu / lam, "active", lam, nu)
 
 
 def cpo_step_closed_form(q: float, r: float, s: float, c: float, delta: float, eps: float = 1e-10) -> CPOStep:
     """The CPO step from the analytic dual (Achiam et al. 2017, appendix), signs as in the module docstring."""
-    special = _degenerate(q, r, s, c, delta, eps) or _recovery(s, c, delta)
+    special = _degenerate(q, r, s, c, delta, eps) or _recovery(s, c, delta) or _parallel(q, r, s, c, delta)
     if special is not None:
         return special
     A, B = max(q - r * r / s, 0.0), 2 * delta - c * c / s
@@ -123,7 +138,7 @@ def _casadi_solver():
 
 def cpo_step_casadi(q: float, r: float, s: float, c: float, delta: float, eps: float = 1e-10) -> CPOStep:
     """The CPO step with the dual min_{lam > 0, nu >= 0} D(lam, nu) solved numerically by CasADi/IPOPT."""
-    special = _degenerate(q, r, s, c, delta, eps) or _recovery(s, c, delta)
+    special = _degenerate(q, r, s, c, delta, eps) or _recovery(s, c, delta) or _parallel(q, r, s, c, delta)
     if special is not None:
         return special
     solver = _casadi_solver()

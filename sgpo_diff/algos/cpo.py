@@ -65,7 +65,7 @@ class CPO:
             return ok, {"kl": k}
 
         j, st = line_search(pol, flat_params(pol), x, accept, cfg.backtrack_coef, cfg.max_backtracks)
-        return {"kl": st["kl"] if j >= 0 else 0.0, "entropy": float(pol.entropy()), "backtracks": j,
+        return {"kl": st["kl"] if j >= 0 else 0.0, "entropy": float(pol.entropy().detach()), "backtracks": j,
                 "cpo_case": CASE_CODE[step.case], "cpo_c": c, "cpo_lam": step.lam, "cpo_nu": step.nu}
 
     def state_dict(self) -> dict:

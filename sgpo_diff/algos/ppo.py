@@ -37,7 +37,7 @@ def ppo_epochs(policy: GaussianPolicy, opt: torch.optim.Optimizer, batch: Batch,
             kl = float(gaussian_kl(mu_old, ls_old, *policy(batch.obs)).mean())
         if cfg.target_kl > 0 and kl > cfg.target_kl:
             break
-    return {"kl": kl, "entropy": float(policy.entropy())}
+    return {"kl": kl, "entropy": float(policy.entropy().detach())}
 
 
 class PPO:

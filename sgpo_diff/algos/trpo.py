@@ -32,7 +32,7 @@ class TRPO:
         Hinv_g = conjugate_gradient(fisher_vector_product(kl, pol, cfg.damping), g, cfg.cg_iters)
         q = float(g @ Hinv_g)
         if not q > 0:
-            return {"kl": 0.0, "entropy": float(pol.entropy()), "backtracks": -1}
+            return {"kl": 0.0, "entropy": float(pol.entropy().detach()), "backtracks": -1}
         step = math.sqrt(2 * cfg.delta / q) * Hinv_g
         surr_old = float(surr_old.detach())
 
@@ -42,7 +42,7 @@ class TRPO:
             return k <= cfg.delta and s > surr_old, {"kl": k}
 
         j, st = line_search(pol, flat_params(pol), step, accept, cfg.backtrack_coef, cfg.max_backtracks)
-        return {"kl": st["kl"] if j >= 0 else 0.0, "entropy": float(pol.entropy()), "backtracks": j}
+        return {"kl": st["kl"] if j >= 0 else 0.0, "entropy": float(pol.entropy().detach()), "backtracks": j}
 
     def state_dict(self) -> dict:
         return {}
