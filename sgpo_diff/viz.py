@@ -113,6 +113,8 @@ def projection_jacobians(a: np.ndarray, G: np.ndarray, h: np.ndarray, low: np.nd
     a, G, h = (np.asarray(v, dtype=np.float64) for v in (a, G, h))
     low = None if low is None else np.asarray(low, dtype=np.float64)
     high = None if high is None else np.asarray(high, dtype=np.float64)
+    lo = None if low is None else torch.from_numpy(low)
+    hi = None if high is None else torch.from_numpy(high)
     out: dict[str, dict[str, np.ndarray]] = {}
     for method in methods:
         if method == "fd":
@@ -130,9 +132,6 @@ def projection_jacobians(a: np.ndarray, G: np.ndarray, h: np.ndarray, low: np.nd
                 jac[name] = J
             out["fd"] = jac
         else:
-            lo = None if low is None else torch.from_numpy(low)
-            hi = None if high is None else torch.from_numpy(high)
-
             def g(aa, GG, hh, method=method):
                 return project(aa[None], GG[None], hh[None], lo, hi, method=method).action[0]
             Ja, JG, Jh = torch.autograd.functional.jacobian(g, tuple(torch.from_numpy(v) for v in (a, G, h)))
