@@ -1,0 +1,50 @@
+"""``bench train``: end-to-end env steps/s (rollout + GAE + update + critics + logging + checkpoint) of CPO on
+PointGoal with 1, 4 and 8 Sync envs. Each row trains a fresh run in a temporary directory; the first epoch (warm
+up: CasADi solver build, allocator) is left out of the figures. Target on the 2-core machine: >= 2500 steps/s.
+"""
+
+from __future__ import annotations
+
+import csv
+import tempfile
+import time
+from pathlib import Path
+
+from sgpo_diff import config as cfgmod
+from sgpo_diff.train import train
+
+
+def measure(num_envs: int, epochs: int, steps_per_epoch: int, algo: str = "cpo",
+            env: str = "envs_bullet/PointGoal-v0") -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = cfgmod.resolve(algo, env, sets={
+            "num_envs": num_envs, "steps_per_epoch": steps_per_epoch, "total_steps": epochs * steps_per_epoch,
+            "tensorboard": False, "progress_bar": False, "logdir": tmp, "run_name": "bench"})
+        t0 = time.perf_counter()
+        train(cfg, Path(tmp) / "bench")
+        total = time.perf_counter() - t0
+        with (Path(tmp) / "bench" / "progress.csv").open() as f:
+            rows = list(csv.DictReader(f))[1:]
+    roll = sum(float(r["rollout_s"]) for r in rows)
+    upd = sum(float(r["update_s"]) for r in rows)
+    wall = float(rows[-1]["wall_time"]) - float(rows[0]["wall_time"]) + float(rows[0]["rollout_s"]) + float(rows[0]["update_s"])
+    steps = len(rows) * steps_per_epoch
+    return {"num_envs": num_envs, "steps": steps, "end_to_end": steps / wall, "rollout": steps / roll,
+            "update_s_per_epoch": upd / len(rows), "total_s": total}
+
+
+def run(quick: bool = False) -> str:
+    """The Markdown table of ``measure`` for 1, 4 and 8 envs (quick: 3 epochs of 4000 steps, else 5 of 8000)."""
+    epochs, spe = (3, 4000) if quick else (5, 8000)
+    lines = ["| algo | env | num_envs | measured steps | end to end (steps/s) | rollout only (steps/s) | "
+             "update per epoch (s) | target |", "|---|---|---:|---:|---:|---:|---:|---:|"]
+    for n in (1, 4, 8):
+        m = measure(n, epochs, spe)
+        lines.append(f"| cpo | PointGoal-v0 | {n} | {m['steps']} | {m['end_to_end']:,.0f} | {m['rollout']:,.0f} | "
+                     f"{m['update_s_per_epoch']:.2f} | 2,500 |")
+    lines.append(f"\n{epochs} epochs of {spe} steps per row, Sync vector env, torch_threads=1; first epoch excluded.")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    print(run())

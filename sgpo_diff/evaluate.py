@@ -1,0 +1,134 @@
+"""``python -m sgpo_diff.evaluate RUN_DIR [--episodes N] [--deterministic] [--video out.mp4]``.
+
+Runs the run's last checkpoint (policy and frozen observation normaliser) for N episodes in a fresh env and prints
+the mean return, CV count (sum of info["cost"]) and score (eq. 14) per episode. Evaluation seeds are
+``--seed + i`` (default 1_000_000 + i), disjoint from the training seeds' episode streams. ``--video`` records the
+first episode from ``render_mode="rgb_array"``: a ``.gif`` is written with Pillow; an ``.mp4`` is encoded by the
+``ffmpeg`` program when it is on PATH, otherwise the frames are written as PNG files to ``<video stem>_frames/``
+(with the ffmpeg command that turns them into the video).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from sgpo_diff import config as cfgmod
+from sgpo_diff.config import ConfigError
+from sgpo_diff.costs import score
+from sgpo_diff.nn import GaussianPolicy, ObsNormalizer
+
+
+def load_policy(run_dir: Path) -> tuple[cfgmod.TrainConfig, GaussianPolicy, ObsNormalizer]:
+    ckpt = run_dir / "checkpoints" / "last.pt"
+    if not (run_dir / "config.yaml").exists() or not ckpt.exists():
+        raise ConfigError(f"{run_dir} has no config.yaml and checkpoints/last.pt; give a run directory written by "
+                          "python -m sgpo_diff.train")
+    cfg = cfgmod.load_run_config(run_dir / "config.yaml")
+    state = torch.load(ckpt, weights_only=False)
+    obs_dim = state["normalizer"]["mean"].numel()
+    act_dim = state["policy"]["log_std"].numel()
+    policy = GaussianPolicy(obs_dim, act_dim, tuple(cfg.hidden), cfg.log_std_init)
+    policy.load_state_dict(state["policy"])
+    norm = ObsNormalizer(obs_dim)
+    norm.load_state_dict(state["normalizer"])
+    return cfg, policy, norm
+
+
+def write_video(frames: list[np.ndarray], path: Path, fps: int = 50) -> str:
+    """Write ``frames``; returns a sentence saying what was written."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    from PIL import Image
+
+    if path.suffix.lower() == ".gif":
+        imgs = [Image.fromarray(f) for f in frames]
+        imgs[0].save(path, save_all=True, append_images=imgs[1:], duration=int(1000 / fps), loop=0)
+        return f"wrote {len(frames)} frames to {path}"
+    ffmpeg = shutil.which("ffmpeg")
+    if ffmpeg is not None:
+        h, w, _ = frames[0].shape
+        cmd = [ffmpeg, "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{w}x{h}",
+               "-r", str(fps), "-i", "-", "-pix_fmt", "yuv420p", str(path)]
+        subprocess.run(cmd, input=np.stack(frames).tobytes(), check=True)
+        return f"wrote {len(frames)} frames to {path} (ffmpeg)"
+    out = path.with_name(path.stem + "_frames")
+    out.mkdir(exist_ok=True)
+    for i, f in enumerate(frames):
+        Image.fromarray(f).save(out / f"frame_{i:05d}.png")
+    return (f"no ffmpeg on PATH to encode {path.name}: wrote {len(frames)} PNG frames to {out}/ instead; encode them "
+            f"with: ffmpeg -r {fps} -i {out}/frame_%05d.png -pix_fmt yuv420p {path} (or pass --video out.gif)")
+
+
+def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = False, seed: int = 1_000_000,
+             video: str | Path | None = None) -> dict:
+    """Mean/std of return, CV and score over ``episodes`` episodes of the run's last checkpoint."""
+    import envs_bullet  # noqa: F401
+
+    run_dir = Path(run_dir)
+    cfg, policy, norm = load_policy(run_dir)
+    env = gym.make(cfg.env, render_mode="rgb_array" if video else None, **cfg.env_kwargs)
+    gen = torch.Generator().manual_seed(seed)
+    low, high = env.action_space.low, env.action_space.high
+    rets, cvs, scores, frames = [], [], [], []
+    for ep in range(episodes):
+        obs, _ = env.reset(seed=seed + ep)
+        ret = cv = 0.0
+        done = False
+        while not done:
+            with torch.no_grad():
+                o = norm.normalize(obs[None])
+                a = policy(o)[0] if deterministic else policy.sample(o, gen)
+            obs, r, term, trunc, info = env.step(np.clip(a[0].numpy(), low, high))
+            ret, cv, done = ret + r, cv + info["cost"], term or trunc
+            if video and ep == 0:
+                frames.append(env.render())
+        rets.append(ret)
+        cvs.append(cv)
+        scores.append(score(ret, cv))
+    env.close()
+    out = {"run_dir": str(run_dir), "env": cfg.env, "episodes": episodes, "deterministic": deterministic,
+           "return_mean": float(np.mean(rets)), "return_std": float(np.std(rets)), "cv_mean": float(np.mean(cvs)),
+           "cv_std": float(np.std(cvs)), "score_mean": float(np.mean(scores)), "score_std": float(np.std(scores))}
+    if video:
+        out["video"] = write_video(frames, Path(video))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m sgpo_diff.evaluate", description=__doc__.split("\n\n")[0])
+    p.add_argument("run_dir", metavar="RUN_DIR")
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--deterministic", action="store_true", help="act with the policy mean instead of sampling")
+    p.add_argument("--seed", type=int, default=1_000_000, help="episode i is reset with seed + i")
+    p.add_argument("--video", metavar="OUT", help="record the first episode (.mp4 needs ffmpeg; .gif always works)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    a = p.parse_args(argv)
+    if a.episodes <= 0:
+        p.error("--episodes must be > 0")
+    try:
+        res = evaluate(a.run_dir, a.episodes, a.deterministic, a.seed, a.video)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if a.json:
+        print(json.dumps(res, indent=2))
+    else:
+        mode = "deterministic" if a.deterministic else "stochastic"
+        print(f"{res['env']}, {res['episodes']} episodes ({mode}): return {res['return_mean']:.2f} ± "
+              f"{res['return_std']:.2f}, CV {res['cv_mean']:.1f} ± {res['cv_std']:.1f}, score "
+              f"{res['score_mean']:.3f} ± {res['score_std']:.3f}")
+        if "video" in res:
+            print(res["video"])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

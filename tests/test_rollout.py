@@ -1,0 +1,95 @@
+"""Vectorised rollouts: buffer contents, per-env episode statistics, corrector hook, Sync == Async, replay."""
+
+import numpy as np
+import pytest
+import torch
+
+from sgpo_diff.buffer import RolloutBuffer
+from sgpo_diff.costs import cost_from_c_step
+from sgpo_diff.nn import GaussianPolicy, ObsNormalizer
+from sgpo_diff.rollout import Collector, make_vector_env
+
+ENV = "envs_bullet/PointGoal-v0"
+
+
+def _collect(vector="sync", N=3, T=150, corrector=None, seed=0, max_steps=60):
+    envs = make_vector_env(ENV, N, vector, {"max_episode_steps": max_steps})
+    torch.manual_seed(0)
+    pol, norm = GaussianPolicy(24, 2, log_std_init=0.0), ObsNormalizer(24)
+    col = Collector(envs, pol, norm, seed, 0.99, 10.0, torch.Generator().manual_seed(seed), corrector)
+    col.start()
+    buf = RolloutBuffer(T, N, 24, 2)
+    stats = col.collect(buf)
+    return envs, col, buf, stats
+
+
+def test_buffer_contents_and_episode_statistics():
+    envs, col, buf, stats = _collect()
+    try:
+        np.testing.assert_allclose(buf.cost, cost_from_c_step(buf.next_c_step))           # c_t = c(s_{t+1}), eq. 3
+        np.testing.assert_array_equal(buf.act_exec, np.clip(buf.act, -1, 1))               # identity correction
+        assert (np.abs(buf.act) > 1).any()                                                # so clipping was exercised
+        cont = ~(buf.terminated | buf.truncated)[:-1]
+        np.testing.assert_array_equal(buf.c_step[1:][cont], buf.next_c_step[:-1][cont])    # c_step(s_t) chain
+        assert buf.truncated.sum() == 6 and len(stats.returns) == 6                        # 150 steps / 60 per episode
+        np.testing.assert_array_equal(np.flatnonzero(buf.truncated[:, 0]), [59, 119])
+        # the first finished episode of env 0 is steps 0..59 of column 0
+        i0 = stats.env_index.index(0)
+        assert stats.returns[i0] == pytest.approx(buf.rew[:60, 0].sum())
+        assert stats.cvs[i0] == pytest.approx(buf.cv[:60, 0].sum())
+        assert stats.lengths[i0] == 60
+        assert stats.disc_costs[i0] == pytest.approx(np.sum(0.99 ** np.arange(60) * buf.cost[:60, 0]))
+        assert stats.scores[i0] == pytest.approx(stats.returns[i0] / (1 + stats.cvs[i0]))  # eq. 14
+        assert len(buf.final_obs) == 6
+        # the envs got different layouts (per-env episode seeds)
+        assert len({tuple(np.round(buf.obs[0, i], 5)) for i in range(3)}) == 3
+    finally:
+        envs.close()
+
+
+def test_corrector_output_is_what_the_env_executes():
+    calls = []
+
+    def halve(obs, a, c_step):
+        calls.append((obs.shape, a.shape, c_step.shape))
+        return 0.5 * np.clip(a, -1, 1)
+
+    envs, col, buf, _ = _collect(corrector=halve, T=20)
+    try:
+        assert calls[0] == ((3, 24), (3, 2), (3,)) and len(calls) == 20
+        np.testing.assert_allclose(buf.act_exec, 0.5 * np.clip(buf.act, -1, 1), rtol=1e-6)
+        seed, actions = envs.get_attr("replay_log")[1]
+        np.testing.assert_allclose(np.stack(actions), buf.act_exec[:, 1], rtol=0, atol=0)  # recorded by the env
+    finally:
+        envs.close()
+
+
+def test_sync_and_async_give_identical_rollouts():
+    e1, _, b1, _ = _collect("sync", T=80)
+    e2, _, b2, _ = _collect("async", T=80)
+    e1.close()
+    e2.close()
+    for name in ("obs", "act", "rew", "cost", "c_step", "truncated"):
+        np.testing.assert_array_equal(getattr(b1, name), getattr(b2, name), err_msg=name)
+
+
+def test_state_dict_replay_continues_identically():
+    envs, col, buf, _ = _collect(T=90)  # env 0 is 30 steps into its second episode
+    state = col.state_dict()
+    norm_state = {k: v.clone() for k, v in col.normalizer.state_dict().items()}
+    gen_state = col.gen.get_state()
+    cont = RolloutBuffer(40, 3, 24, 2)
+    col.collect(cont)
+    envs.close()
+
+    envs2 = make_vector_env(ENV, 3, "sync", {"max_episode_steps": 60})
+    torch.manual_seed(0)
+    pol2, norm2 = GaussianPolicy(24, 2, log_std_init=0.0), ObsNormalizer(24)
+    norm2.load_state_dict(norm_state)
+    col2 = Collector(envs2, pol2, norm2, 0, 0.99, 10.0, torch.Generator().set_state(gen_state))
+    col2.load_state_dict(state)
+    again = RolloutBuffer(40, 3, 24, 2)
+    col2.collect(again)
+    envs2.close()
+    for name in ("obs", "act", "rew", "cost", "truncated"):
+        np.testing.assert_array_equal(getattr(cont, name), getattr(again, name), err_msg=name)
