@@ -209,6 +209,18 @@ class ToyGrid:
             s = self.next_state[s, a, o]
         return total
 
+    def trajectory(self, policy: np.ndarray, start: int, max_steps: int = 50) -> np.ndarray:
+        """Cells ``(n, 2)`` (x, y) visited from ``start`` taking the most likely action, no failures (Figure 2's path)."""
+        cells, s = [], int(start)
+        for _ in range(max_steps):
+            x, y, _ = self.decode(s)
+            cells.append((int(x), int(y)))
+            s = int(self.next_state[s, policy[s].argmax(), 0])
+            if s == self.terminal:
+                cells.append(tuple(int(c) for c in np.argwhere(self.target_mask)[0][::-1]))
+                break
+        return np.array(cells)
+
     def cell_start_states(self) -> np.ndarray:
         """The state at rest in every cell, row by row, shape ``(H * W,)``."""
         y, x = np.divmod(np.arange(self.num_cells), self.width)

@@ -167,14 +167,17 @@ def guide_loss(mu: torch.Tensor, log_std: torch.Tensor, eps: torch.Tensor, G: to
 # The shielding toy (section III-B)
 
 
-def plot_toy_layout(env, ax: Axes | None = None) -> Axes:
-    """Figure 2: start area (gray), target (green), hazard zones (blue) of a :class:`sgpo_diff.toy.ToyGrid`."""
+def plot_toy_layout(env, ax: Axes | None = None, path: np.ndarray | None = None) -> Axes:
+    """Figure 2: start area (gray), target (green), hazard zones (blue) of a :class:`sgpo_diff.toy.ToyGrid`,
+    and optionally a path of cells ``(n, 2)`` (x, y), e.g. :meth:`ToyGrid.trajectory`."""
     ax = plt.subplots(figsize=(4, 3))[1] if ax is None else ax
     img = np.ones((env.height, env.width, 3))
     img[env.start_mask] = to_rgb("0.7")
     img[env.hazard] = to_rgb("tab:blue")
     img[env.target_mask] = to_rgb("tab:green")
     ax.imshow(img, interpolation="nearest")
+    if path is not None:
+        ax.plot(path[:, 0], path[:, 1], "-o", color="k", ms=3, lw=1.2)
     _grid_lines(ax, env)
     return ax
 

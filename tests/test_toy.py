@@ -146,6 +146,16 @@ def test_shielded_cost_values_stay_bounded_unshielded_not(runs):
     assert abs(shielded.start_return(n - 1) - plain.start_return(n - 1)) < 0.05
 
 
+def test_trajectory_of_the_final_policy_reaches_the_target(runs):
+    plain, shielded = runs
+    env = shielded.env
+    start = env.cell_start_states()[env.start_mask.ravel()][0]
+    path = env.trajectory(shielded.policies[-1], start)
+    assert env.start_mask[path[0][1], path[0][0]] and env.target_mask[path[-1][1], path[-1][0]]
+    assert not env.hazard[path[:, 1], path[:, 0]].any()
+    assert len(env.trajectory(shielded.policies[0], start, max_steps=7)) == 7  # argmax of uniform pi_0: stand still
+
+
 def test_reproducible(small):
     a = run_toy(small, shielded=True, n_iters=1, n_episodes=5, seed=3).cost_values
     b = run_toy(small, shielded=True, n_iters=1, n_episodes=5, seed=3).cost_values
