@@ -190,7 +190,7 @@ def _grid_lines(ax: Axes, env) -> None:
 
 
 def plot_cost_values(results: Sequence, source: str = "mc", threshold: float = 0.1,
-                     cell_size: float = 1.3) -> Figure:
+                     cell_size: float = 1.4, title: str | None = None) -> Figure:
     """Figure 3: one row per :class:`sgpo_diff.toy.ToyResult`, one column per iteration.
 
     A cell is red where its cost value is ``>= threshold`` and blue below (darker blue: closer to 0); hazard
@@ -199,8 +199,8 @@ def plot_cost_values(results: Sequence, source: str = "mc", threshold: float = 0
     """
     n_cols = len(results[0].policies)
     env = results[0].env
-    fig, axes = plt.subplots(len(results), n_cols, squeeze=False,
-                             figsize=(cell_size * n_cols, cell_size * env.height / env.width * len(results) + 0.4))
+    fig, axes = plt.subplots(len(results), n_cols, squeeze=False, layout="constrained",
+                             figsize=(cell_size * n_cols, (cell_size * env.height / env.width + 0.3) * len(results) + 0.3))
     blue, red = np.array(to_rgb("tab:blue")), np.array(to_rgb("tab:red"))
     for row, res in zip(axes, results):
         for k, ax in enumerate(row):
@@ -214,7 +214,8 @@ def plot_cost_values(results: Sequence, source: str = "mc", threshold: float = 0
             n_red = int((v[~env.hazard] >= threshold).sum())
             ax.set_title(f"k={k}: {n_red} red", fontsize=7)
         row[0].set_ylabel("shielded" if res.shielded else "no shield", fontsize=8)
-    fig.tight_layout(pad=0.3)
+    if title is not None:
+        fig.suptitle(title, fontsize=9)
     return fig
 
 
