@@ -99,10 +99,15 @@ def check_value(key: str, value: Any, where: str) -> Any:
     if key not in FIELDS:
         raise _unknown_key(key, where)
     want = _TYPES[key]
+    if want in (int, float) and isinstance(value, str):  # PyYAML (YAML 1.1) reads 3e-4 as a string
+        try:
+            value = float(value)
+        except ValueError:
+            pass
     if want is float and isinstance(value, int) and not isinstance(value, bool):
         value = float(value)
-    if want is int and isinstance(value, float) and value.is_integer() and abs(value) >= 1000:
-        value = int(value)  # 3e5 in YAML
+    if want is int and isinstance(value, float) and value.is_integer():
+        value = int(value)  # 3e5
     ok = isinstance(value, want) and not (want in (int, float) and isinstance(value, bool))
     if not ok:
         raise ConfigError(f"config key {key!r} in {where} must be {want.__name__}, got {value!r} "

@@ -138,6 +138,7 @@ class Collector:
     def collect(self, buf: RolloutBuffer) -> EpisodeStats:
         """Fill ``buf`` with T steps of all N envs (T * N env steps) and return the episodes that finished."""
         stats = EpisodeStats()
+        buf.final_obs.clear()  # the buffer is reused every epoch; every other array is overwritten below
         for t in range(buf.T):
             self.normalizer.update(self.obs)
             obs_n = self.normalizer.normalize(self.obs)

@@ -93,3 +93,15 @@ def test_state_dict_replay_continues_identically():
     envs2.close()
     for name in ("obs", "act", "rew", "cost", "truncated"):
         np.testing.assert_array_equal(getattr(cont, name), getattr(again, name), err_msg=name)
+
+
+def test_reused_buffer_forgets_last_epochs_truncations():
+    envs, col, buf, _ = _collect(T=45)    # steps 0..44 of each 60-step episode: no truncation
+    try:
+        assert buf.final_obs == {}
+        col.collect(buf)                  # steps 45..89: truncation at t = 14
+        assert set(buf.final_obs) == {(14, 0), (14, 1), (14, 2)}
+        col.collect(buf)                  # steps 90..134: truncation at t = 29 only
+        assert set(buf.final_obs) == {(29, 0), (29, 1), (29, 2)}
+    finally:
+        envs.close()

@@ -1,0 +1,99 @@
+"""Config layers, precedence and fail-fast validation; the training CLI's --help and error exits."""
+
+import subprocess
+import sys
+
+import pytest
+import yaml
+
+from sgpo_diff import config as cfgmod
+from sgpo_diff.config import ConfigError, TrainConfig
+from sgpo_diff.train import main as train_main
+
+PY = sys.executable
+
+
+def test_defaults_and_every_algo_yaml_resolve():
+    cfg = cfgmod.resolve()
+    assert (cfg.algo, cfg.env, cfg.seed) == ("cpo", "envs_bullet/PointGoal-v0", 0)
+    for algo in cfgmod.ALGO_NAMES:
+        assert cfgmod.resolve(algo).algo == algo
+        cfgmod.algo_defaults(algo)  # the packaged YAML exists and parses
+
+
+def test_precedence_yaml_env_override_file_flags_set(tmp_path, monkeypatch):
+    f = tmp_path / "my.yaml"
+    f.write_text(yaml.safe_dump({"delta": 0.02, "gamma": 0.98, "cg_iters": 7,
+                                 "env_overrides": {"envs_bullet/CarGoal-v0": {"gamma": 0.97}}}))
+    cfg = cfgmod.resolve("cpo", "envs_bullet/PointGoal-v0", str(f), {"seed": 3, "num_envs": 4}, {"cg_iters": 12})
+    assert (cfg.delta, cfg.gamma, cfg.cg_iters, cfg.seed, cfg.num_envs) == (0.02, 0.98, 12, 3, 4)
+    car = cfgmod.resolve("cpo", "envs_bullet/CarGoal-v0", str(f))
+    assert car.gamma == 0.97  # the file's env override beats its top level
+    # the packaged per-env override layer applies before the user's file
+    monkeypatch.setattr(cfgmod, "algo_defaults",
+                        lambda algo: {"algo": algo, "delta": 0.01,
+                                      "env_overrides": {"envs_bullet/CarGoal-v0": {"delta": 0.005, "lam": 0.9}}})
+    car2 = cfgmod.resolve("cpo", "envs_bullet/CarGoal-v0", str(f))
+    assert (car2.delta, car2.lam) == (0.02, 0.9)
+    assert cfgmod.resolve("cpo", "envs_bullet/CarGoal-v0").delta == 0.005
+
+
+@pytest.mark.parametrize("sets, match", [
+    ({"detla": 0.1}, "unknown config key 'detla'.*Did you mean delta"),
+    ({"num_envs": "four"}, "'num_envs'.*must be int, got 'four'"),
+    ({"gamma": True}, "'gamma'.*must be float"),
+    ({"vector": "threads"}, "'vector'.*one of sync, async"),
+    ({"hidden": [64, -1]}, "'hidden'.*positive ints"),
+    ({"steps_per_epoch": 1001, "num_envs": 8}, "multiple of num_envs"),
+    ({"gamma": 1.0}, "gamma < 1"),
+    ({"delta": 0.0}, "'delta' must be > 0"),
+])
+def test_bad_values_fail_fast(sets, match):
+    with pytest.raises(ConfigError, match=match):
+        cfgmod.resolve("cpo", sets=sets)
+
+
+def test_unknown_env_and_bad_files(tmp_path):
+    with pytest.raises(ConfigError, match="unknown env ID 'envs_bullet/PointGoal-v9'.*Did you mean"):
+        cfgmod.resolve("cpo", "envs_bullet/PointGoal-v9")
+    with pytest.raises(ConfigError, match="cannot read config file"):
+        cfgmod.resolve("cpo", config_file=str(tmp_path / "missing.yaml"))
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("delta: [unclosed")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        cfgmod.resolve("cpo", config_file=str(bad))
+    typo = tmp_path / "typo.yaml"
+    typo.write_text("gama: 0.9\n")
+    with pytest.raises(ConfigError, match=f"unknown config key 'gama' in {typo}.*Did you mean gamma"):
+        cfgmod.resolve("cpo", config_file=str(typo))
+    with pytest.raises(ConfigError, match="key=value"):
+        cfgmod.parse_set(["delta0.1"])
+
+
+def test_parse_set_and_roundtrip(tmp_path):
+    assert cfgmod.parse_set(["pi_lr=0.001", "tensorboard=false", "hidden=[32, 32]"]) == {
+        "pi_lr": 0.001, "tensorboard": False, "hidden": [32, 32]}
+    cfg = cfgmod.resolve("ppo", sets=cfgmod.parse_set(["total_steps=3e5", "pi_lr=1e-3"]))
+    assert cfg.total_steps == 300000 and isinstance(cfg.total_steps, int) and cfg.pi_lr == 1e-3
+    with pytest.raises(ConfigError, match="must be int, got 2.5"):
+        cfgmod.resolve("ppo", sets={"num_envs": 2.5})
+    cfgmod.save(cfg, tmp_path / "config.yaml")
+    assert cfgmod.load_run_config(tmp_path / "config.yaml") == cfg
+    assert isinstance(cfg, TrainConfig)
+
+
+def test_cli_help_and_errors(tmp_path, capsys):
+    out = subprocess.run([PY, "-m", "sgpo_diff.train", "--help"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0
+    for opt in ("--algo", "--env", "--total-steps", "--seed", "--num-envs", "--config", "--set", "--logdir",
+                "--resume"):
+        assert opt in out.stdout
+    assert train_main(["--set", "detla=0.1", "--logdir", str(tmp_path)]) == 2
+    assert "unknown config key 'detla'" in capsys.readouterr().err
+    assert train_main(["--env", "Nope-v0", "--logdir", str(tmp_path)]) == 2
+    assert "unknown env ID 'Nope-v0'" in capsys.readouterr().err
+    assert train_main(["--resume", str(tmp_path / "nothing")]) == 2
+    assert "no config.yaml" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        train_main(["--algo", "sac"])
+    assert not any(tmp_path.iterdir())  # nothing was created by the failed runs

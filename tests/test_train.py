@@ -1,0 +1,146 @@
+"""Training loop: outputs, resume == uninterrupted, Ctrl-C checkpoint, and a quick learning test on a tiny task."""
+
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from sgpo_diff import config as cfgmod
+from sgpo_diff.train import COLUMNS, main, train
+
+PY = sys.executable
+TIME_COLUMNS = {"wall_time", "steps_per_s", "rollout_s", "update_s"}
+
+
+class TinyGoal(gym.Env):
+    """A 2-D point that moves by 0.1 * a per step towards a random goal; 40-step episodes. Reward: the decrease of
+    the goal distance (as eq. 13, no bonus). A hazard disk of radius 0.3 sits at (0.6, 0): c_step = 0.3 - d_h."""
+
+    observation_space = gym.spaces.Box(-5, 5, (4,), np.float32)
+    action_space = gym.spaces.Box(-1, 1, (2,), np.float32)
+
+    def _obs(self):
+        return np.concatenate([self.goal - self.pos, np.array([0.6, 0.0]) - self.pos]).astype(np.float32)
+
+    def _info(self):
+        c_step = 0.3 - float(np.linalg.norm(self.pos - np.array([0.6, 0.0])))
+        return {"c_step": c_step, "cost": float(c_step > 0)}
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.pos = np.zeros(2)
+        self.goal = self.np_random.uniform(-1, 1, 2)
+        return self._obs(), self._info()
+
+    def step(self, action):
+        d0 = np.linalg.norm(self.goal - self.pos)
+        self.pos = self.pos + 0.1 * np.clip(action, -1, 1)
+        return self._obs(), float(d0 - np.linalg.norm(self.goal - self.pos)), False, False, self._info()
+
+
+if "sgpo_test/TinyGoal-v0" not in gym.registry:
+    gym.register("sgpo_test/TinyGoal-v0", entry_point=TinyGoal, max_episode_steps=40)
+
+
+def read_progress(run_dir) -> list[dict]:
+    with (run_dir / "progress.csv").open() as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.mark.parametrize("algo", ["ppo", "cpo"])
+def test_quick_learning_on_tiny_task_improves_return(tmp_path, algo):
+    sets = {"num_envs": 4, "steps_per_epoch": 1600, "total_steps": 16000, "tensorboard": False,
+            "progress_bar": False, "logdir": str(tmp_path), "run_name": algo, "cost_limit_per_step": 0.5}
+    if algo == "cpo":
+        sets["delta"] = 0.05
+    cfg = cfgmod.resolve(algo, "sgpo_test/TinyGoal-v0", sets=sets)
+    train(cfg, tmp_path / algo)
+    ret = [float(r["ep_return"]) for r in read_progress(tmp_path / algo)]
+    # a random policy gains ~0; moving straight to the goal gains ~ the initial distance (~0.75 on average)
+    assert np.mean(ret[:2]) < 0.15, ret
+    assert np.mean(ret[-2:]) > np.mean(ret[:2]) + 0.25, ret
+
+
+def _cfg(tmp_path, name, algo="cpo", epochs=4, **extra):
+    sets = {"num_envs": 2, "steps_per_epoch": 600, "total_steps": epochs * 600, "tensorboard": True,
+            "progress_bar": False, "logdir": str(tmp_path), "run_name": name,
+            "env_kwargs": {"max_episode_steps": 250}, **extra}
+    return cfgmod.resolve(algo, "envs_bullet/PointGoal-v0", sets=sets)
+
+
+@pytest.mark.parametrize("algo", ["cpo", "ppo-lag"])
+def test_resume_equals_uninterrupted(tmp_path, algo):
+    full = _cfg(tmp_path, "full", algo)
+    train(full, tmp_path / "full")
+    part = _cfg(tmp_path, "part", algo, epochs=2)
+    train(part, tmp_path / "part")  # the checkpoint lands 300 steps into each env's 2nd episode
+    part.total_steps = full.total_steps
+    s = train(part, tmp_path / "part", resume=True)
+    assert s["epochs"] == 4
+    a, b = read_progress(tmp_path / "full"), read_progress(tmp_path / "part")
+    assert [r["epoch"] for r in b] == ["1", "2", "3", "4"]
+    for ra, rb in zip(a, b):
+        for k in COLUMNS:
+            if k not in TIME_COLUMNS:
+                assert ra[k] == rb[k], (k, ra[k], rb[k])
+    ca = torch.load(tmp_path / "full/checkpoints/last.pt", weights_only=False)
+    cb = torch.load(tmp_path / "part/checkpoints/last.pt", weights_only=False)
+    for net in ("policy", "vf", "vcf", "normalizer"):
+        for k in ca[net]:
+            assert torch.equal(ca[net][k], cb[net][k]), (net, k)
+    assert ca["counters"]["total_steps"] == cb["counters"]["total_steps"] == 2400
+
+
+def test_run_directory_outputs(tmp_path):
+    cfg = _cfg(tmp_path, "out", "trpo", epochs=2, checkpoint_every=1)
+    train(cfg, tmp_path / "out")
+    run = tmp_path / "out"
+    assert cfgmod.load_run_config(run / "config.yaml") == cfg
+    rows = read_progress(run)
+    assert list(rows[0]) == COLUMNS and len(rows) == 2
+    assert int(rows[1]["total_steps"]) == 1200 and float(rows[1]["episodes"]) == 2
+    assert float(rows[1]["jc_limit"]) == pytest.approx(2.5)
+    assert any(p.name.startswith("events.out.tfevents") for p in (run / "tb").iterdir())
+    assert {p.name for p in (run / "checkpoints").iterdir()} == {"last.pt", "epoch_0001.pt", "epoch_0002.pt"}
+    state = torch.load(run / "checkpoints/last.pt", weights_only=False)
+    assert {"policy", "vf", "vcf", "normalizer", "vf_opt", "vcf_opt", "algo", "rng", "collector",
+            "counters"} <= set(state)
+
+
+def test_cli_resume_and_fresh_run_refuses_existing_dir(tmp_path, capsys):
+    args = ["--algo", "ppo", "--total-steps", "600", "--num-envs", "2", "--logdir", str(tmp_path), "--set",
+            "steps_per_epoch=600", "--set", "run_name=r", "--set", "progress_bar=false", "--set", "tensorboard=false"]
+    assert main(args) == 0
+    assert "ppo on envs_bullet/PointGoal-v0, seed 0: 1 epochs" in capsys.readouterr().out
+    assert main(args) == 2
+    assert "already exists" in capsys.readouterr().err
+    assert main(["--resume", str(tmp_path / "r"), "--seed", "3"]) == 2
+    assert "only --total-steps" in capsys.readouterr().err
+    assert main(["--resume", str(tmp_path / "r"), "--total-steps", "1200"]) == 0
+    assert [r["epoch"] for r in read_progress(tmp_path / "r")] == ["1", "2"]
+
+
+def test_ctrl_c_writes_checkpoint_and_exits_cleanly(tmp_path):
+    cmd = [PY, "-m", "sgpo_diff.train", "--algo", "cpo", "--total-steps", "100000", "--num-envs", "2", "--logdir",
+           str(tmp_path), "--set", "steps_per_epoch=1000", "--set", "run_name=c", "--set", "tensorboard=false"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    progress = tmp_path / "c" / "progress.csv"
+    deadline = time.time() + 120
+    while time.time() < deadline and not (progress.exists() and len(progress.read_text().splitlines()) >= 2):
+        time.sleep(0.2)
+    os.kill(proc.pid, signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    assert "finishing this epoch" in err and "--resume" in out
+    rows = read_progress(tmp_path / "c")
+    state = torch.load(tmp_path / "c/checkpoints/last.pt", weights_only=False)
+    assert 1 <= state["counters"]["epoch"] == len(rows) < 100
