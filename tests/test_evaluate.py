@@ -1,0 +1,56 @@
+"""python -m sgpo_diff.evaluate on a tiny real run: numbers, reproducibility, video output, errors."""
+
+import shutil
+
+import numpy as np
+import pytest
+
+from sgpo_diff import config as cfgmod
+from sgpo_diff.evaluate import evaluate, main
+from sgpo_diff.train import train
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("eval")
+    cfg = cfgmod.resolve("ppo", sets={"num_envs": 2, "steps_per_epoch": 400, "total_steps": 400,
+                                      "tensorboard": False, "progress_bar": False, "logdir": str(tmp),
+                                      "run_name": "r", "env_kwargs": {"max_episode_steps": 100}})
+    train(cfg, tmp / "r")
+    return tmp / "r"
+
+
+def test_evaluate_is_reproducible_and_consistent(run_dir):
+    a = evaluate(run_dir, episodes=3, deterministic=True)
+    b = evaluate(run_dir, episodes=3, deterministic=True)
+    assert a == b
+    s1 = evaluate(run_dir, episodes=3, seed=7)
+    assert s1 == evaluate(run_dir, episodes=3, seed=7)
+    assert s1["return_mean"] != a["return_mean"]
+    for r in (a, s1):
+        assert np.isfinite(r["return_mean"]) and r["cv_mean"] >= 0 and r["episodes"] == 3
+        assert r["env"] == "envs_bullet/PointGoal-v0"
+
+
+def test_cli_prints_results_and_writes_gif(run_dir, tmp_path, capsys):
+    assert main([str(run_dir), "--episodes", "1", "--deterministic", "--video", str(tmp_path / "v.gif")]) == 0
+    out = capsys.readouterr().out
+    assert "return" in out and "CV" in out and "score" in out
+    from PIL import Image
+
+    with Image.open(tmp_path / "v.gif") as im:
+        assert im.n_frames == 100 and im.size == (256, 256)
+
+
+def test_mp4_without_ffmpeg_writes_png_frames(run_dir, tmp_path):
+    res = evaluate(run_dir, episodes=1, deterministic=True, video=tmp_path / "v.mp4")
+    if shutil.which("ffmpeg"):
+        assert (tmp_path / "v.mp4").stat().st_size > 0
+    else:
+        frames = sorted((tmp_path / "v_frames").iterdir())
+        assert len(frames) == 100 and "ffmpeg" in res["video"]
+
+
+def test_missing_run_dir_is_a_clear_error(tmp_path, capsys):
+    assert main([str(tmp_path / "nope")]) == 2
+    assert "no config.yaml" in capsys.readouterr().err
