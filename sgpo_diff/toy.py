@@ -20,7 +20,8 @@ A point agent moves on a ``H x W`` grid with hazard zones and a target (Figure 2
 **Policy iteration** (:func:`run_toy`) alternates exact policy evaluation (a sparse linear solve of
 ``(I - gamma P_pi) V = r_pi`` for the reward and the cost) with greedy improvement on the Lagrangian
 ``Q_R - lam Q_C``, from the uniform random policy ``pi_0`` and ``lam_0 = 0``; after each improvement ``lam``
-takes a dual step on ``J_C - d`` (a Lagrangian safe policy update, section I). It ends safe, but not
+takes a dual step on ``J_C - d`` (``J_C``: the mean cost value over the start area at rest; a
+Lagrangian safe policy update, section I). It ends safe, but not
 uniformly over the iterations: the first policies drive through the hazards.
 
 **The shield** (post-posed, as the safeguard of Figure 1) only allows actions whose expected cost over the
