@@ -21,6 +21,7 @@ from matplotlib.axes import Axes
 from matplotlib.colors import to_rgb
 from matplotlib.figure import Figure
 
+from .nn import gaussian_log_prob
 from .safeguard import project
 
 __all__ = [
@@ -158,9 +159,7 @@ def guide_loss(mu: torch.Tensor, log_std: torch.Tensor, eps: torch.Tensor, G: to
     a_star = project(a, G.expand(B, *G.shape[-2:]), h.expand(B, h.shape[-1]), low, high).action
     if guide_grad == "detach":
         a_star = a_star.detach()
-    z = (a_star - mu) / sigma
-    logp = (-0.5 * z.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
-    return -logp.mean()
+    return -gaussian_log_prob(mu, log_std, a_star).mean()
 
 
 # ----------------------------------------------------------------------------------------------------
