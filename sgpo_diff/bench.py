@@ -1,13 +1,12 @@
 """Benchmarks: ``python -m sgpo_diff.bench {safeguard,envs,all}``.
 
-Speed is measured here, never asserted in tests. Each figure is the median over repeats of the wall time
-per action (or per env step) on this machine; the table says what was measured.
+Speed is measured here, never asserted in tests. Each figure is the best (minimum) over repeats of the wall
+time per action, as ``timeit`` recommends: other processes on the machine only ever add time.
 """
 
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 from collections.abc import Callable
 
@@ -18,7 +17,7 @@ from sgpo_diff.safeguard import project
 
 
 def _time(fn: Callable[[], object], min_seconds: float = 0.3, repeats: int = 5) -> float:
-    """Median seconds per call of ``fn`` over ``repeats`` runs of at least ``min_seconds / repeats`` each."""
+    """Best seconds per call of ``fn`` over ``repeats`` runs of at least ``min_seconds / repeats`` each."""
     fn()  # warm up (caches, lazy imports)
     n, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < min_seconds / repeats or n < 1:
@@ -30,7 +29,7 @@ def _time(fn: Callable[[], object], min_seconds: float = 0.3, repeats: int = 5) 
         for _ in range(n):
             fn()
         samples.append((time.perf_counter() - t0) / n)
-    return statistics.median(samples)
+    return min(samples)
 
 
 def safeguard_instances(B: int, seed: int = 0, m: int = 2, K: int = 5, kind: str = "random"):
