@@ -23,14 +23,8 @@ D_PER_STEP = 0.025      # section V-B: Safety Gym's 25 CVs per 1000-step episode
 
 
 def cost_from_c_step(c_step: np.ndarray | float, K: float = K_DEFAULT) -> np.ndarray:
-    """c = sigmoid(K * c_step) (eq. 3), numerically stable; c_step = -inf gives 0."""
-    x = K * np.asarray(c_step, dtype=np.float64)
-    out = np.empty_like(x)
-    pos = x >= 0
-    out[pos] = 1.0 / (1.0 + np.exp(-x[pos]))
-    ex = np.exp(x[~pos])
-    out[~pos] = ex / (1.0 + ex)
-    return out
+    """c = sigmoid(K * c_step) (eq. 3), as 0.5 (1 + tanh(K c_step / 2)): stable, and c_step = -inf gives 0."""
+    return 0.5 * (1.0 + np.tanh(0.5 * K * np.asarray(c_step, dtype=np.float64)))
 
 
 def cost_limit(d: float = D_PER_STEP, gamma: float = 0.99) -> float:

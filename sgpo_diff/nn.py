@@ -56,6 +56,26 @@ class GaussianPolicy(nn.Module):
         return mu + log_std.exp() * eps
 
 
+def numpy_mlp(seq: nn.Sequential):
+    """A float32 numpy copy of a Linear/Tanh ``mlp`` for fast small-batch forward passes in rollouts (a snapshot:
+    rebuild it after the parameters change)."""
+    layers = []
+    for m in seq:
+        if isinstance(m, nn.Linear):
+            layers.append((m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy()))
+        elif not isinstance(m, nn.Tanh):
+            raise TypeError(f"numpy_mlp supports Linear and Tanh layers, got {type(m).__name__}")
+
+    def forward(x: np.ndarray) -> np.ndarray:
+        for i, (w, b) in enumerate(layers):
+            x = x @ w + b
+            if i < len(layers) - 1:
+                x = np.tanh(x)
+        return x
+
+    return forward
+
+
 def gaussian_log_prob(mu: torch.Tensor, log_std: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
     z = (act - mu) / log_std.exp()
     return (-0.5 * z.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)

@@ -21,7 +21,7 @@ import torch
 
 from sgpo_diff.buffer import RolloutBuffer
 from sgpo_diff.costs import cost_from_c_step, score
-from sgpo_diff.nn import GaussianPolicy, ObsNormalizer, gaussian_log_prob
+from sgpo_diff.nn import GaussianPolicy, ObsNormalizer, numpy_mlp
 
 # (normalised obs (N, obs_dim), sampled actions (N, m), c_step(s) (N,)) -> executed actions (N, m)
 ActionCorrector = Callable[[torch.Tensor, np.ndarray, np.ndarray], np.ndarray]
@@ -136,25 +136,30 @@ class Collector:
         self.c_step = np.asarray(info["c_step"], np.float64).copy()
 
     def collect(self, buf: RolloutBuffer) -> EpisodeStats:
-        """Fill ``buf`` with T steps of all N envs (T * N env steps) and return the episodes that finished."""
+        """Fill ``buf`` with T steps of all N envs (T * N env steps) and return the episodes that finished.
+
+        The policy and the observation normaliser are frozen during the rollout (so every stored s_t is normalised
+        the same way); the normaliser then absorbs the epoch's raw observations.
+        """
         stats = EpisodeStats()
         buf.final_obs.clear()  # the buffer is reused every epoch; every other array is overwritten below
+        mean_fn = numpy_mlp(self.policy.mu)  # float32 numpy snapshot of mu(s): no torch overhead per step
+        log_std = self.policy.log_std.detach().numpy().astype(np.float64)
+        std = np.exp(log_std).astype(np.float32)
+        raw = np.empty((buf.T, self.N, buf.obs_dim), np.float64)
         for t in range(buf.T):
-            self.normalizer.update(self.obs)
+            raw[t] = self.obs
             obs_n = self.normalizer.normalize(self.obs)
-            with torch.no_grad():  # one batched policy call per step
-                mu, log_std = self.policy(obs_n)
-                eps = torch.randn(mu.shape, generator=self.gen)
-                a = mu + log_std.exp() * eps
-                logp = gaussian_log_prob(mu, log_std, a)
-            a_np = a.numpy()
+            eps = torch.randn((self.N, buf.act_dim), generator=self.gen).numpy()
+            a_np = mean_fn(obs_n.numpy()) + std * eps           # one batched policy call per step
+            logp = (-0.5 * eps.astype(np.float64) ** 2 - log_std - 0.5 * np.log(2 * np.pi)).sum(-1)
             a_exec = np.asarray(self.corrector(obs_n, a_np, self.c_step), dtype=np.float32)
             next_obs, rew, term, trunc, info = self.envs.step(a_exec)
             next_c_step = np.asarray(info["c_step"], np.float64)
             cost = cost_from_c_step(next_c_step, self.K)   # c_t = c(s_{t+1}), eq. 3
             cv = np.asarray(info["cost"], np.float64)
 
-            buf.obs[t], buf.act[t], buf.act_exec[t], buf.logp[t] = obs_n.numpy(), a_np, a_exec, logp.numpy()
+            buf.obs[t], buf.act[t], buf.act_exec[t], buf.logp[t] = obs_n.numpy(), a_np, a_exec, logp
             buf.rew[t], buf.cost[t], buf.cv[t] = rew, cost, cv
             buf.c_step[t], buf.next_c_step[t] = self.c_step, next_c_step
             buf.terminated[t], buf.truncated[t] = term, trunc
@@ -177,6 +182,7 @@ class Collector:
                     stats.env_index.append(int(i))
                 self._reset_envs(ends)
         buf.last_obs[:] = self.normalizer.normalize(self.obs).numpy()
+        self.normalizer.update(raw)
         return stats
 
     def _reset_envs(self, mask: np.ndarray) -> None:

@@ -210,6 +210,8 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False) -> dict:
                                        "raise steps_per_epoch or use jc_estimator=rate")
                 batch = make_batch(buf, value_fn(agent.vf), value_fn(agent.vcf), cfg.gamma, cfg.lam,
                                    cfg.cost_lam, jc, D)
+                with torch.no_grad():  # log pi_k(a|s) in torch, so that the ratios are exactly 1 at theta_k
+                    batch.logp = agent.policy.log_prob(batch.obs, batch.act)
                 # 3. policy update (eq. 11 for CPO), then the critics on the GAE returns
                 stats = agent.algo.update(batch)
                 vloss = fit_critic(agent.vf, agent.vf_opt, batch.obs, batch.ret, cfg.critic_epochs,

@@ -48,6 +48,7 @@ def test_fit_critic_reduces_loss():
     net = ValueNet(3)
     obs = torch.randn(512, 3)
     target = obs[:, 0] * 2 - obs[:, 1]
-    before = float(0.5 * (net(obs) - target).pow(2).mean())
+    with torch.no_grad():
+        before = float(0.5 * (net(obs) - target).pow(2).mean())
     after = fit_critic(net, torch.optim.Adam(net.parameters(), 1e-2), obs, target, 20, 8, torch.Generator().manual_seed(0))
     assert after < 0.1 * before
