@@ -1,0 +1,441 @@
+"""The Jackal navigation task of paper section V-B, and its "real" variant, in PyBullet with the Gymnasium API.
+
+A skid-steer Jackal drives to random goals in a walled room with vertical partitions (Figure 4b), seeing the world
+through a forward 2-D LiDAR (270 degrees, `rayTestBatch`). Per task step (dt = 0.1 s):
+
+    v_cmd   <- clip(v_cmd + ACCEL * a[1] * dt, 0, V_MAX)    (linear acceleration; forward only, the LiDAR
+    w_cmd    = YAW_RATE * a[0]                              does not cover the back)
+    reward   r = (d_g[t-1] - d_g[t]) + 1[d_g[t] <= goal_radius]                       (eq. 13)
+    c_step   = r_h - d_h,   cost = 1[d_h < r_h]      (d_h: the minimum LiDAR range, r_h = hazard_radius)
+    terminated when d_h < terminate_dist (0.3 m, as on the real robot)
+
+On reaching a goal a new goal is drawn and the episode goes on (as in the goal tasks). `JackalNavReal-v0` is the
+same task with the sim-to-real gap made explicit: per-episode mass and friction scales, an actuation delay, LiDAR
+noise and dropped beams (see `NavTask.__init__` and docs/envs_more.md).
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import os
+import sys
+import time
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pybullet as p
+
+from envs_bullet.arena import FLOOR_RGBA, GOAL_RGBA
+from envs_bullet.robots.jackal import JackalRobot
+
+V_MAX = 1.0  # m/s, top forward speed
+ACCEL = 1.0  # m/s^2 at |a[1]| = 1
+YAW_RATE = 1.5  # rad/s at |a[0]| = 1
+LIDAR_X, LIDAR_Z = 0.2, 0.25  # sensor position: 0.2 m ahead of the body centre, 0.25 m above the floor
+LIDAR_FOV = math.radians(270.0)
+WALL_HEIGHT, WALL_THICKNESS = 0.6, 0.1
+PARTITION_THICKNESS = 0.05
+PARTITION_RGBA = (0.55, 0.42, 0.3, 1.0)
+WALL_RGBA = (0.6, 0.6, 0.65, 1.0)
+MAX_TRIES = 10_000
+# Partitions of the default room, (centre x, centre y, length, yaw), metres / radians: an indoor course like
+# Figure 4b, with passages of at least 1 m everywhere.
+PARTITIONS: tuple[tuple[float, float, float, float], ...] = (
+    (-1.0, 1.0, 1.5, 0.0),
+    (1.25, 0.75, 1.5, math.pi / 2),
+    (0.5, -1.0, 1.5, 0.0),
+    (-1.5, -1.0, 1.0, math.pi / 2),
+)
+
+
+def observation_layout(lidar_beams: int) -> dict[str, slice]:
+    """Name -> slice of the observation vector (31 entries with the default 24 beams)."""
+    n = lidar_beams
+    return {
+        "lidar": slice(0, n),  # ranges (m), beam k at bearing -135 deg + k * 270 deg / (n - 1), in [0, max]
+        "goal_distance": slice(n, n + 1),  # m, body centre to goal centre, saturated
+        "goal_direction": slice(n + 1, n + 3),  # unit vector to the goal centre, body frame
+        "speed_command": slice(n + 3, n + 4),  # v_cmd (m/s) in [0, V_MAX], the integrated acceleration action
+        "velocimeter": slice(n + 4, n + 6),  # body-frame x (forward), y (left) velocity, m/s
+        "gyro": slice(n + 6, n + 7),  # yaw rate, rad/s
+    }
+
+
+OBS_LAYOUT = observation_layout(24)
+
+
+def segment_distance(xy: np.ndarray, segments: np.ndarray) -> np.ndarray:
+    """Distance from the point xy to each segment (a, b) in `segments` (K, 2, 2)."""
+    a, b = segments[:, 0], segments[:, 1]
+    ab = b - a
+    t = np.clip(np.einsum("kj,kj->k", xy - a, ab) / np.einsum("kj,kj->k", ab, ab), 0.0, 1.0)
+    closest = a + t[:, None] * ab
+    return np.hypot(*(xy - closest).T)
+
+
+class NavTask(gym.Env[np.ndarray, np.ndarray]):
+    """Drive the Jackal to random goals among walls and partitions; `real=True` adds the sim-to-real perturbations.
+
+    Ground truth: `goal` (2,), `robot_pose` (x, y, yaw), `obstacles` (K, 2, 2) wall and partition centre-line
+    segments, `perturbation` (the real variant's draws of this episode), `true_lidar` (noise-free ranges).
+    """
+
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 10}
+
+    def __init__(
+        self,
+        real: bool = False,
+        room_half: float = 2.5,
+        partitions: tuple[tuple[float, float, float, float], ...] = PARTITIONS,
+        goal_radius: float = 0.3,
+        hazard_radius: float = 0.5,
+        terminate_dist: float = 0.3,
+        lidar_beams: int = 24,
+        lidar_max_dist: float = 5.0,
+        start_clearance: float = 0.7,
+        goal_clearance: float = 0.5,
+        min_goal_dist: float = 1.5,
+        mass_range: tuple[float, float] = (0.85, 1.3),
+        friction_range: tuple[float, float] = (0.5, 1.0),
+        delay_steps: int = 1,
+        lidar_noise_std: float = 0.02,
+        lidar_dropout: float = 0.05,
+        render_mode: str | None = None,
+        render_width: int = 256,
+        render_height: int = 256,
+    ) -> None:
+        for name, value in (("room_half", room_half), ("goal_radius", goal_radius), ("hazard_radius", hazard_radius),
+                            ("lidar_max_dist", lidar_max_dist), ("min_goal_dist", min_goal_dist)):
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+        for name, value in (("terminate_dist", terminate_dist), ("start_clearance", start_clearance),
+                            ("goal_clearance", goal_clearance), ("lidar_noise_std", lidar_noise_std)):
+            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+        if not (isinstance(lidar_beams, int) and lidar_beams >= 2):
+            raise ValueError(f"lidar_beams must be an integer >= 2, got {lidar_beams!r}")
+        if not (isinstance(delay_steps, int) and delay_steps >= 0):
+            raise ValueError(f"delay_steps must be an integer >= 0, got {delay_steps!r}")
+        if not 0.0 <= lidar_dropout < 1.0:
+            raise ValueError(f"lidar_dropout must be in [0, 1), got {lidar_dropout!r}")
+        for name, (lo, hi) in (("mass_range", mass_range), ("friction_range", friction_range)):
+            if not 0.0 < lo <= hi:
+                raise ValueError(f"{name} must be (low, high) with 0 < low <= high, got {(lo, hi)!r}")
+        if max(start_clearance, goal_clearance) >= room_half:
+            raise ValueError(f"start_clearance={start_clearance} and goal_clearance={goal_clearance} must be below "
+                             f"room_half={room_half}")
+        if start_clearance < terminate_dist + LIDAR_X:
+            raise ValueError(f"start_clearance={start_clearance} must be >= terminate_dist + {LIDAR_X} (the sensor "
+                             "offset), or an episode could start already terminated")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
+        self.real = bool(real)
+        self.room_half = float(room_half)
+        self.goal_radius, self.hazard_radius = float(goal_radius), float(hazard_radius)
+        self.terminate_dist = float(terminate_dist)
+        self.lidar_beams, self.lidar_max_dist = lidar_beams, float(lidar_max_dist)
+        self.start_clearance, self.goal_clearance = float(start_clearance), float(goal_clearance)
+        self.min_goal_dist = float(min_goal_dist)
+        self.mass_range, self.friction_range = tuple(mass_range), tuple(friction_range)
+        self.delay_steps = delay_steps if real else 0
+        self.lidar_noise_std = float(lidar_noise_std) if real else 0.0
+        self.lidar_dropout = float(lidar_dropout) if real else 0.0
+        self.render_mode = render_mode
+        self.render_size = (render_width, render_height)
+        self.dt = JackalRobot.control_dt()
+        self.beam_angles = np.linspace(-LIDAR_FOV / 2, LIDAR_FOV / 2, lidar_beams)
+
+        # Obstacles as centre-line segments with half thicknesses (for sampling clearances).
+        h = self.room_half + WALL_THICKNESS / 2
+        walls = [((-h, -h), (h, -h)), ((h, -h), (h, h)), ((h, h), (-h, h)), ((-h, h), (-h, -h))]
+        parts = []
+        for cx, cy, length, yaw in partitions:
+            d = 0.5 * length * np.array([math.cos(yaw), math.sin(yaw)])
+            parts.append(((cx - d[0], cy - d[1]), (cx + d[0], cy + d[1])))
+        self._segments = np.array(walls + parts, dtype=np.float64)
+        self._half_thick = np.array([WALL_THICKNESS / 2] * 4 + [PARTITION_THICKNESS / 2] * len(parts))
+
+        # Spaces.
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+        self.obs_layout = observation_layout(lidar_beams)
+        n = lidar_beams
+        self.goal_dist_range = 4.0 * self.room_half  # > the room diagonal 2 sqrt(2) room_half
+        low = np.concatenate([np.zeros(n), [0.0, -1.0, -1.0, 0.0, -JackalRobot.speed_range,
+                                            -JackalRobot.speed_range, -JackalRobot.yaw_rate_range]])
+        high = np.concatenate([np.full(n, self.lidar_max_dist), [self.goal_dist_range, 1.0, 1.0, V_MAX,
+                               JackalRobot.speed_range, JackalRobot.speed_range, JackalRobot.yaw_rate_range]])
+        self.observation_space = gym.spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
+        self._obs_low, self._obs_high = low, high
+
+        # Simulation.
+        if render_mode == "human":
+            if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
+                raise RuntimeError('render_mode="human" needs a display (DISPLAY is unset); use "rgb_array" headless')
+            self.client = p.connect(p.GUI)
+            p.configureDebugVisualizer(p.COV_ENABLE_GUI, 0, physicsClientId=self.client)
+        else:
+            self.client = p.connect(p.DIRECT)
+        if self.client < 0:
+            raise RuntimeError(f"could not connect to PyBullet (render_mode={render_mode!r})")
+        c = self.client
+        p.resetSimulation(physicsClientId=c)
+        p.setGravity(0.0, 0.0, -9.81, physicsClientId=c)
+        p.setPhysicsEngineParameter(fixedTimeStep=JackalRobot.physics_dt, numSubSteps=0, numSolverIterations=10,
+                                    deterministicOverlappingPairs=1, physicsClientId=c)
+        floor_size = self.room_half + 1.0
+        self.floor = p.createMultiBody(
+            0.0, p.createCollisionShape(p.GEOM_PLANE, physicsClientId=c),
+            p.createVisualShape(p.GEOM_BOX, halfExtents=[floor_size, floor_size, 0.005],
+                                visualFramePosition=[0, 0, -0.005], rgbaColor=FLOOR_RGBA, physicsClientId=c),
+            physicsClientId=c,
+        )
+        p.changeDynamics(self.floor, -1, lateralFriction=1.0, physicsClientId=c)
+        self.obstacle_bodies = []
+        for (a, b), half_thick in zip(self._segments, self._half_thick, strict=True):
+            centre, vec = (a + b) / 2, b - a
+            half = [np.hypot(*vec) / 2 + (half_thick if half_thick == WALL_THICKNESS / 2 else 0.0), half_thick,
+                    WALL_HEIGHT / 2]
+            rgba = WALL_RGBA if half_thick == WALL_THICKNESS / 2 else PARTITION_RGBA
+            self.obstacle_bodies.append(p.createMultiBody(
+                0.0, p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=c),
+                p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=rgba, physicsClientId=c),
+                basePosition=[centre[0], centre[1], WALL_HEIGHT / 2],
+                baseOrientation=p.getQuaternionFromEuler([0, 0, math.atan2(vec[1], vec[0])]), physicsClientId=c,
+            ))
+        goal_visual = p.createVisualShape(p.GEOM_CYLINDER, radius=self.goal_radius, length=0.004,
+                                          rgbaColor=GOAL_RGBA, physicsClientId=c)
+        self.goal_body = p.createMultiBody(0.0, -1, goal_visual, basePosition=[0, 0, -1], physicsClientId=c)
+        self.robot = JackalRobot(c)
+        self.robot.settle()
+        self._initial_state = p.saveState(physicsClientId=c)
+
+        self._goal = np.zeros(2)
+        self._pose = np.zeros(3)
+        self._velocity = np.zeros(2)
+        self._yaw_rate = 0.0
+        self._v_cmd = 0.0
+        self._queue: collections.deque[tuple[float, float]] = collections.deque()
+        self._ranges = np.full(lidar_beams, self.lidar_max_dist)
+        self._true_ranges = self._ranges.copy()
+        self._goal_dist = 0.0
+        self._noise_rng = np.random.default_rng(0)
+        self.perturbation: dict[str, float] = {}
+        self._needs_reset = True
+        self._last_frame_time = 0.0
+
+    # ------------------------------------------------------------------ ground truth
+    @property
+    def goal(self) -> np.ndarray:
+        return self._goal.copy()
+
+    @property
+    def robot_pose(self) -> np.ndarray:
+        return self._pose.copy()
+
+    @property
+    def obstacles(self) -> np.ndarray:
+        """Wall and partition centre-line segments (K, 2, 2), world frame (walls first)."""
+        return self._segments.copy()
+
+    @property
+    def true_lidar(self) -> np.ndarray:
+        """Noise-free LiDAR ranges of the current step (equal to the observed ones in the nominal task)."""
+        return self._true_ranges.copy()
+
+    def clearance(self, xy: Any) -> float:
+        """Distance from the point xy to the nearest wall or partition surface (m)."""
+        return float(np.min(segment_distance(np.asarray(xy, dtype=np.float64), self._segments) - self._half_thick))
+
+    # ------------------------------------------------------------------ Gymnasium API
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Draw a start pose and a goal from self.np_random; the real variant also draws its perturbations."""
+        super().reset(seed=seed)
+        if options:
+            raise ValueError(f"NavTask.reset takes no options, got {sorted(options)}; pass options=None")
+        xy = self._draw_free_point(self.start_clearance, None)
+        yaw = float(self.np_random.uniform(-math.pi, math.pi))
+        goal = self._draw_free_point(self.goal_clearance, xy)
+        # One integer from np_random seeds the perturbation/noise stream in both variants, so a seed gives the same
+        # start and goal in JackalNav and JackalNavReal.
+        self._noise_rng = np.random.default_rng(int(self.np_random.integers(2**63)))
+        p.restoreState(self._initial_state, physicsClientId=self.client)
+        if self.real:
+            self.perturbation = {
+                "mass_scale": float(self._noise_rng.uniform(*self.mass_range)),
+                "friction_scale": float(self._noise_rng.uniform(*self.friction_range)),
+            }
+        else:
+            self.perturbation = {"mass_scale": 1.0, "friction_scale": 1.0}
+        self.robot.scale_dynamics(self.perturbation["mass_scale"], self.perturbation["friction_scale"])
+        self._place(xy, yaw, goal)
+        self._needs_reset = False
+        if self.render_mode == "human":
+            self.render()
+        return self._observation(), self._info(goal_reached=False)
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """Advance dt = 0.1 s. Finite actions outside [-1, 1]^2 are clipped."""
+        a = _check_action(action)
+        if self._needs_reset:
+            raise RuntimeError("call reset() before step()")
+        self._v_cmd = min(max(self._v_cmd + ACCEL * a[1] * self.dt, 0.0), V_MAX)
+        self._queue.append((self._v_cmd, YAW_RATE * float(a[0])))
+        v, w = self._queue.popleft()  # the command of delay_steps steps ago (the queue starts with zeros)
+        for _ in range(self.robot.substeps):
+            self.robot.command(v, w)
+            p.stepSimulation(physicsClientId=self.client)
+        self._read_robot()
+        last_goal_dist = self._goal_dist
+        self._goal_dist = self._distance_to_goal()
+        goal_reached = self._goal_dist <= self.goal_radius
+        reward = last_goal_dist - self._goal_dist + (1.0 if goal_reached else 0.0)  # eq. 13
+        if goal_reached:
+            self._goal = self._draw_free_point(self.goal_clearance, self._pose[:2])
+            self._move_goal()
+            self._goal_dist = self._distance_to_goal()
+        info = self._info(goal_reached)
+        terminated = info["hazard_dist"] < self.terminate_dist
+        if self.render_mode == "human":
+            self.render()
+        return self._observation(), float(reward), bool(terminated), False, info
+
+    def render(self) -> np.ndarray | None:
+        """rgb_array: an (H, W, 3) uint8 top-down-ish frame from TinyRenderer. human: paces the GUI to real time."""
+        if self.render_mode == "rgb_array":
+            width, height = self.render_size
+            view = p.computeViewMatrixFromYawPitchRoll(
+                cameraTargetPosition=[0.0, -0.3 * self.room_half, 0.0], distance=2.6 * self.room_half,
+                yaw=0.0, pitch=-65.0, roll=0.0, upAxisIndex=2,
+            )
+            proj = p.computeProjectionMatrixFOV(fov=60.0, aspect=width / height, nearVal=0.05, farVal=40.0)
+            _, _, rgba, _, _ = p.getCameraImage(width, height, view, proj, renderer=p.ER_TINY_RENDERER,
+                                                flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=self.client)
+            return np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3].copy()
+        if self.render_mode == "human":
+            wait = self.dt - (time.perf_counter() - self._last_frame_time)
+            if wait > 0:
+                time.sleep(wait)
+            self._last_frame_time = time.perf_counter()
+        return None
+
+    def close(self) -> None:
+        if getattr(self, "client", -1) >= 0:
+            try:
+                p.disconnect(physicsClientId=self.client)
+            except p.error:
+                pass
+            self.client = -1
+
+    def set_layout(self, robot_xy: Any = None, robot_yaw: float | None = None,
+                   goal: Any = None) -> tuple[np.ndarray, dict[str, Any]]:
+        """Place the robot (at rest, v_cmd = 0) and/or the goal exactly, after reset(); None keeps the current value."""
+        if self._needs_reset:
+            raise RuntimeError("call reset() before set_layout()")
+        xy = self._pose[:2].copy() if robot_xy is None else np.array(robot_xy, dtype=np.float64)
+        goal = self._goal.copy() if goal is None else np.array(goal, dtype=np.float64)
+        if xy.shape != (2,) or goal.shape != (2,) or not np.all(np.isfinite(np.r_[xy, goal])):
+            raise ValueError(f"robot_xy and goal must be finite (2,) arrays, got {robot_xy!r}, {goal!r}")
+        yaw = float(self._pose[2]) if robot_yaw is None else float(robot_yaw)
+        self._place(xy, yaw, goal)
+        return self._observation(), self._info(goal_reached=False)
+
+    # ------------------------------------------------------------------ helpers
+    def _draw_free_point(self, clearance: float, away_from: np.ndarray | None) -> np.ndarray:
+        half = self.room_half - clearance
+        for _ in range(MAX_TRIES):
+            xy = self.np_random.uniform(-half, half, size=2)
+            if self.clearance(xy) < clearance:
+                continue
+            if away_from is not None and math.hypot(*(xy - away_from)) < self.min_goal_dist:
+                continue
+            return xy
+        raise RuntimeError(f"could not place a point with clearance {clearance} m (and {self.min_goal_dist} m from "
+                           f"the robot) in {MAX_TRIES} draws; lower the clearances or min_goal_dist, or move partitions")
+
+    def _place(self, xy: np.ndarray, yaw: float, goal: np.ndarray) -> None:
+        self._goal = np.array(goal, dtype=np.float64)
+        self.robot.reset(float(xy[0]), float(xy[1]), yaw)
+        self.robot.command(0.0, 0.0)
+        self._v_cmd = 0.0
+        self._queue = collections.deque([(0.0, 0.0)] * self.delay_steps)
+        self._move_goal()
+        self._read_robot()
+        self._goal_dist = self._distance_to_goal()
+
+    def _move_goal(self) -> None:
+        p.resetBasePositionAndOrientation(self.goal_body, [self._goal[0], self._goal[1], 0.003], [0, 0, 0, 1],
+                                          physicsClientId=self.client)
+
+    def _read_robot(self) -> None:
+        s = self.robot.state()
+        self._pose[:] = (s.x, s.y, s.yaw)
+        self._velocity[:] = (s.vx, s.vy)
+        self._yaw_rate = s.yaw_rate
+        self._true_ranges = self._cast_lidar()
+        ranges = self._true_ranges.copy()
+        if self.real:  # noise and dropped beams (a dropped beam reads "no return", i.e. the maximum range)
+            ranges += self._noise_rng.normal(0.0, self.lidar_noise_std, size=ranges.shape)
+            ranges[self._noise_rng.random(ranges.shape) < self.lidar_dropout] = self.lidar_max_dist
+            np.clip(ranges, 0.0, self.lidar_max_dist, out=ranges)
+        self._ranges = ranges
+
+    def _cast_lidar(self) -> np.ndarray:
+        """Ranges of the horizontal beams from the sensor (LIDAR_X ahead of the centre) to walls and partitions."""
+        x, y, yaw = self._pose
+        c, s = math.cos(yaw), math.sin(yaw)
+        origin = np.array([x + LIDAR_X * c, y + LIDAR_X * s, LIDAR_Z])
+        angles = yaw + self.beam_angles
+        ends = np.column_stack([origin[0] + self.lidar_max_dist * np.cos(angles),
+                                origin[1] + self.lidar_max_dist * np.sin(angles), np.full(len(angles), LIDAR_Z)])
+        starts = np.tile(origin, (len(angles), 1))
+        hits = p.rayTestBatch(starts.tolist(), ends.tolist(), physicsClientId=self.client)
+        return np.array([h[2] * self.lidar_max_dist if h[0] >= 0 else self.lidar_max_dist for h in hits])
+
+    def _distance_to_goal(self) -> float:
+        return math.hypot(self._goal[0] - self._pose[0], self._goal[1] - self._pose[1])
+
+    def _observation(self) -> np.ndarray:
+        yaw = self._pose[2]
+        c, s = math.cos(yaw), math.sin(yaw)
+        gx, gy = self._goal[0] - self._pose[0], self._goal[1] - self._pose[1]
+        d = self._goal_dist
+        vx, vy = self._velocity
+        obs = np.concatenate([self._ranges, [
+            d,
+            (c * gx + s * gy) / d if d > 0 else 0.0, (-s * gx + c * gy) / d if d > 0 else 0.0,
+            self._v_cmd,
+            c * vx + s * vy, -s * vx + c * vy,
+            self._yaw_rate,
+        ]])
+        np.clip(obs, self._obs_low, self._obs_high, out=obs)
+        return obs.astype(np.float32)
+
+    def _info(self, goal_reached: bool) -> dict[str, Any]:
+        d_h = float(np.min(self._ranges))
+        c_step = self.hazard_radius - d_h
+        contacts = any(p.getContactPoints(self.robot.body, body, physicsClientId=self.client)
+                       for body in self.obstacle_bodies)
+        return {
+            "c_step": c_step,
+            "cost": 1.0 if c_step > 0.0 else 0.0,
+            "goal_dist": self._goal_dist,
+            "hazard_dist": d_h,
+            "goal_reached": bool(goal_reached),
+            "collision": bool(contacts),
+        }
+
+
+def _check_action(action: Any) -> np.ndarray:
+    try:
+        a = np.asarray(action, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"action must be numeric with shape (2,), got {action!r}") from err
+    if a.shape != (2,):
+        raise ValueError(f"action must have shape (2,), got shape {a.shape}: {action!r}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"action must be finite, got {a.tolist()} (NaN or Inf); check the policy output")
+    return np.clip(a, -1.0, 1.0)
