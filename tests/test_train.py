@@ -18,6 +18,12 @@ from sgpo_diff import config as cfgmod
 from sgpo_diff.train import COLUMNS, main, train
 
 PY = sys.executable
+try:
+    import tensorboard  # noqa: F401  (torch.utils.tensorboard needs it)
+
+    HAVE_TB = True
+except ImportError:
+    HAVE_TB = False
 TIME_COLUMNS = {"wall_time", "steps_per_s", "rollout_s", "update_s"}
 
 
@@ -71,7 +77,7 @@ def test_quick_learning_on_tiny_task_improves_return(tmp_path, algo):
 
 
 def _cfg(tmp_path, name, algo="cpo", epochs=4, **extra):
-    sets = {"num_envs": 2, "steps_per_epoch": 600, "total_steps": epochs * 600, "tensorboard": True,
+    sets = {"num_envs": 2, "steps_per_epoch": 600, "total_steps": epochs * 600, "tensorboard": HAVE_TB,
             "progress_bar": False, "logdir": str(tmp_path), "run_name": name,
             "env_kwargs": {"max_episode_steps": 250}, **extra}
     return cfgmod.resolve(algo, "envs_bullet/PointGoal-v0", sets=sets)
@@ -101,6 +107,7 @@ def test_resume_equals_uninterrupted(tmp_path, algo):
 
 
 def test_run_directory_outputs(tmp_path):
+    pytest.importorskip("tensorboard", reason="the TensorBoard event files need the tensorboard package")
     cfg = _cfg(tmp_path, "out", "trpo", epochs=2, checkpoint_every=1)
     train(cfg, tmp_path / "out")
     run = tmp_path / "out"
