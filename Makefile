@@ -16,9 +16,9 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -e ".[dev]"
 	touch $(STAMP)
 
-# Until the training stack lands, `make train` runs the safeguard demo benchmark.
+# The default training run (python -m sgpo_diff.train with no arguments), ending with a printed summary.
 train: $(STAMP)
-	$(PY) -m sgpo_diff.bench safeguard
+	$(PY) -m sgpo_diff.train
 
 test: $(STAMP)
 	$(PY) -m pytest -q tests

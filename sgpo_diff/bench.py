@@ -1,4 +1,4 @@
-"""Benchmarks: ``python -m sgpo_diff.bench {safeguard,envs,all}``.
+"""Benchmarks: ``python -m sgpo_diff.bench {safeguard,envs,train,all}``.
 
 Speed is measured here, never asserted in tests. Each figure is the best (minimum) over repeats of the wall
 time per action, as ``timeit`` recommends: other processes on the machine only ever add time.
@@ -141,7 +141,13 @@ def bench_envs(quick: bool = False) -> str:
     return benchmark.run(seconds=0.5 if quick else 2.0)
 
 
-BENCHES = {"safeguard": bench_safeguard, "envs": bench_envs}
+def bench_train(quick: bool = False) -> str:
+    from sgpo_diff import bench_train
+
+    return bench_train.run(quick=quick)
+
+
+BENCHES = {"safeguard": bench_safeguard, "envs": bench_envs, "train": bench_train}
 
 
 def main(argv: list[str] | None = None) -> None:

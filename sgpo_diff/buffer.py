@@ -91,7 +91,7 @@ class Batch:
     cost_adv: torch.Tensor
     ret: torch.Tensor
     cost_ret: torch.Tensor
-    jc: float          # J_C estimate of the current policy (see costs.py and docs/training.md)
+    jc: float          # J_C estimate of the current policy (see costs.py and the README)
     cost_limit: float  # D = d / (1 - gamma)
     gamma: float
 

@@ -49,14 +49,22 @@ class Agent:
     gen: torch.Generator
 
 
-def build_agent(cfg: TrainConfig, obs_dim: int, act_dim: int) -> Agent:
+def build_agent(cfg: TrainConfig, obs_dim: int, act_space) -> Agent:
+    """Networks, optimisers and the update rule; ``act_space`` is the env's (single) action Box.
+
+    An update rule may also provide, and the loop then uses:
+    ``corrector`` (the rollout's a -> a* step, e.g. SGPO's safeguard), ``fit_models(buf) -> stats`` (auxiliary
+    models fitted on the epoch's data after the policy update, e.g. the look-ahead networks, Algorithm 2 line
+    12) and ``columns`` (extra progress.csv columns it reports in its stats).
+    """
     torch.manual_seed(cfg.seed)
-    hidden = tuple(cfg.hidden)
+    hidden, act_dim = tuple(cfg.hidden), act_space.shape[0]
     policy = GaussianPolicy(obs_dim, act_dim, hidden, cfg.log_std_init)
     vf, vcf = ValueNet(obs_dim, hidden), ValueNet(obs_dim, hidden)
     gen = torch.Generator().manual_seed(cfg.seed)
+    algo = ALGOS[cfg.algo](policy, cfg, gen, act_space)
     return Agent(policy, vf, vcf, ObsNormalizer(obs_dim), torch.optim.Adam(vf.parameters(), lr=cfg.critic_lr),
-                 torch.optim.Adam(vcf.parameters(), lr=cfg.critic_lr), ALGOS[cfg.algo](policy, cfg, gen), gen)
+                 torch.optim.Adam(vcf.parameters(), lr=cfg.critic_lr), algo, gen)
 
 
 def value_fn(net: ValueNet):
@@ -102,8 +110,8 @@ def load_checkpoint(path: Path, agent: Agent, collector: Collector) -> dict:
 class Logger:
     """progress.csv (one row per epoch, fixed columns) and, optionally, TensorBoard scalars under tb/."""
 
-    def __init__(self, run_dir: Path, tensorboard: bool, resume_epoch: int | None):
-        self.path = run_dir / "progress.csv"
+    def __init__(self, run_dir: Path, tensorboard: bool, resume_epoch: int | None, columns: list[str]):
+        self.path, self.columns = run_dir / "progress.csv", columns
         if resume_epoch is not None and self.path.exists():  # drop rows written after the checkpoint
             with self.path.open() as f:
                 rows = [r for r in csv.DictReader(f) if int(r["epoch"]) <= resume_epoch]
@@ -119,13 +127,13 @@ class Logger:
 
     def _write_rows(self, rows: list[dict]) -> None:
         with self.path.open("w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=COLUMNS)
+            w = csv.DictWriter(f, fieldnames=self.columns)
             w.writeheader()
             w.writerows(rows)
 
     def log(self, row: dict) -> None:
         with self.path.open("a", newline="") as f:
-            csv.DictWriter(f, fieldnames=COLUMNS).writerow(row)
+            csv.DictWriter(f, fieldnames=self.columns).writerow(row)
         if self.tb is not None:
             for k, v in row.items():
                 if k not in ("epoch", "total_steps") and isinstance(v, (int, float)) and math.isfinite(v):
@@ -175,14 +183,16 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False) -> dict:
 
     envs = make_vector_env(cfg.env, cfg.num_envs, cfg.vector, cfg.env_kwargs)
     obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
-    agent = build_agent(cfg, obs_dim, act_dim)
-    collector = Collector(envs, agent.policy, agent.normalizer, cfg.seed, cfg.gamma, cfg.cost_K, agent.gen)
+    agent = build_agent(cfg, obs_dim, envs.single_action_space)
+    collector = Collector(envs, agent.policy, agent.normalizer, cfg.seed, cfg.gamma, cfg.cost_K, agent.gen,
+                          corrector=getattr(agent.algo, "corrector", None))
+    extra_columns = list(getattr(agent.algo, "columns", ()))
     counters = {"epoch": 0, "total_steps": 0, "wall_time": 0.0}
     if resume:
         counters = load_checkpoint(ckpt, agent, collector)
     else:
         collector.start()
-    logger = Logger(run_dir, cfg.tensorboard, counters["epoch"] if resume else None)
+    logger = Logger(run_dir, cfg.tensorboard, counters["epoch"] if resume else None, COLUMNS + extra_columns)
     D = cost_limit(cfg.cost_limit_per_step, cfg.gamma)
     buf = RolloutBuffer(cfg.steps_per_env, cfg.num_envs, obs_dim, act_dim)
     bar = None
@@ -214,6 +224,8 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False) -> dict:
                     batch.logp = agent.policy.log_prob(batch.obs, batch.act)
                 # 3. policy update (eq. 11 for CPO), then the critics on the GAE returns
                 stats = agent.algo.update(batch)
+                if hasattr(agent.algo, "fit_models"):  # e.g. SGPO's look-ahead networks (Algorithm 2, line 12)
+                    stats.update(agent.algo.fit_models(buf))
                 vloss = fit_critic(agent.vf, agent.vf_opt, batch.obs, batch.ret, cfg.critic_epochs,
                                    cfg.critic_minibatches, agent.gen)
                 cvloss = fit_critic(agent.vcf, agent.vcf_opt, batch.obs, batch.cost_ret, cfg.critic_epochs,
@@ -232,6 +244,7 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False) -> dict:
                     "cv_per_step": float(buf.cv.mean()), "value_loss": vloss, "cost_value_loss": cvloss,
                     "backtracks": stats.get("backtracks", math.nan), "lagrange": stats.get("lagrange", math.nan),
                     "rollout_s": t1 - t0, "update_s": t2 - t1,
+                    **{k: stats.get(k, math.nan) for k in extra_columns},
                 }
                 logger.log(last_row)
                 save_checkpoint(ckpt, agent, collector, counters)
@@ -265,7 +278,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(
         prog="python -m sgpo_diff.train", description=__doc__.split("\n\n")[0],
         epilog="Config keys (for --config files and --set): " + ", ".join(cfgmod.FIELDS) +
-        ". See docs/training.md.")
+        ". See the README, section Training.")
     p.add_argument("--algo", choices=cfgmod.ALGO_NAMES, help="update rule (default: cpo)")
     p.add_argument("--env", help="gymnasium env ID (default: envs_bullet/PointGoal-v0)")
     p.add_argument("--total-steps", type=int, help="env steps to train for, rounded up to whole epochs")

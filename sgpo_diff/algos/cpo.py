@@ -29,7 +29,7 @@ from sgpo_diff.nn import GaussianPolicy, gaussian_kl
 
 
 class CPO:
-    def __init__(self, policy: GaussianPolicy, cfg, generator: torch.Generator):
+    def __init__(self, policy: GaussianPolicy, cfg, generator: torch.Generator, action_space=None):
         self.policy, self.cfg = policy, cfg
 
     def update(self, batch: Batch) -> dict[str, float]:

@@ -43,7 +43,7 @@ def ppo_epochs(policy: GaussianPolicy, opt: torch.optim.Optimizer, batch: Batch,
 class PPO:
     """Plain PPO on the reward (costs are logged, not used)."""
 
-    def __init__(self, policy: GaussianPolicy, cfg, generator: torch.Generator):
+    def __init__(self, policy: GaussianPolicy, cfg, generator: torch.Generator, action_space=None):
         self.policy, self.cfg, self.gen = policy, cfg, generator
         self.opt = torch.optim.Adam(policy.parameters(), lr=cfg.pi_lr)
 

@@ -11,7 +11,7 @@ from sgpo_diff.nn import GaussianPolicy
 
 
 class PPOLag:
-    def __init__(self, policy: GaussianPolicy, cfg, generator: torch.Generator):
+    def __init__(self, policy: GaussianPolicy, cfg, generator: torch.Generator, action_space=None):
         self.policy, self.cfg, self.gen = policy, cfg, generator
         self.opt = torch.optim.Adam(policy.parameters(), lr=cfg.pi_lr)
         self.lagrange = float(cfg.lambda_init)

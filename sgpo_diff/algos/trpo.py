@@ -13,7 +13,7 @@ from sgpo_diff.nn import GaussianPolicy, gaussian_kl
 
 
 class TRPO:
-    def __init__(self, policy: GaussianPolicy, cfg, generator: torch.Generator):
+    def __init__(self, policy: GaussianPolicy, cfg, generator: torch.Generator, action_space=None):
         self.policy, self.cfg = policy, cfg
 
     def update(self, batch: Batch) -> dict[str, float]:
