@@ -91,6 +91,7 @@ class Batch:
     cost_adv: torch.Tensor
     ret: torch.Tensor
     cost_ret: torch.Tensor
+    c_step: torch.Tensor  # c_step(s_t), for SGPO's safeguard rows
     jc: float          # J_C estimate of the current policy (see costs.py and the README)
     cost_limit: float  # D = d / (1 - gamma)
     gamma: float
@@ -112,5 +113,6 @@ def make_batch(buf: RolloutBuffer, value_fn, cost_value_fn, gamma: float, lam: f
         return torch.as_tensor(x.reshape(buf.T * buf.N, *shape), dtype=torch.float32)
 
     return Batch(obs=t(buf.obs, buf.obs_dim), act=t(buf.act, buf.act_dim), act_exec=t(buf.act_exec, buf.act_dim),
-                 logp=t(buf.logp), adv=t(adv), cost_adv=t(cadv), ret=t(ret), cost_ret=t(cret), jc=jc,
+                 logp=t(buf.logp), adv=t(adv), cost_adv=t(cadv), ret=t(ret), cost_ret=t(cret),
+                 c_step=t(buf.c_step), jc=jc,
                  cost_limit=cost_limit, gamma=gamma)

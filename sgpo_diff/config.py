@@ -16,9 +16,9 @@ from typing import Any
 
 import yaml
 
-ALGO_NAMES = ("cpo", "trpo", "ppo", "ppo-lag")
+ALGO_NAMES = ("sgpo", "sl", "cpo", "trpo", "ppo", "ppo-lag", "rrl")
 CHOICES = {"algo": ALGO_NAMES, "vector": ("sync", "async"), "jc_estimator": ("rate", "episode"),
-           "cpo_dual": ("casadi", "closed_form")}
+           "cpo_dual": ("casadi", "closed_form"), "guide_grad": ("detach", "through")}
 
 
 class ConfigError(ValueError):
@@ -28,7 +28,7 @@ class ConfigError(ValueError):
 @dataclass
 class TrainConfig:
     # run
-    algo: str = "cpo"
+    algo: str = "sgpo"
     env: str = "envs_bullet/PointGoal-v0"
     env_kwargs: dict = field(default_factory=dict)
     seed: int = 0
@@ -73,6 +73,27 @@ class TrainConfig:
     backtrack_coef: float = 0.8
     max_backtracks: int = 15
     cpo_dual: str = "casadi"
+    # SGPO, SL: the safeguard (eq. 6-8), look-ahead networks (eq. 7, 12) and guide loss (eq. 10-11)
+    horizons: list = field(default_factory=lambda: [1, 6, 11, 16, 21])  # M, nearest first
+    d_step: float = -0.1           # step-wise limit (section V-B: -0.1 in simulation, -0.2 for the Jackal)
+    d_step_sigma: float = 0.0      # > 0: d_step = -d_step_sigma * Phi^-1(1 - d_step_eps) instead (eq. 6)
+    d_step_eps: float = 0.05
+    eta: float = 0.1               # guide-loss weight (eq. 11)
+    guide_grad: str = "detach"     # detach: a* a fixed target; through: gradient through the projection
+    lookahead_hidden: list = field(default_factory=lambda: [64, 64])
+    lookahead_lr: float = 1e-3
+    lookahead_iters: int = 300     # Adam minibatch steps per epoch on the epoch's data
+    lookahead_batch: int = 1024
+    lookahead_holdout: float = 0.1  # fraction of the epoch held out for the logged L1 error per horizon
+    # RRL: Recovery RL (Thananjeyan et al. 2021), model-free recovery; see algos/rrl.py
+    rrl_gamma_risk: float = 0.9    # discount of the safety critic Q_risk
+    rrl_eps_risk: float = 0.3      # switch to the recovery policy when Q_risk(s, a_task) > eps_risk
+    rrl_lr: float = 3e-4           # Adam, Q_risk and pi_rec
+    rrl_updates: int = 100         # minibatch steps per epoch
+    rrl_batch: int = 512
+    rrl_replay_size: int = 100_000  # FIFO replay of executed transitions
+    rrl_tau: float = 0.02          # Polyak averaging of the target critics
+    rrl_rec_noise: float = 0.1     # std of the Gaussian exploration noise on recovery actions
 
     @property
     def steps_per_env(self) -> int:
@@ -114,8 +135,12 @@ def check_value(key: str, value: Any, where: str) -> Any:
                           f"({type(value).__name__})")
     if key in CHOICES and value not in CHOICES[key]:
         raise ConfigError(f"config key {key!r} in {where} must be one of {', '.join(CHOICES[key])}, got {value!r}")
-    if key == "hidden" and not (value and all(isinstance(h, int) and h > 0 for h in value)):
-        raise ConfigError(f"config key 'hidden' in {where} must be a non-empty list of positive ints, got {value!r}")
+    if key in ("hidden", "lookahead_hidden") and not (value and all(isinstance(h, int) and h > 0 for h in value)):
+        raise ConfigError(f"config key {key!r} in {where} must be a non-empty list of positive ints, got {value!r}")
+    if key == "horizons" and not (value and all(isinstance(i, int) and not isinstance(i, bool) and i >= 1 for i in value)
+                                  and list(value) == sorted(set(value))):
+        raise ConfigError(f"config key 'horizons' in {where} must be a non-empty increasing list of ints >= 1 "
+                          f"(the look-ahead set M, nearest first, e.g. [1, 6, 11, 16, 21]), got {value!r}")
     return value
 
 
@@ -189,11 +214,25 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     if not 0 <= cfg.gamma < 1 or not 0 <= cfg.lam <= 1 or not 0 <= cfg.cost_lam <= 1:
         raise ConfigError(f"need 0 <= gamma < 1 and lam, cost_lam in [0, 1]; got gamma={cfg.gamma}, "
                           f"lam={cfg.lam}, cost_lam={cfg.cost_lam}")
+    if cfg.lookahead_iters <= 0 or cfg.lookahead_batch <= 0 or cfg.lookahead_lr <= 0 or cfg.eta < 0:
+        raise ConfigError("need lookahead_iters, lookahead_batch, lookahead_lr > 0 and eta >= 0; got "
+                          f"{cfg.lookahead_iters}, {cfg.lookahead_batch}, {cfg.lookahead_lr}, {cfg.eta}")
+    if not 0 <= cfg.lookahead_holdout < 1 or cfg.d_step_sigma < 0 or not 0 < cfg.d_step_eps < 1:
+        raise ConfigError("need 0 <= lookahead_holdout < 1, d_step_sigma >= 0 and 0 < d_step_eps < 1; got "
+                          f"{cfg.lookahead_holdout}, {cfg.d_step_sigma}, {cfg.d_step_eps}")
     if not 0 < cfg.backtrack_coef < 1:
         raise ConfigError(f"config key 'backtrack_coef' must be in (0, 1), got {cfg.backtrack_coef}")
     if cfg.steps_per_epoch % cfg.num_envs:
         raise ConfigError(f"steps_per_epoch={cfg.steps_per_epoch} must be a multiple of num_envs={cfg.num_envs} "
                           f"(each env runs steps_per_epoch / num_envs steps per epoch)")
+    for k in ("rrl_updates", "rrl_batch", "rrl_replay_size", "rrl_lr"):  # RRL
+        if getattr(cfg, k) <= 0:
+            raise ConfigError(f"config key {k!r} must be > 0, got {getattr(cfg, k)}")
+    if not (0 <= cfg.rrl_gamma_risk < 1 and 0 < cfg.rrl_eps_risk < 1 and 0 < cfg.rrl_tau <= 1
+            and cfg.rrl_rec_noise >= 0):
+        raise ConfigError("need 0 <= rrl_gamma_risk < 1, 0 < rrl_eps_risk < 1, 0 < rrl_tau <= 1 and "
+                          f"rrl_rec_noise >= 0; got {cfg.rrl_gamma_risk}, {cfg.rrl_eps_risk}, {cfg.rrl_tau}, "
+                          f"{cfg.rrl_rec_noise}")
     check_env_id(cfg.env)
     return cfg
 

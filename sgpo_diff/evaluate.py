@@ -27,7 +27,8 @@ from sgpo_diff.costs import score
 from sgpo_diff.nn import GaussianPolicy, ObsNormalizer
 
 
-def load_policy(run_dir: Path) -> tuple[cfgmod.TrainConfig, GaussianPolicy, ObsNormalizer]:
+def load_policy(run_dir: Path) -> tuple[cfgmod.TrainConfig, GaussianPolicy, ObsNormalizer, dict]:
+    """The run's config, policy and normaliser from checkpoints/last.pt, and the update rule's saved state."""
     ckpt = run_dir / "checkpoints" / "last.pt"
     if not (run_dir / "config.yaml").exists() or not ckpt.exists():
         raise ConfigError(f"{run_dir} has no config.yaml and checkpoints/last.pt; give a run directory written by "
@@ -40,7 +41,7 @@ def load_policy(run_dir: Path) -> tuple[cfgmod.TrainConfig, GaussianPolicy, ObsN
     policy.load_state_dict(state["policy"])
     norm = ObsNormalizer(obs_dim)
     norm.load_state_dict(state["normalizer"])
-    return cfg, policy, norm
+    return cfg, policy, norm, state["algo"]
 
 
 def write_video(frames: list[np.ndarray], path: Path, fps: int = 50) -> str:
@@ -68,25 +69,37 @@ def write_video(frames: list[np.ndarray], path: Path, fps: int = 50) -> str:
 
 
 def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = False, seed: int = 1_000_000,
-             video: str | Path | None = None) -> dict:
-    """Mean/std of return, CV and score over ``episodes`` episodes of the run's last checkpoint."""
+             video: str | Path | None = None, safeguard: bool = True, env_id: str | None = None) -> dict:
+    """Mean/std of return, CV and score over ``episodes`` episodes of the run's last checkpoint.
+
+    SGPO and SL runs act through their safeguard (the trained look-ahead networks) unless ``safeguard=False``.
+    ``env_id`` evaluates in another env than the run's (e.g. JackalNavReal-v0 for a JackalNav-v0 run).
+    """
     import envs_bullet  # noqa: F401
 
     run_dir = Path(run_dir)
-    cfg, policy, norm = load_policy(run_dir)
-    env = gym.make(cfg.env, render_mode="rgb_array" if video else None, **cfg.env_kwargs)
+    cfg, policy, norm, algo_state = load_policy(run_dir)
+    env = gym.make(env_id or cfg.env, render_mode="rgb_array" if video else None, **cfg.env_kwargs)
+    guard = None
+    if safeguard and cfg.algo in ("sgpo", "sl"):
+        from sgpo_diff.algos.sgpo import safeguard_from_state
+
+        guard = safeguard_from_state(cfg, algo_state, policy, env.action_space)
     gen = torch.Generator().manual_seed(seed)
     low, high = env.action_space.low, env.action_space.high
     rets, cvs, scores, frames = [], [], [], []
     for ep in range(episodes):
-        obs, _ = env.reset(seed=seed + ep)
+        obs, info = env.reset(seed=seed + ep)
         ret = cv = 0.0
         done = False
         while not done:
             with torch.no_grad():
                 o = norm.normalize(obs[None])
                 a = policy(o)[0] if deterministic else policy.sample(o, gen)
-            obs, r, term, trunc, info = env.step(np.clip(a[0].numpy(), low, high))
+            act = np.clip(a[0].numpy(), low, high)
+            if guard is not None:  # Algorithm 1 on the evaluation state
+                act = guard(o, a.numpy(), np.array([info["c_step"]]))[0]
+            obs, r, term, trunc, info = env.step(act)
             ret, cv, done = ret + r, cv + info["cost"], term or trunc
             if video and ep == 0:
                 frames.append(env.render())
@@ -94,7 +107,8 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
         cvs.append(cv)
         scores.append(score(ret, cv))
     env.close()
-    out = {"run_dir": str(run_dir), "env": cfg.env, "episodes": episodes, "deterministic": deterministic,
+    out = {"run_dir": str(run_dir), "env": env_id or cfg.env, "episodes": episodes, "deterministic": deterministic,
+           "safeguard": guard is not None, **(guard.pop_stats() if guard is not None else {}),
            "return_mean": float(np.mean(rets)), "return_std": float(np.std(rets)), "cv_mean": float(np.mean(cvs)),
            "cv_std": float(np.std(cvs)), "score_mean": float(np.mean(scores)), "score_std": float(np.std(scores))}
     if video:
@@ -110,11 +124,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=1_000_000, help="episode i is reset with seed + i")
     p.add_argument("--video", metavar="OUT", help="record the first episode (.mp4 needs ffmpeg; .gif always works)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--no-safeguard", action="store_true", help="SGPO/SL runs: act without the safeguard")
+    p.add_argument("--env", help="evaluate in this env ID instead of the run's (same observation/action spaces)")
     a = p.parse_args(argv)
     if a.episodes <= 0:
         p.error("--episodes must be > 0")
     try:
-        res = evaluate(a.run_dir, a.episodes, a.deterministic, a.seed, a.video)
+        res = evaluate(a.run_dir, a.episodes, a.deterministic, a.seed, a.video, not a.no_safeguard, a.env)
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -122,6 +138,8 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(res, indent=2))
     else:
         mode = "deterministic" if a.deterministic else "stochastic"
+        if res["safeguard"]:
+            mode += f", through the safeguard: {res['sg_intervention']:.1%} of actions corrected"
         print(f"{res['env']}, {res['episodes']} episodes ({mode}): return {res['return_mean']:.2f} ± "
               f"{res['return_std']:.2f}, CV {res['cv_mean']:.1f} ± {res['cv_std']:.1f}, score "
               f"{res['score_mean']:.3f} ± {res['score_std']:.3f}")

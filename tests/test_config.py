@@ -15,7 +15,7 @@ PY = sys.executable
 
 def test_defaults_and_every_algo_yaml_resolve():
     cfg = cfgmod.resolve()
-    assert (cfg.algo, cfg.env, cfg.seed) == ("cpo", "envs_bullet/PointGoal-v0", 0)
+    assert (cfg.algo, cfg.env, cfg.seed) == ("sgpo", "envs_bullet/PointGoal-v0", 0)
     for algo in cfgmod.ALGO_NAMES:
         assert cfgmod.resolve(algo).algo == algo
         cfgmod.algo_defaults(algo)  # the packaged YAML exists and parses

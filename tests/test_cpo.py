@@ -172,7 +172,8 @@ def test_cpo_update_keeps_kl_in_trust_region_and_moves():
         adv = torch.randn(256, generator=gen)
         cadv = torch.randn(256, generator=gen)
         batch = Batch(obs=obs, act=act, act_exec=act, logp=logp, adv=(adv - adv.mean()) / adv.std(),
-                      cost_adv=cadv - cadv.mean(), ret=adv, cost_ret=cadv, jc=2.5 + 0.05 * c_sign, cost_limit=2.5,
+                      cost_adv=cadv - cadv.mean(), ret=adv, cost_ret=cadv, c_step=torch.zeros(256),
+                      jc=2.5 + 0.05 * c_sign, cost_limit=2.5,
                       gamma=0.99)
         cfg = SimpleNamespace(delta=0.01, damping=0.1, cg_iters=10, backtrack_coef=0.8, max_backtracks=15,
                               cpo_dual="casadi")

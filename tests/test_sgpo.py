@@ -10,6 +10,7 @@ import torch
 
 from sgpo_diff.algos.sgpo import LookaheadSafeguard, guide_loss
 from sgpo_diff.lookahead import LookaheadNet
+from sgpo_diff.nn import GaussianPolicy
 
 
 class ConstantPolicy(torch.nn.Module):
@@ -97,3 +98,85 @@ def test_untrained_safeguard_changes_nothing():
     stats = sg.pop_stats()
     assert stats["sg_intervention"] == 0.0 and stats["sg_correction"] == pytest.approx(0.0)
     assert stats["sg_kept_rows"] == pytest.approx(np.mean(np.where(c_step <= -0.1, 5, 0)))
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The update rule and the command lines
+
+
+def tiny_sets(tmp_path, name, epochs, **extra):
+    return {"num_envs": 2, "steps_per_epoch": 600, "total_steps": epochs * 600, "tensorboard": False,
+            "progress_bar": False, "logdir": str(tmp_path), "run_name": name, "lookahead_iters": 50,
+            "env_kwargs": {"max_episode_steps": 300}, **extra}
+
+
+def test_sgpo_without_guide_loss_takes_the_cpo_step():
+    """eta = 0 leaves exactly CPO's update; eta > 0 changes it (the guide term is in the objective, eq. 11)."""
+    import gymnasium as gym
+
+    from sgpo_diff import config as cfgmod
+    from sgpo_diff.algos.cpo import CPO
+    from sgpo_diff.algos.sgpo import SGPO
+    from sgpo_diff.buffer import Batch
+
+    gen = torch.Generator().manual_seed(0)
+    n = 512
+    obs = torch.randn(n, 24, generator=gen)
+    act = torch.randn(n, 2, generator=gen)
+    batch = Batch(obs=obs, act=act, act_exec=act.clamp(-0.5, 0.5), logp=torch.zeros(n), adv=torch.randn(n, generator=gen),
+                  cost_adv=torch.randn(n, generator=gen) * 0.1, ret=torch.zeros(n), cost_ret=torch.zeros(n),
+                  c_step=torch.full((n,), -0.5), jc=1.0, cost_limit=2.5, gamma=0.99)
+    space = gym.spaces.Box(-1.0, 1.0, (2,))
+    params = {}
+    for name, eta in (("cpo", None), ("eta0", 0.0), ("eta", 1.0)):
+        torch.manual_seed(0)
+        pol = GaussianPolicy(24, 2)
+        with torch.no_grad():
+            batch.logp = pol.log_prob(obs, act)
+        if eta is None:
+            CPO(pol, cfgmod.resolve("cpo"), gen).update(batch)
+        else:
+            cfg = cfgmod.resolve("sgpo", sets={"eta": eta})
+            stats = SGPO(pol, cfg, gen, space).update(batch)
+            assert stats["guide_loss"] > 0
+        params[name] = torch.nn.utils.parameters_to_vector(pol.parameters()).detach()
+    assert torch.equal(params["cpo"], params["eta0"])
+    assert (params["eta"] - params["cpo"]).abs().max() > 1e-6
+
+
+def test_d_step_from_sigma_and_eps():
+    from scipy.stats import norm
+
+    from sgpo_diff import config as cfgmod
+    from sgpo_diff.algos.sgpo import resolve_d_step
+
+    assert resolve_d_step(cfgmod.resolve("sgpo")) == -0.1
+    cfg = cfgmod.resolve("sgpo", sets={"d_step_sigma": 0.05, "d_step_eps": 0.02})
+    assert resolve_d_step(cfg) == pytest.approx(-0.05 * norm.ppf(0.98))
+    assert cfgmod.resolve("sgpo", "envs_bullet/JackalNav-v0").d_step == -0.2
+    sl = cfgmod.resolve("sl")
+    assert (sl.horizons, sl.eta) == ([1], 0.0)
+    with pytest.raises(cfgmod.ConfigError, match="horizons.*increasing"):
+        cfgmod.resolve("sgpo", sets={"horizons": [6, 1]})
+
+
+@pytest.mark.parametrize("algo,extra", [("sl", {}), ("sgpo", {"guide_grad": "through"})])
+def test_two_epoch_cli_runs_resume_and_evaluate(tmp_path, algo, extra):
+    from sgpo_diff.evaluate import evaluate
+    from sgpo_diff.train import main
+    from sgpo_diff.viz import read_progress
+
+    sets = tiny_sets(tmp_path, algo, 1, **extra)
+    args = ["--algo", algo] + [x for k, v in sets.items() for x in ("--set", f"{k}={v}")]
+    assert main(args) == 0
+    run = tmp_path / algo
+    assert main(["--resume", str(run), "--total-steps", "1200"]) == 0
+    rows = read_progress(run)
+    assert list(rows["epoch"]) == [1, 2]
+    horizons = [1] if algo == "sl" else [1, 6, 11, 16, 21]
+    for col in ["sg_intervention", "sg_correction", "sg_kept_rows", "guide_loss"] + [f"lookahead_l1_{i}" for i in horizons]:
+        assert np.isfinite(rows[col]).all(), col
+    assert (rows["sg_kept_rows"] <= len(horizons)).all()
+    with_sg = evaluate(run, episodes=1, seed=5)
+    without = evaluate(run, episodes=1, seed=5, safeguard=False)
+    assert with_sg["safeguard"] and not without["safeguard"] and "sg_intervention" in with_sg

@@ -83,7 +83,7 @@ def _cfg(tmp_path, name, algo="cpo", epochs=4, **extra):
     return cfgmod.resolve(algo, "envs_bullet/PointGoal-v0", sets=sets)
 
 
-@pytest.mark.parametrize("algo", ["cpo", "ppo-lag"])
+@pytest.mark.parametrize("algo", ["cpo", "ppo-lag", "sgpo"])
 def test_resume_equals_uninterrupted(tmp_path, algo):
     full = _cfg(tmp_path, "full", algo)
     train(full, tmp_path / "full")
@@ -94,8 +94,9 @@ def test_resume_equals_uninterrupted(tmp_path, algo):
     assert s["epochs"] == 4
     a, b = read_progress(tmp_path / "full"), read_progress(tmp_path / "part")
     assert [r["epoch"] for r in b] == ["1", "2", "3", "4"]
+    assert list(a[0]) == list(b[0])
     for ra, rb in zip(a, b):
-        for k in COLUMNS:
+        for k in ra:  # every column, the update rule's own (e.g. SGPO's safeguard statistics) included
             if k not in TIME_COLUMNS:
                 assert ra[k] == rb[k], (k, ra[k], rb[k])
     ca = torch.load(tmp_path / "full/checkpoints/last.pt", weights_only=False)
@@ -103,6 +104,9 @@ def test_resume_equals_uninterrupted(tmp_path, algo):
     for net in ("policy", "vf", "vcf", "normalizer"):
         for k in ca[net]:
             assert torch.equal(ca[net][k], cb[net][k]), (net, k)
+    if algo == "sgpo":
+        for k, v in ca["algo"]["lookahead"].items():
+            assert torch.equal(v, cb["algo"]["lookahead"][k]), k
     assert ca["counters"]["total_steps"] == cb["counters"]["total_steps"] == 2400
 
 

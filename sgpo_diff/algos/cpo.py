@@ -13,6 +13,8 @@ otherwise the policy is left unchanged.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 
 from sgpo_diff.buffer import Batch
@@ -32,8 +34,11 @@ class CPO:
     def __init__(self, policy: GaussianPolicy, cfg, generator: torch.Generator, action_space=None):
         self.policy, self.cfg = policy, cfg
 
-    def update(self, batch: Batch) -> dict[str, float]:
+    def update(self, batch: Batch, extra_objective: Callable[[], torch.Tensor] | None = None) -> dict[str, float]:
+        """One CPO step. ``extra_objective()`` (a differentiable scalar of the current policy, e.g. SGPO's
+        -eta * L_guide, eq. 11) is added to the reward surrogate in the linearised objective and the line search."""
         pol, cfg = self.policy, self.cfg
+        extra = extra_objective or (lambda: torch.zeros(()))
         with torch.no_grad():
             mu_old, ls_old = pol(batch.obs)
 
@@ -45,7 +50,8 @@ class CPO:
             return (ratio * batch.adv).mean(), (ratio * batch.cost_adv).mean() / (1.0 - batch.gamma)
 
         rew_surr, cost_surr = surrogates()
-        g = flat_grad(rew_surr, pol, retain_graph=True)
+        extra_old = extra()
+        g = flat_grad(rew_surr + extra_old, pol, retain_graph=True)
         b = flat_grad(cost_surr, pol)
         fvp = fisher_vector_product(kl, pol, cfg.damping)
         Hinv_g = conjugate_gradient(fvp, g, cfg.cg_iters)
@@ -54,13 +60,14 @@ class CPO:
         c = batch.jc - batch.cost_limit
         step = cpo_step(q, r, s, c, cfg.delta, method=cfg.cpo_dual)
         x = step.alpha * Hinv_g + step.beta * Hinv_b
-        rew_old, cost_old = float(rew_surr.detach()), float(cost_surr.detach())
+        rew_old, cost_old = float(rew_surr.detach() + extra_old.detach()), float(cost_surr.detach())
         need_improvement = c <= 0 and step.case != "recovery"
 
         def accept() -> tuple[bool, dict]:
             with torch.no_grad():
                 k = float(kl())
                 rs, cs = (float(v) for v in surrogates())
+                rs += float(extra())
             ok = k <= cfg.delta and cs - cost_old <= max(-c, 0.0) and (rs >= rew_old or not need_improvement)
             return ok, {"kl": k}
 

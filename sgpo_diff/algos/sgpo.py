@@ -22,7 +22,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from sgpo_diff.lookahead import LookaheadNet
+from sgpo_diff.algos.cpo import CPO
+from sgpo_diff.buffer import Batch, RolloutBuffer
+from sgpo_diff.costs import d_step_from_sigma_eps
+from sgpo_diff.lookahead import LookaheadNet, fit_lookahead, lookahead_targets
 from sgpo_diff.nn import GaussianPolicy, gaussian_log_prob
 from sgpo_diff.safeguard import project, safeguard_rows
 
@@ -102,3 +105,70 @@ def guide_loss(
     else:
         raise ValueError(f"unknown guide_grad {mode!r}; choose 'detach' or 'through'")
     return -gaussian_log_prob(mu, log_std, target).mean()
+
+
+def resolve_d_step(cfg) -> float:
+    """``cfg.d_step``, or -sigma * Phi^-1(1 - eps) (eq. 6) when ``cfg.d_step_sigma > 0``."""
+    if cfg.d_step_sigma > 0:
+        return d_step_from_sigma_eps(cfg.d_step_sigma, cfg.d_step_eps)
+    return float(cfg.d_step)
+
+
+def safeguard_from_state(cfg, algo_state: dict, policy: GaussianPolicy, action_space) -> LookaheadSafeguard:
+    """The safeguard of a saved SGPO/SL run (for evaluation): its look-ahead networks from the checkpoint."""
+    net = LookaheadNet(policy.mu[0].in_features, policy.log_std.numel(), cfg.horizons, tuple(cfg.lookahead_hidden))
+    net.load_state_dict(algo_state["lookahead"])
+    return LookaheadSafeguard(net, resolve_d_step(cfg), action_space.low, action_space.high)
+
+
+class SGPO:
+    """Algorithm 2: the safeguard corrects the rollout's actions (``corrector``), the policy takes a CPO step on
+    eq. 11 (reward surrogate - eta * L_guide), then the look-ahead networks are fitted on the epoch (``fit_models``).
+
+    With ``horizons=[1]`` and ``eta=0`` this is the Safety Layer of Dalal et al. (``--algo sl``).
+    """
+
+    def __init__(self, policy: GaussianPolicy, cfg, generator: torch.Generator, action_space) -> None:
+        self.policy, self.cfg, self.gen = policy, cfg, generator
+        self.cpo = CPO(policy, cfg, generator)
+        obs_dim, act_dim = policy.mu[0].in_features, policy.log_std.numel()
+        self.net = LookaheadNet(obs_dim, act_dim, cfg.horizons, tuple(cfg.lookahead_hidden))
+        self.opt = torch.optim.Adam(self.net.parameters(), lr=cfg.lookahead_lr)
+        self.safeguard = LookaheadSafeguard(self.net, resolve_d_step(cfg), action_space.low, action_space.high)
+        self.corrector = self.safeguard
+        self.columns = ["sg_intervention", "sg_correction", "sg_kept_rows", "guide_loss",
+                        *(f"lookahead_l1_{i}" for i in self.net.horizons)]
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        stats = self.safeguard.pop_stats()  # the corrections of the rollout that produced this batch
+        with torch.no_grad():
+            mu_old, log_std_old = self.policy(batch.obs)
+
+        def guide() -> torch.Tensor:  # eq. 10
+            return guide_loss(self.policy, batch.obs, batch.act, batch.act_exec, self.cfg.guide_grad,
+                              self.safeguard, batch.c_step, mu_old, log_std_old)
+
+        with torch.no_grad():
+            stats["guide_loss"] = float(guide())
+        eta = self.cfg.eta
+        stats.update(self.cpo.update(batch, extra_objective=(lambda: -eta * guide()) if eta > 0 else None))
+        return stats
+
+    def fit_models(self, buf: RolloutBuffer) -> dict[str, float]:
+        """Algorithm 2, line 12: eq. 12 on the epoch's transitions, with the executed actions a*."""
+        targets, valid = lookahead_targets(buf.c_step, buf.next_c_step, buf.terminated, buf.truncated,
+                                           self.net.horizons)
+        n = buf.T * buf.N
+        flat = lambda x: torch.as_tensor(x.reshape(n, *x.shape[2:]), dtype=torch.float32)  # noqa: E731
+        fit = fit_lookahead(self.net, self.opt, flat(buf.obs), flat(buf.act_exec), flat(targets),
+                            torch.as_tensor(valid.reshape(n, -1)), self.cfg.lookahead_iters,
+                            self.cfg.lookahead_batch, self.cfg.lookahead_holdout, self.gen)
+        return {f"lookahead_l1_{i}": float(v) for i, v in zip(self.net.horizons, fit["l1_after"])}
+
+    def state_dict(self) -> dict:
+        return {"lookahead": self.net.state_dict(), "lookahead_opt": self.opt.state_dict(), "cpo": self.cpo.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.net.load_state_dict(state["lookahead"])
+        self.opt.load_state_dict(state["lookahead_opt"])
+        self.cpo.load_state_dict(state["cpo"])

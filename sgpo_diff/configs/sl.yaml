@@ -1,0 +1,24 @@
+# Safety Layer (Dalal et al. 2018) as in section V-D: SGPO with M = {1} and no guide loss (eta = 0).
+# Keys are TrainConfig fields (sgpo_diff/config.py).
+algo: sl
+delta: 0.01
+damping: 0.1
+cg_iters: 10
+backtrack_coef: 0.8
+max_backtracks: 15
+cpo_dual: casadi
+cost_limit_per_step: 0.025     # d (trajectory-wise, eq. 5); J_C <= d / (1 - gamma)
+horizons: [1]                  # M = {1}: one-step look-ahead only
+d_step: -0.1                   # step-wise limit (eq. 6): -0.1 in simulation
+eta: 0.0                       # no guide loss
+guide_grad: detach
+lookahead_hidden: [64, 64]
+lookahead_lr: 1.0e-3
+lookahead_iters: 300
+lookahead_batch: 1024
+lookahead_holdout: 0.1
+env_overrides:
+  envs_bullet/JackalNav-v0:
+    d_step: -0.2               # section V-B: -0.2 for the sim-to-real task
+  envs_bullet/JackalNavReal-v0:
+    d_step: -0.2
