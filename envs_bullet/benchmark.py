@@ -1,4 +1,5 @@
-"""Environment steps per second with uniform random actions, single process and in an AsyncVectorEnv.
+"""Environment (task) steps per second with uniform random actions, single process and in an AsyncVectorEnv,
+and the physics steps per second they amount to (task steps/s x PyBullet steps per task step).
 
     python -m envs_bullet.benchmark [--seconds 2.0]
 
@@ -24,6 +25,15 @@ TARGETS = {"envs_bullet/PointGoal-v0": 5000.0, "envs_bullet/CarGoal-v0": 3000.0}
 
 def _actions(shape: tuple[int, ...], seed: int = 0) -> np.ndarray:
     return np.random.default_rng(seed).uniform(-1.0, 1.0, size=(4096, *shape)).astype(np.float32)
+
+
+def physics_steps_per_task_step(env_id: str) -> int:
+    """PyBullet stepSimulation calls per env step (the robot's substeps)."""
+    env = gym.make(env_id)
+    try:
+        return int(env.unwrapped.robot.substeps)
+    finally:
+        env.close()
 
 
 def single_process(env_id: str, seconds: float) -> float:
@@ -70,16 +80,17 @@ def run(seconds: float = 2.0) -> str:
         f"Env steps/s, random actions, {seconds:g} s per cell; {platform.processor() or platform.machine()}, "
         f"{os.cpu_count()} CPUs, Python {platform.python_version()}.",
         "",
-        "| env | 1 process | AsyncVectorEnv, 2 workers | target (1 process) | met |",
-        "|---|---:|---:|---:|:---:|",
+        "| env | 1 process | AsyncVectorEnv, 2 workers | physics steps/s (1 process) | target (1 process) | met |",
+        "|---|---:|---:|---:|---:|:---:|",
     ]
-    for env_id in envs_bullet.ENV_IDS:
+    for env_id in envs_bullet.ALL_ENV_IDS:
         single = single_process(env_id, seconds)
         vector = async_vector(env_id, seconds)
+        physics = single * physics_steps_per_task_step(env_id)
         target = TARGETS.get(env_id)
         target_cell = f"{target:,.0f}" if target else "-"
         met = ("yes" if single >= target else "no") if target else "-"
-        lines.append(f"| {env_id} | {single:,.0f} | {vector:,.0f} | {target_cell} | {met} |")
+        lines.append(f"| {env_id} | {single:,.0f} | {vector:,.0f} | {physics:,.0f} | {target_cell} | {met} |")
     return "\n".join(lines)
 
 
