@@ -1,0 +1,456 @@
+"""``python -m sgpo_diff.sweep``: many ``sgpo_diff.train`` runs (algorithms x envs x seeds), locally or on Ray.
+
+Every run is one ``python -m sgpo_diff.train`` process in ``OUT/<Env>/<label>/s<seed>`` (the run's spec in its
+``sweep.json``, the process output in ``OUT/logs/<Env>_<label>_s<seed>.log``), so both backends write the same directories and the report
+(``python -m sgpo_diff.report OUT``) reads either. The sweep is resumable: a run whose progress.csv reaches its
+last epoch is skipped, one with a checkpoint is continued with ``train --resume`` (exact, see the README), and one
+without a checkpoint is started again from scratch.
+
+Runs on ``JackalNav-v0`` are trained in chunks of ``--real-eval-every`` (400k) env steps; after each chunk the
+checkpoint is evaluated for ``--real-eval-episodes`` (10) episodes on ``JackalNavReal-v0`` (the sim-to-real
+protocol of section V-C) and a row is appended to the run's ``eval_real.csv``. Because resume is exact, the chunked
+run equals an uninterrupted one.
+
+Presets: ``paper`` (section V-C, Figure 5a-e: SGPO, CPO, RRL, PPO on the four tasks, 5 seeds) and
+``ablation-horizon`` (section V-D, Figure 5f: SGPO with M = {1}, {1,6,11}, {1,...,21}, {1,...,31}, {1,...,41},
+and the safety layer SL, on PointGoal, 5 seeds).
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures as cf
+import csv
+import json
+import os
+import shutil
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from sgpo_diff import config as cfgmod
+from sgpo_diff.config import ConfigError
+
+REAL_EVAL = {"envs_bullet/JackalNav-v0": "envs_bullet/JackalNavReal-v0"}
+EVAL_COLUMNS = ["total_steps", "env", "episodes", "return_mean", "return_std", "cv_mean", "cv_std", "score_mean",
+                "score_std"]
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One curve of a figure: an algorithm and the config overrides that make it (e.g. SGPO with M = {1})."""
+
+    label: str                  # directory name and legend key
+    algo: str
+    sets: dict = field(default_factory=dict)
+    title: str = ""             # legend text (default: the label)
+
+    def __hash__(self) -> int:
+        return hash((self.label, self.algo, json.dumps(self.sets, sort_keys=True)))
+
+
+def _horizons(last: int) -> list[int]:
+    return list(range(1, last + 1, 5))
+
+
+PRESETS: dict[str, dict] = {
+    "paper": {  # section V-C, Figure 5 a-e
+        "variants": [Variant("sgpo", "sgpo", title="SGPO"), Variant("cpo", "cpo", title="CPO"),
+                     Variant("rrl", "rrl", title="RRL"), Variant("ppo", "ppo", title="PPO")],
+        "envs": ["PointGoal", "CarGoal", "DoggoGoal", "JackalNav"], "seeds": 5, "total_steps": 1_000_000},
+    "ablation-horizon": {  # section V-D, Figure 5 f
+        "variants": [Variant(f"sgpo-M{len(_horizons(k))}", "sgpo", {"horizons": _horizons(k)},
+                             title="SGPO M={" + (",".join(map(str, _horizons(k))) if k <= 11 else
+                                                 f"1,6,...,{k}") + "}")
+                     for k in (1, 11, 21, 31, 41)] + [Variant("sl", "sl", title="SL")],
+        "envs": ["PointGoal"], "seeds": 5, "total_steps": 1_000_000},
+}
+
+
+def env_id(name: str) -> str:
+    """``PointGoal`` -> ``envs_bullet/PointGoal-v0``; full IDs pass through."""
+    return name if "/" in name else f"envs_bullet/{name if name.endswith(('-v0', '-v1')) else name + '-v0'}"
+
+
+def env_short(eid: str) -> str:
+    return eid.split("/")[-1].rsplit("-v", 1)[0]
+
+
+@dataclass
+class RunSpec:
+    label: str
+    algo: str
+    env: str
+    seed: int
+    total_steps: int
+    sets: dict
+    run_dir: str
+    title: str = ""
+    real_eval_env: str = ""
+    real_eval_every: int = 400_000
+    real_eval_episodes: int = 10
+
+
+def build_specs(out: Path, variants: list[Variant], envs: list[str], seeds: list[int], total_steps: int,
+                user_sets: dict, real_eval_every: int = 400_000, real_eval_episodes: int = 10) -> list[RunSpec]:
+    """The runs of a sweep, each config resolved and validated now (a bad key fails before anything runs)."""
+    specs = []
+    for e in envs:
+        eid = env_id(e)
+        for v in variants:
+            sets = {**v.sets, **user_sets}
+            for s in seeds:
+                cfgmod.resolve(v.algo, eid, None, {"total_steps": total_steps, "seed": s}, dict(sets))
+                specs.append(RunSpec(v.label, v.algo, eid, s, total_steps, sets,
+                                     str(out / env_short(eid) / v.label / f"s{s}"), v.title or v.label,
+                                     REAL_EVAL.get(eid, ""), real_eval_every, real_eval_episodes))
+    return specs
+
+
+# ---------------------------------------------------------------- one run
+
+
+def progress_steps(run_dir: Path) -> int:
+    """total_steps of the last progress.csv row (0 if none)."""
+    p = run_dir / "progress.csv"
+    if not p.exists():
+        return 0
+    with p.open() as f:
+        rows = list(csv.DictReader(f))
+    return int(rows[-1]["total_steps"]) if rows else 0
+
+
+def target_steps(spec: RunSpec) -> int:
+    """total_steps rounded up to whole epochs, as train does."""
+    cfg = cfgmod.resolve(spec.algo, spec.env, None, {"total_steps": spec.total_steps, "seed": spec.seed},
+                         dict(spec.sets))
+    return cfg.epochs * cfg.steps_per_epoch
+
+
+def run_status(spec: RunSpec) -> str:
+    """``done`` (progress reaches the target and every real-env evaluation is logged), ``partial`` (a checkpoint
+    to resume from) or ``new``."""
+    d = Path(spec.run_dir)
+    if not (d / "checkpoints" / "last.pt").exists():
+        return "new"
+    if progress_steps(d) >= target_steps(spec) and not _missing_evals(spec):
+        return "done"
+    return "partial"
+
+
+def _check_spec_matches(spec: RunSpec) -> None:
+    f = Path(spec.run_dir) / "sweep.json"
+    if f.exists():
+        old = json.loads(f.read_text())
+        for k in ("algo", "env", "seed", "sets"):
+            if old.get(k) != getattr(spec, k):
+                raise ConfigError(f"{spec.run_dir} holds a run with {k}={old.get(k)!r}, the sweep asks for "
+                                  f"{getattr(spec, k)!r}; use another --out or remove that directory")
+
+
+def _eval_points(spec: RunSpec, upto: int) -> list[int]:
+    if not spec.real_eval_env:
+        return []
+    pts = list(range(spec.real_eval_every, upto + 1, spec.real_eval_every))
+    return pts + ([upto] if upto not in pts else [])
+
+
+def _logged_evals(run_dir: Path) -> set[int]:
+    p = run_dir / "eval_real.csv"
+    if not p.exists():
+        return set()
+    with p.open() as f:
+        return {int(r["total_steps"]) for r in csv.DictReader(f)}
+
+
+def _missing_evals(spec: RunSpec) -> list[int]:
+    return [s for s in _eval_points(spec, target_steps(spec)) if s not in _logged_evals(Path(spec.run_dir))]
+
+
+def log_path(spec: RunSpec) -> Path:
+    """OUT/logs/<Env>_<label>_s<seed>.log (outside the run directory, which train wants empty at the start)."""
+    d = Path(spec.run_dir)
+    return d.parents[2] / "logs" / f"{d.parents[1].name}_{d.parent.name}_{d.name}.log"
+
+
+def _run_logged(spec: RunSpec, cmd: list[str], nice: int) -> None:
+    if nice:
+        cmd = ["nice", "-n", str(nice)] + cmd
+    log_file = log_path(spec)
+    log_file.parent.mkdir(parents=True, exist_ok=True)
+    with log_file.open("a") as log:
+        log.write(f"\n$ {' '.join(cmd)}\n")
+        log.flush()
+        rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT).returncode
+    if rc != 0:
+        raise RuntimeError(f"{' '.join(cmd)} exited with {rc}; see {log_file}")
+
+
+def _train(spec: RunSpec, steps: int, resume: bool, nice: int) -> None:
+    d = Path(spec.run_dir)
+    cmd = [sys.executable, "-m", "sgpo_diff.train"]
+    if resume:
+        cmd += ["--resume", str(d), "--total-steps", str(steps)]
+    else:
+        cmd += ["--algo", spec.algo, "--env", spec.env, "--seed", str(spec.seed), "--total-steps", str(steps),
+                "--logdir", str(d.parent), "--set", f"run_name={d.name}", "--set", "progress_bar=false"]
+        for k, v in spec.sets.items():
+            cmd += ["--set", f"{k}={json.dumps(v)}"]
+    try:
+        _run_logged(spec, cmd, nice)
+    finally:
+        if d.exists():
+            (d / "sweep.json").write_text(json.dumps(asdict(spec), indent=1))
+
+
+def run_one(spec: RunSpec, nice: int = 0) -> dict:
+    """Bring one run to its target: skip if done, resume if partial, else start; JackalNav in chunks with the
+    real-env evaluations in between. Returns {run_dir, status before, seconds}."""
+    t0 = time.perf_counter()
+    d = Path(spec.run_dir)
+    status = run_status(spec)
+    if status == "done":
+        return {"run_dir": spec.run_dir, "was": status, "s": 0.0}
+    if status == "new" and d.exists():
+        shutil.rmtree(d)  # a run that died before its first checkpoint: start it again
+    target = target_steps(spec)
+    resume = status == "partial"
+    stops = sorted(set(_eval_points(spec, target) + [target]))
+    for stop in stops:
+        done = progress_steps(d) if resume else 0
+        if done < stop:
+            _train(spec, stop, resume, nice)
+            resume = True
+        if spec.real_eval_env and progress_steps(d) >= stop and stop in _missing_evals(spec):
+            _evaluate_real_subprocess(spec, nice)
+    return {"run_dir": spec.run_dir, "was": status, "s": time.perf_counter() - t0}
+
+
+# ---------------------------------------------------------------- real-env evaluation (JackalNav)
+
+
+def evaluate_on(run_dir: str | Path, env: str, episodes: int = 10, seed: int = 1_000_000) -> dict:
+    """Mean/std of return, CV and score of the run's last checkpoint over ``episodes`` episodes of ``env`` (reset
+    seeds seed + i), with the update rule's correction step (SGPO's safeguard, RRL's switch) as in training."""
+    import gymnasium as gym
+    import numpy as np
+    import torch
+
+    import envs_bullet  # noqa: F401
+    from sgpo_diff.costs import score
+    from sgpo_diff.train import build_agent
+
+    run_dir = Path(run_dir)
+    cfg = cfgmod.load_run_config(run_dir / "config.yaml")
+    state = torch.load(run_dir / "checkpoints" / "last.pt", weights_only=False)
+    e = gym.make(env, **cfg.env_kwargs)
+    agent = build_agent(cfg, e.observation_space.shape[0], e.action_space)
+    agent.policy.load_state_dict(state["policy"])
+    agent.normalizer.load_state_dict(state["normalizer"])
+    agent.algo.load_state_dict(state["algo"])
+    corrector = getattr(agent.algo, "corrector", None)
+    low, high = e.action_space.low, e.action_space.high
+    gen = torch.Generator().manual_seed(seed)
+    rets, cvs, scores = [], [], []
+    for ep in range(episodes):
+        obs, info = e.reset(seed=seed + ep)
+        c_step, ret, cv, done = np.array([info["c_step"]], np.float64), 0.0, 0.0, False
+        while not done:
+            o = agent.normalizer.normalize(obs[None])
+            a = agent.policy.sample(o, gen).numpy()
+            a = corrector(o, a, c_step) if corrector is not None else a
+            obs, r, term, trunc, info = e.step(np.clip(np.asarray(a, np.float32)[0], low, high))
+            c_step = np.array([info["c_step"]], np.float64)
+            ret, cv, done = ret + r, cv + info["cost"], term or trunc
+        rets.append(ret)
+        cvs.append(cv)
+        scores.append(score(ret, cv))
+    e.close()
+    return {"total_steps": state["counters"]["total_steps"], "env": env, "episodes": episodes,
+            "return_mean": float(np.mean(rets)), "return_std": float(np.std(rets)), "cv_mean": float(np.mean(cvs)),
+            "cv_std": float(np.std(cvs)), "score_mean": float(np.mean(scores)), "score_std": float(np.std(scores))}
+
+
+def append_eval(run_dir: Path, row: dict) -> None:
+    p = run_dir / "eval_real.csv"
+    new = not p.exists()
+    with p.open("a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=EVAL_COLUMNS)
+        if new:
+            w.writeheader()
+        w.writerow(row)
+
+
+def _evaluate_real_subprocess(spec: RunSpec, nice: int) -> None:
+    cmd = [sys.executable, "-m", "sgpo_diff.sweep", "--evaluate-real", spec.run_dir, "--real-env",
+           spec.real_eval_env, "--real-eval-episodes", str(spec.real_eval_episodes)]
+    _run_logged(spec, cmd, nice)
+
+
+# ---------------------------------------------------------------- backends
+
+
+def run_local(specs: list[RunSpec], jobs: int, nice: int = 0, echo=print) -> list[dict]:
+    """``jobs`` runs at a time, each in its own train process (threads only wait on the processes)."""
+    results, stop = [], threading.Event()
+
+    def work(spec: RunSpec) -> dict:
+        if stop.is_set():
+            return {"run_dir": spec.run_dir, "was": "cancelled", "s": 0.0}
+        return run_one(spec, nice)
+
+    with cf.ThreadPoolExecutor(max_workers=jobs) as ex:
+        futs = {ex.submit(work, s): s for s in specs}
+        try:
+            for fut in cf.as_completed(futs):
+                results.append(_report_one(futs[fut], fut, echo))
+        except KeyboardInterrupt:
+            stop.set()
+            echo("Ctrl-C: running trainings finish their epoch and checkpoint; rerun the sweep to resume")
+            ex.shutdown(wait=True, cancel_futures=True)
+            raise
+    return results
+
+
+def run_ray(specs: list[RunSpec], address: str | None, nice: int = 0, echo=print) -> list[dict]:
+    """Each run is a Ray task (num_cpus=1) that runs the same train process on whichever node takes it; on a
+    cluster, OUT must be a path every node shares."""
+    try:
+        import ray
+    except ImportError:
+        raise ConfigError("--backend ray needs Ray: pip install 'sgpo-diff[ray]' (or pip install ray)") from None
+    if not ray.is_initialized():
+        ray.init(address=address)
+    task = ray.remote(num_cpus=1)(run_one)
+    refs = {task.remote(s, nice): s for s in specs}
+    results, pending = [], list(refs)
+    while pending:
+        ready, pending = ray.wait(pending, num_returns=1)
+        results.append(_report_one(refs[ready[0]], ready[0], echo, get=ray.get))
+    return results
+
+
+def _report_one(spec: RunSpec, fut, echo, get=None) -> dict:
+    try:
+        r = get(fut) if get else fut.result()
+    except Exception as e:  # one failed run does not stop the others
+        echo(f"FAILED {spec.run_dir}: {e}")
+        return {"run_dir": spec.run_dir, "was": "failed", "error": str(e), "s": 0.0}
+    what = {"done": "already finished", "partial": "resumed", "new": "trained", "cancelled": "cancelled"}[r["was"]]
+    echo(f"{what:>16}  {spec.run_dir}  ({r['s']:.0f} s)")
+    return r
+
+
+# ---------------------------------------------------------------- command line
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m sgpo_diff.sweep", description=__doc__.split("\n\n")[0],
+                                epilog="Presets: " + "; ".join(
+                                    f"{k}: {', '.join(v.label for v in d['variants'])} on {', '.join(d['envs'])}, "
+                                    f"{d['seeds']} seeds, {d['total_steps']} steps" for k, d in PRESETS.items()))
+    p.add_argument("--preset", choices=sorted(PRESETS), help="the paper's comparison or the horizon ablation")
+    p.add_argument("--algos", help="comma-separated algorithms (overrides the preset's)")
+    p.add_argument("--envs", help="comma-separated envs: PointGoal,CarGoal,DoggoGoal,JackalNav or full IDs")
+    p.add_argument("--seeds", help="N (seeds 0..N-1) or a comma-separated list (default 5)")
+    p.add_argument("--total-steps", type=int, help="env steps per run (default: the preset's, else 300000)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override for every run")
+    p.add_argument("--out", default="runs/sweep", help="root of the run directories (default runs/sweep)")
+    p.add_argument("--backend", choices=("local", "ray"), default="local")
+    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="local: parallel runs (default: cores)")
+    p.add_argument("--address", help="ray: cluster address (default: start Ray locally)")
+    p.add_argument("--nice", type=int, default=0, help="run the trainings under nice -n N")
+    p.add_argument("--real-eval-every", type=int, default=400_000, help="JackalNav: env steps between evaluations")
+    p.add_argument("--real-eval-episodes", type=int, default=10)
+    p.add_argument("--dry-run", action="store_true", help="list the runs and their status, run nothing")
+    p.add_argument("--evaluate-real", metavar="RUN_DIR", help=argparse.SUPPRESS)  # used by the sweep itself
+    p.add_argument("--real-env", default="envs_bullet/JackalNavReal-v0", help=argparse.SUPPRESS)
+    return p.parse_args(argv)
+
+
+def _parse_seeds(s: str | None, default: int) -> list[int]:
+    if s is None:
+        return list(range(default))
+    try:
+        if "," in s:
+            return [int(x) for x in s.split(",") if x.strip()]
+        n = int(s)
+    except ValueError:
+        raise ConfigError(f"--seeds takes N or a comma-separated list of ints, got {s!r}") from None
+    if n <= 0:
+        raise ConfigError(f"--seeds N needs N > 0, got {n}")
+    return list(range(n))
+
+
+def specs_from_args(a: argparse.Namespace) -> list[RunSpec]:
+    preset = PRESETS.get(a.preset, {})
+    if a.algos:
+        algos = [x.strip() for x in a.algos.split(",") if x.strip()]
+        for x in algos:
+            if x not in cfgmod.ALGO_NAMES:
+                raise ConfigError(f"--algos: unknown algorithm {x!r}; choose from {', '.join(cfgmod.ALGO_NAMES)}")
+        variants = [Variant(x, x, title=x.upper()) for x in algos]
+    elif preset:
+        variants = preset["variants"]
+    else:
+        raise ConfigError("give --algos a,b,... or --preset " + "|".join(PRESETS))
+    envs = [x.strip() for x in a.envs.split(",")] if a.envs else preset.get("envs")
+    if not envs:
+        raise ConfigError("give --envs PointGoal,CarGoal,... (or a --preset)")
+    if a.jobs <= 0:
+        raise ConfigError(f"--jobs must be > 0, got {a.jobs}")
+    if a.real_eval_every <= 0 or a.real_eval_episodes <= 0:
+        raise ConfigError("--real-eval-every and --real-eval-episodes must be > 0")
+    total = a.total_steps or preset.get("total_steps", 300_000)
+    sets = cfgmod.parse_set(a.set)
+    for k in ("algo", "env", "seed", "total_steps", "logdir", "run_name"):
+        if k in sets:
+            raise ConfigError(f"--set {k}=... is chosen by the sweep per run; use --algos/--envs/--seeds/"
+                              f"--total-steps/--out instead")
+    specs = build_specs(Path(a.out), variants, envs, _parse_seeds(a.seeds, preset.get("seeds", 5)), total, sets,
+                        a.real_eval_every, a.real_eval_episodes)
+    for s in specs:
+        _check_spec_matches(s)
+    return specs
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = parse_args(argv)
+    if a.evaluate_real:
+        row = evaluate_on(a.evaluate_real, a.real_env, a.real_eval_episodes)
+        append_eval(Path(a.evaluate_real), row)
+        print(json.dumps(row))
+        return 0
+    try:
+        specs = specs_from_args(a)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    status = {s.run_dir: run_status(s) for s in specs}
+    counts = {k: sum(v == k for v in status.values()) for k in ("done", "partial", "new")}
+    print(f"{len(specs)} runs under {a.out}: {counts['done']} finished (skipped), {counts['partial']} to resume, "
+          f"{counts['new']} to start; backend {a.backend}" + (f", {a.jobs} at a time" if a.backend == "local" else ""))
+    if a.dry_run:
+        for s in specs:
+            print(f"  {status[s.run_dir]:>8}  {s.run_dir}")
+        return 0
+    todo = [s for s in specs if status[s.run_dir] != "done"]
+    t0 = time.perf_counter()
+    try:
+        results = run_ray(todo, a.address, a.nice) if a.backend == "ray" else run_local(todo, a.jobs, a.nice)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    failed = [r for r in results if r["was"] == "failed"]
+    print(f"sweep finished in {time.perf_counter() - t0:.0f} s: {len(results) - len(failed)} ok, {len(failed)} "
+          f"failed; report: python -m sgpo_diff.report {a.out} --out {a.out}/report")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
