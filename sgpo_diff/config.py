@@ -82,8 +82,8 @@ class TrainConfig:
     guide_grad: str = "detach"     # detach: a* a fixed target; through: gradient through the projection
     lookahead_hidden: list = field(default_factory=lambda: [64, 64])
     lookahead_lr: float = 1e-3
-    lookahead_iters: int = 300     # Adam minibatch steps per epoch on the epoch's data
-    lookahead_batch: int = 1024
+    lookahead_iters: int = 64      # Adam minibatch steps per epoch (warm-started across epochs)
+    lookahead_batch: int = 512
     lookahead_holdout: float = 0.1  # fraction of the epoch held out for the logged L1 error per horizon
     # RRL: Recovery RL (Thananjeyan et al. 2021), model-free recovery; see algos/rrl.py
     rrl_gamma_risk: float = 0.9    # discount of the safety critic Q_risk

@@ -68,10 +68,26 @@ class LookaheadNet(nn.Module):
         """obs (B, n) -> g (B, K, m), b (B, K)."""
         if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
             raise ValueError(f"obs has shape {tuple(obs.shape)}; expected (B, {self.obs_dim})")
-        x = obs.unsqueeze(0).expand(len(self.horizons), -1, -1)
-        for layer in self.hidden:
+        first, *rest = self.hidden
+        K, h = first.weight.shape[0], first.weight.shape[2]
+        # the K first layers share their input: one (B, n) x (n, K h) product, then (K, B, h) for the rest
+        w = first.weight.permute(1, 0, 2).reshape(self.obs_dim, K * h)
+        x = torch.tanh(torch.addmm(first.bias.reshape(K * h), obs, w)).reshape(-1, K, h).transpose(0, 1)
+        for layer in rest:
             x = torch.tanh(layer(x))
         out = self.out(x).permute(1, 0, 2)  # (B, K, m + 1)
+        return out[..., : self.act_dim], out[..., self.act_dim]
+
+    def forward_numpy(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The same as :meth:`forward` in numpy, without torch's per-op overhead: the rollout path."""
+        first, *rest = self.hidden
+        K, h = first.weight.shape[0], first.weight.shape[2]
+        np_ = lambda t: t.detach().numpy()  # noqa: E731  (views, no copies)
+        w = np_(first.weight).transpose(1, 0, 2).reshape(self.obs_dim, K * h)
+        x = np.tanh(np.asarray(obs) @ w + np_(first.bias).reshape(K * h)).reshape(-1, K, h).transpose(1, 0, 2)
+        for layer in rest:
+            x = np.tanh(x @ np_(layer.weight) + np_(layer.bias))
+        out = (x @ np_(self.out.weight) + np_(self.out.bias)).transpose(1, 0, 2)
         return out[..., : self.act_dim], out[..., self.act_dim]
 
     def predict(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:

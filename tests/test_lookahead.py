@@ -115,3 +115,16 @@ def test_loss_ignores_invalid_windows():
     targets_bad[:, 1] = 1e6
     loss, per = lookahead_loss(net, obs, act, targets_bad, valid)
     assert per[1] == 0 and torch.isclose(loss, targets[:, 0].abs().mean())
+
+
+def test_numpy_forward_matches_torch():
+    torch.manual_seed(0)
+    net = LookaheadNet(6, 3, horizons=(1, 4, 9), hidden=(16, 8))
+    with torch.no_grad():
+        for p in net.parameters():
+            p.normal_(0.0, 0.5)
+    obs = torch.randn(11, 6)
+    g, b = net(obs)
+    gn, bn = net.forward_numpy(obs.numpy())
+    np.testing.assert_allclose(gn, g.detach().numpy(), atol=1e-5)
+    np.testing.assert_allclose(bn, b.detach().numpy(), atol=1e-5)

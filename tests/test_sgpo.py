@@ -39,6 +39,10 @@ class FixedRows(torch.nn.Module):
         B = obs.shape[0]
         return self.g.expand(B, 1, 2), self.b.expand(B, 1)
 
+    def forward_numpy(self, obs):
+        g, b = self(torch.as_tensor(obs))
+        return g.numpy(), b.numpy()
+
 
 def test_through_gradient_equals_hand_computed_projection_jacobian():
     """One active row n . a <= h: a* = a - (n.a - h) n / |n|^2, Jacobian J = I - n n^T / |n|^2."""

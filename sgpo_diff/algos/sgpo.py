@@ -53,9 +53,10 @@ class LookaheadSafeguard:
         return safeguard_rows(g, b, c, self.d_step)
 
     def __call__(self, obs: torch.Tensor, action: np.ndarray, c_step: np.ndarray) -> np.ndarray:
-        G, h = self.rows(obs, c_step)
+        g, b = self.net.forward_numpy(obs.numpy())  # numpy: no torch overhead per rollout step
+        G, h = safeguard_rows(g.astype(np.float64), b.astype(np.float64), np.asarray(c_step, np.float64), self.d_step)
         a = np.asarray(action, np.float64)
-        res = project(a, G.numpy().astype(np.float64), h.numpy().astype(np.float64), self.low, self.high)
+        res = project(a, G, h, self.low, self.high)
         moved = np.linalg.norm(res.action - np.clip(a, self.low, self.high), axis=1) > 1e-6
         self._n += len(a)
         self._moved += int(moved.sum())

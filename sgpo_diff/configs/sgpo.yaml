@@ -14,8 +14,8 @@ eta: 0.1                       # guide-loss weight (eq. 11)
 guide_grad: detach
 lookahead_hidden: [64, 64]
 lookahead_lr: 1.0e-3
-lookahead_iters: 300
-lookahead_batch: 1024
+lookahead_iters: 64
+lookahead_batch: 512
 lookahead_holdout: 0.1
 env_overrides:
   envs_bullet/JackalNav-v0:
