@@ -22,6 +22,8 @@ WHEEL_RADIUS = 0.04  # m
 TRACK = 0.2  # m between the wheel contact points
 WHEEL_SPEED = 25.0  # rad/s at |a| = 1, i.e. 1 m/s at the rim
 WHEEL_TORQUE = 0.06  # N m per wheel (1.5 N of traction each)
+WHEEL_FRICTION = 0.5  # wheel-floor lateral friction (PyBullet's default); the floor's is 1.0
+CHASSIS_FRICTION = 1.0  # only matters if the chassis touches the floor
 CHASSIS_HALF = (0.1, 0.07, 0.025)
 CHASSIS_MASS = 1.0
 WHEEL_MASS = 0.1
@@ -71,12 +73,12 @@ class CarRobot(Robot):
             linkJointAxis=[[0, 1, 0], [0, 1, 0], [0, 0, 1]],
             physicsClientId=c,
         )
-        p.changeDynamics(self.body, -1, linearDamping=0.0, angularDamping=0.0, physicsClientId=c)
+        # PyBullet (3.2.7) applies a changeDynamics call that sets linearDamping/angularDamping to the base, whatever
+        # link it names; so damping, a property of the whole body, is set once on the base, apart from friction.
+        p.changeDynamics(self.body, -1, linearDamping=0.0, angularDamping=0.0, lateralFriction=CHASSIS_FRICTION,
+                         rollingFriction=0.0, spinningFriction=0.0, physicsClientId=c)
         for wheel in (LEFT, RIGHT):
-            p.changeDynamics(
-                self.body, wheel, lateralFriction=1.0, rollingFriction=0.0, spinningFriction=0.0,
-                linearDamping=0.0, angularDamping=0.0, physicsClientId=c,
-            )
+            p.changeDynamics(self.body, wheel, lateralFriction=WHEEL_FRICTION, physicsClientId=c)
         p.changeDynamics(
             self.body, CASTER, lateralFriction=0.0, rollingFriction=0.0, spinningFriction=0.0, physicsClientId=c
         )
