@@ -1,0 +1,288 @@
+"""``python -m sgpo_diff.report RUNS_DIR --out DIR``: Figure-5-style plots and Markdown result tables.
+
+Reads every run directory under RUNS_DIR (a directory with ``config.yaml`` and ``progress.csv``, as written by
+``sgpo_diff.train`` or ``sgpo_diff.sweep``) and groups the runs by env and curve label (the sweep's label from
+``sweep.json``, e.g. ``sgpo-M3`` of the horizon ablation, else the algorithm). Per env it writes ``<Env>.png``:
+score (eq. 14, upper panel) and CVs per episode (lower) against env steps, the mean over seeds as a line and a
+band of +-std/5 as in Figure 5 of the paper, the trajectory-wise limit as a black line, SGPO blue, CPO orange, RRL
+green, PPO red. ``results.md`` holds one table per env (rows: curves) with
+
+* steps to constraint: the env steps after which the mean-over-seeds CV per episode stays <= the limit for every
+  later logged epoch (the start of the first epoch of that tail: 0 means from the start; "not reached" if the last
+  epoch is above the limit);
+* training CVs: the total number of constraint violations over all training steps, sum_epochs cv_per_step x
+  steps_per_epoch (mean +- std over seeds);
+* final return / final score / final CV: mean over the last ``--final-epochs`` epochs that finished episodes,
+  then mean +- std over seeds;
+* wall time: training seconds (progress.csv ``wall_time``), mean over seeds; seeds: how many runs.
+
+The CV limit per episode is d x T, with d = ``cost_limit_per_step`` and T the episode length (max_episode_steps):
+the J_C <= d / (1 - gamma) constraint of the training loop read as "mean cost per step <= d" (README, Training),
+e.g. 25 CVs for the 1000-step goal tasks. Runs with an ``eval_real.csv`` (JackalNav, sweep.py) add a real-env
+table and ``<Env>_real.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+COLOURS = {"sgpo": "tab:blue", "cpo": "tab:orange", "rrl": "tab:green", "ppo": "tab:red"}
+OTHER_COLOURS = ["tab:purple", "tab:brown", "tab:pink", "tab:gray", "tab:olive", "tab:cyan", "black"]
+ORDER = ["sgpo", "cpo", "rrl", "ppo"]
+
+
+@dataclass
+class Run:
+    run_dir: Path
+    env: str
+    label: str
+    title: str
+    seed: int
+    steps_per_epoch: int
+    cv_limit: float
+    rows: list[dict]
+    real: list[dict] = field(default_factory=list)
+
+    def col(self, name: str) -> np.ndarray:
+        return np.array([_float(r.get(name)) for r in self.rows])
+
+
+def _float(x) -> float:
+    try:
+        return float(x)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def _read_csv(path: Path) -> list[dict]:
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def episode_length(env: str, env_kwargs: dict) -> int:
+    if "max_episode_steps" in env_kwargs:
+        return int(env_kwargs["max_episode_steps"])
+    import gymnasium as gym
+
+    import envs_bullet  # noqa: F401
+
+    return int(gym.spec(env).max_episode_steps)
+
+
+def load_runs(runs_dir: Path) -> list[Run]:
+    """Every run directory below ``runs_dir`` with at least one progress row."""
+    runs = []
+    for prog in sorted(runs_dir.rglob("progress.csv")):
+        d = prog.parent
+        if not (d / "config.yaml").exists():
+            continue
+        cfg = yaml.safe_load((d / "config.yaml").read_text())
+        rows = _read_csv(prog)
+        if not rows:
+            continue
+        spec = json.loads((d / "sweep.json").read_text()) if (d / "sweep.json").exists() else {}
+        label = spec.get("label", cfg["algo"])
+        T = episode_length(cfg["env"], cfg.get("env_kwargs") or {})
+        real = _read_csv(d / "eval_real.csv") if (d / "eval_real.csv").exists() else []
+        runs.append(Run(d, cfg["env"], label, spec.get("title") or label.upper(), int(cfg["seed"]),
+                        int(cfg["steps_per_epoch"]), float(cfg["cost_limit_per_step"]) * T, rows, real))
+    if not runs:
+        raise FileNotFoundError(f"no run directories (config.yaml + progress.csv with rows) under {runs_dir}")
+    return runs
+
+
+def group(runs: list[Run]) -> dict[str, dict[str, list[Run]]]:
+    """env -> label -> runs, labels in the paper's order (SGPO, CPO, RRL, PPO) then alphabetical."""
+    out: dict[str, dict[str, list[Run]]] = {}
+    for r in runs:
+        out.setdefault(r.env, {}).setdefault(r.label, []).append(r)
+    key = lambda lab: (ORDER.index(lab) if lab in ORDER else len(ORDER), lab)  # noqa: E731
+    return {env: {lab: sorted(g[lab], key=lambda r: r.seed) for lab in sorted(g, key=key)}
+            for env, g in sorted(out.items())}
+
+
+def mean_curve(runs: list[Run], column: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(steps, mean, std) over seeds at every logged total_steps; epochs without finished episodes (nan) are left
+    out of that step's mean; steps where no seed has a value are dropped."""
+    steps = sorted({int(r["total_steps"]) for run in runs for r in run.rows})
+    table = np.full((len(runs), len(steps)), np.nan)
+    index = {s: i for i, s in enumerate(steps)}
+    for k, run in enumerate(runs):
+        for r, v in zip(run.rows, run.col(column)):
+            table[k, index[int(r["total_steps"])]] = v
+    keep = ~np.all(np.isnan(table), axis=0)
+    table = table[:, keep]
+    with np.errstate(invalid="ignore"):
+        return (np.array(steps)[keep], np.nanmean(table, axis=0), np.nanstd(table, axis=0))
+
+
+def steps_to_constraint(steps: np.ndarray, cv_mean: np.ndarray, limit: float, steps_per_epoch: int) -> float:
+    """Start of the first logged epoch from which the mean CV per episode stays <= limit (nan: never, i.e. the
+    last value is above). ``steps`` are the epochs' end counts; the epoch ending at s began at s - steps_per_epoch."""
+    ok = cv_mean <= limit
+    if not len(ok) or not ok[-1]:
+        return math.nan
+    bad = np.flatnonzero(~ok)
+    first = 0 if not len(bad) else bad[-1] + 1
+    return float(steps[first] - steps_per_epoch)
+
+
+def _ms(x: list[float], fmt: str) -> str:
+    x = [v for v in x if math.isfinite(v)]
+    if not x:
+        return "n/a"
+    return f"{np.mean(x):{fmt}} ± {np.std(x):{fmt}}" if len(x) > 1 else f"{x[0]:{fmt}}"
+
+
+def summarise(runs: list[Run], final_epochs: int = 3) -> dict:
+    """The table row of one (env, label): see the module docstring."""
+    steps, cv_m, _ = mean_curve(runs, "ep_cv")
+    limit = runs[0].cv_limit
+
+    def final(run: Run, col: str) -> float:
+        v = run.col(col)
+        v = v[np.isfinite(v)]
+        return float(np.mean(v[-final_epochs:])) if len(v) else math.nan
+
+    return {
+        "steps_to_constraint": steps_to_constraint(steps, cv_m, limit, runs[0].steps_per_epoch),
+        "train_cvs": [float(np.nansum(r.col("cv_per_step")) * r.steps_per_epoch) for r in runs],
+        "final_return": [final(r, "ep_return") for r in runs],
+        "final_score": [final(r, "score") for r in runs],
+        "final_cv": [final(r, "ep_cv") for r in runs],
+        "wall_time": [float(r.col("wall_time")[-1]) for r in runs],
+        "total_steps": [int(r.rows[-1]["total_steps"]) for r in runs],
+        "seeds": [r.seed for r in runs],
+        "cv_limit": limit,
+    }
+
+
+def markdown_table(env: str, groups: dict[str, list[Run]], final_epochs: int = 3) -> str:
+    lines = [f"### {env}", "",
+             f"CV limit per episode: {next(iter(groups.values()))[0].cv_limit:g}; final = mean of the last "
+             f"{final_epochs} epochs; mean ± std over seeds.", "",
+             "| algorithm | steps to constraint | training CVs | final return | final score | final CV/episode | "
+             "env steps | wall time (s) | seeds |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for label, runs in groups.items():
+        s = summarise(runs, final_epochs)
+        stc = "not reached" if math.isnan(s["steps_to_constraint"]) else f"{s['steps_to_constraint']:,.0f}"
+        steps = sorted(set(s["total_steps"]))
+        lines.append(f"| {runs[0].title} | {stc} | {_ms(s['train_cvs'], ',.0f')} | {_ms(s['final_return'], '.2f')} "
+                     f"| {_ms(s['final_score'], '.3f')} | {_ms(s['final_cv'], '.1f')} | "
+                     f"{'/'.join(f'{x:,}' for x in steps)} | {np.mean(s['wall_time']):.0f} | {len(runs)} |")
+    return "\n".join(lines) + "\n"
+
+
+def real_table(env: str, groups: dict[str, list[Run]]) -> str:
+    lines = [f"### {env}: evaluations on the real variant", "",
+             "| algorithm | env steps | real env | return | CV/episode | score | seeds |", "|---|---:|---|---:|---:|---:|---:|"]
+    for label, runs in groups.items():
+        by_step: dict[int, list[dict]] = {}
+        for r in runs:
+            for row in r.real:
+                by_step.setdefault(int(row["total_steps"]), []).append(row)
+        for st, rows in sorted(by_step.items()):
+            f = lambda k: [float(x[k]) for x in rows]  # noqa: E731
+            lines.append(f"| {runs[0].title} | {st:,} | {rows[0]['env']} | {_ms(f('return_mean'), '.2f')} | "
+                         f"{_ms(f('cv_mean'), '.1f')} | {_ms(f('score_mean'), '.3f')} | {len(rows)} |")
+    return "\n".join(lines) + "\n"
+
+
+def colours(labels: list[str]) -> dict[str, str]:
+    out, others = {}, iter(OTHER_COLOURS * 3)
+    for lab in labels:
+        out[lab] = COLOURS.get(lab) or next(others)
+    return out
+
+
+def plot_env(env: str, groups: dict[str, list[Run]], path: Path, real: bool = False, dpi: int = 90) -> None:
+    """Figure 5 style: score (upper) and CV per episode (lower) vs env steps, mean +- std/5 over seeds."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = colours(list(groups))
+    fig, (ax_s, ax_c) = plt.subplots(2, 1, figsize=(4.2, 4.6), sharex=True, constrained_layout=True)
+    for label, runs in groups.items():
+        for ax, col, real_col in ((ax_s, "score", "score_mean"), (ax_c, "ep_cv", "cv_mean")):
+            if real:
+                pts: dict[int, list[float]] = {}
+                for r in runs:
+                    for row in r.real:
+                        pts.setdefault(int(row["total_steps"]), []).append(float(row[real_col]))
+                x = np.array(sorted(pts))
+                m = np.array([np.mean(pts[s]) for s in x])
+                sd = np.array([np.std(pts[s]) for s in x])
+            else:
+                x, m, sd = mean_curve(runs, col)
+            ax.plot(x, m, color=cols[label], lw=1.4, label=runs[0].title, marker="o" if real else None, ms=3)
+            ax.fill_between(x, m - sd / 5, m + sd / 5, color=cols[label], alpha=0.25, lw=0)
+    ax_c.axhline(next(iter(groups.values()))[0].cv_limit, color="black", lw=1.2)
+    short = env.split("/")[-1]
+    ax_s.set_title(f"{short}" + (" (real-variant evaluations)" if real else ""), fontsize=10)
+    ax_s.set_ylabel("score")
+    ax_c.set_ylabel("CVs per episode")
+    ax_c.set_xlabel("env steps")
+    ax_s.legend(fontsize=7, frameon=False)
+    for ax in (ax_s, ax_c):
+        ax.grid(alpha=0.3)
+        ax.tick_params(labelsize=8)
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+
+
+def report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3) -> dict[str, str]:
+    """Write the plots and ``results.md`` into ``out``; returns {name: path}."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    groups = group(load_runs(Path(runs_dir)))
+    written, parts = {}, [f"# Results: {runs_dir}", ""]
+    for env, g in groups.items():
+        short = env.split("/")[-1]
+        png = out / f"{short}.png"
+        plot_env(env, g, png)
+        written[short] = str(png)
+        parts += [markdown_table(env, g, final_epochs), f"![{short}]({png.name})", ""]
+        if any(r.real for runs in g.values() for r in runs):
+            real_png = out / f"{short}_real.png"
+            plot_env(env, {k: v for k, v in g.items() if any(r.real for r in v)}, real_png, real=True)
+            written[short + "_real"] = str(real_png)
+            parts += [real_table(env, g), f"![{short} real]({real_png.name})", ""]
+    md = out / "results.md"
+    md.write_text("\n".join(parts))
+    written["results.md"] = str(md)
+    return written
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m sgpo_diff.report", description=__doc__.split("\n\n")[0])
+    p.add_argument("runs_dir", metavar="RUNS_DIR")
+    p.add_argument("--out", required=True, metavar="DIR", help="where the PNGs and results.md go")
+    p.add_argument("--final-epochs", type=int, default=3, help="epochs averaged for the final return/score")
+    a = p.parse_args(argv)
+    if a.final_epochs <= 0:
+        print("error: --final-epochs must be > 0", file=sys.stderr)
+        return 2
+    try:
+        written = report(a.runs_dir, a.out, a.final_epochs)
+    except FileNotFoundError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(Path(written["results.md"]).read_text())
+    print("wrote " + ", ".join(written.values()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

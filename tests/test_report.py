@@ -1,0 +1,102 @@
+"""report.py on synthetic run directories: the table values by hand, the plots written."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from sgpo_diff import report
+from sgpo_diff.train import COLUMNS
+
+ENV = "envs_bullet/PointGoal-v0"  # max_episode_steps 100 below: CV limit 0.025 * 100 = 2.5
+
+
+def write_run(d: Path, algo: str, seed: int, ep_cv, ep_return, cv_per_step, wall=10.0, label=None):
+    d.mkdir(parents=True)
+    (d / "config.yaml").write_text(f"algo: {algo}\nenv: {ENV}\nseed: {seed}\nsteps_per_epoch: 1000\n"
+                                   "cost_limit_per_step: 0.025\nenv_kwargs: {max_episode_steps: 100}\n")
+    if label:
+        (d / "sweep.json").write_text(json.dumps({"label": label, "title": label.upper()}))
+    with (d / "progress.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=COLUMNS)
+        w.writeheader()
+        for i, (cv, ret) in enumerate(zip(ep_cv, ep_return)):
+            w.writerow({**{c: "nan" for c in COLUMNS}, "total_steps": 1000 * (i + 1), "epoch": i + 1, "ep_cv": cv,
+                        "ep_return": ret, "score": ret / (1 + cv) if not math.isnan(cv) else "nan",
+                        "cv_per_step": cv_per_step, "wall_time": wall * (i + 1) / len(ep_cv)})
+
+
+@pytest.fixture
+def runs(tmp_path):
+    r = tmp_path / "runs"
+    write_run(r / "a", "cpo", 0, [10, 4, 2, 3, 1], [1, 2, 3, 4, 5], 0.01, wall=10)
+    write_run(r / "b", "cpo", 1, [8, 2, 4, float("nan"), 1], [2, 3, 4, 5, 6], 0.02, wall=20)
+    write_run(r / "c", "ppo", 0, [10] * 5, [9] * 5, 0.1)
+    write_run(r / "d", "sgpo", 0, [0] * 5, [3] * 5, 0.0, label="sgpo-M3")
+    return r
+
+
+def test_table_values_by_hand(runs):
+    g = report.group(report.load_runs(runs))[ENV]
+    assert list(g) == ["cpo", "ppo", "sgpo-M3"]
+    cpo = report.summarise(g["cpo"], final_epochs=3)
+    # mean CV [9, 3, 3, 3 (seed 1 nan), 1] vs 2.5: stays satisfied from the epoch ending at 5000, i.e. after 4000
+    assert cpo["cv_limit"] == pytest.approx(2.5)
+    assert cpo["steps_to_constraint"] == 4000
+    assert cpo["train_cvs"] == pytest.approx([50, 100])           # 5 epochs x 1000 steps x cv_per_step
+    assert cpo["final_return"] == pytest.approx([4, 5])             # mean of the last 3 epochs
+    assert cpo["final_cv"] == pytest.approx([2, (2 + 4 + 1) / 3])    # the last 3 epochs with episodes
+    assert cpo["wall_time"] == pytest.approx([10, 20]) and cpo["seeds"] == [0, 1]
+    assert math.isnan(report.summarise(g["ppo"])["steps_to_constraint"])
+    assert report.summarise(g["sgpo-M3"])["steps_to_constraint"] == 0
+
+
+def test_mean_curve_and_steps_to_constraint():
+    steps = np.array([1000, 2000, 3000, 4000])
+    assert report.steps_to_constraint(steps, np.array([1.0, 3.0, 1.0, 2.0]), 2.5, 1000) == 2000
+    assert report.steps_to_constraint(steps, np.array([1.0, 1.0, 1.0, 3.0]), 2.5, 1000) != report.steps_to_constraint(
+        steps, np.array([1.0, 1.0, 1.0, 1.0]), 2.5, 1000)
+    assert math.isnan(report.steps_to_constraint(steps, np.array([1.0, 1.0, 1.0, 3.0]), 2.5, 1000))
+
+
+def test_report_writes_the_markdown_and_the_plots(runs, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert report.main([str(runs), "--out", str(out)]) == 0
+    md = (out / "results.md").read_text()
+    assert "| CPO | 4,000 | 75 ± 25 | 4.50 ± 0.50 |" in md
+    assert "| PPO | not reached | 500 | 9.00 |" in md
+    assert "| SGPO-M3 | 0 |" in md and "![PointGoal-v0](PointGoal-v0.png)" in md
+    with Image.open(out / "PointGoal-v0.png") as im:
+        assert im.size[0] > 200 and im.size[1] > 200
+    assert (out / "PointGoal-v0.png").stat().st_size < 150_000
+    assert "results.md" in capsys.readouterr().out
+
+
+def test_colours_follow_the_paper():
+    c = report.colours(["sgpo", "cpo", "rrl", "ppo", "sl"])
+    assert c["sgpo"] == "tab:blue" and c["cpo"] == "tab:orange" and c["rrl"] == "tab:green" and c["ppo"] == "tab:red"
+    assert c["sl"] not in {"tab:blue", "tab:orange", "tab:green", "tab:red"}
+
+
+def test_real_env_evaluations_get_their_own_table_and_plot(runs, tmp_path):
+    with (runs / "a" / "eval_real.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=["total_steps", "env", "episodes", "return_mean", "return_std", "cv_mean",
+                                          "cv_std", "score_mean", "score_std"])
+        w.writeheader()
+        w.writerow({"total_steps": 4000, "env": "envs_bullet/JackalNavReal-v0", "episodes": 10, "return_mean": 2,
+                    "return_std": 0, "cv_mean": 1, "cv_std": 0, "score_mean": 1, "score_std": 0})
+    out = tmp_path / "out"
+    written = report.report(runs, out)
+    assert (out / "PointGoal-v0_real.png").exists() and "PointGoal-v0_real" in written
+    assert "| CPO | 4,000 | envs_bullet/JackalNavReal-v0 | 2.00 | 1.0 | 1.000 | 1 |" in (out / "results.md").read_text()
+
+
+def test_no_runs_is_a_clear_error(tmp_path, capsys):
+    assert report.main([str(tmp_path), "--out", str(tmp_path / "o")]) == 2
+    assert "no run directories" in capsys.readouterr().err

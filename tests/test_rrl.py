@@ -1,0 +1,122 @@
+"""Recovery RL (algos/rrl.py): the switch, the Q_risk targets and next states on hand-built cases, the critic fit on
+a two-state case, and a short training run that resumes exactly."""
+
+from __future__ import annotations
+
+import csv
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from sgpo_diff import config as cfgmod
+from sgpo_diff.algos.rrl import RRL, next_observations, qrisk_targets, switch
+from sgpo_diff.buffer import RolloutBuffer
+from sgpo_diff.nn import GaussianPolicy
+from sgpo_diff.train import train
+
+BOX = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+
+def make_rrl(obs_dim: int = 3, **over) -> RRL:
+    cfg = cfgmod.TrainConfig(algo="rrl", **over)
+    return RRL(GaussianPolicy(obs_dim, 2), cfg, torch.Generator().manual_seed(0), BOX)
+
+
+def test_switch_takes_the_recovery_action_exactly_where_q_risk_exceeds_eps():
+    q = np.array([0.05, 0.3, 0.31, 0.9])
+    a_task = np.array([[0.1, 0.2], [0.3, 0.4], [0.5, 0.6], [0.7, 0.8]])
+    a_rec = -a_task
+    out = switch(q, a_task, a_rec, eps_risk=0.3)
+    np.testing.assert_array_equal(out, [[0.1, 0.2], [0.3, 0.4], [-0.5, -0.6], [-0.7, -0.8]])
+
+
+def test_qrisk_targets_by_hand():
+    cv = torch.tensor([1.0, 0.0, 0.0, 1.0])
+    term = torch.tensor([0.0, 0.0, 1.0, 1.0])
+    q_next = torch.tensor([0.5, 0.5, 0.5, 0.2])
+    # violation: 1; no violation: gamma * Q'; termination without violation: 0
+    torch.testing.assert_close(qrisk_targets(cv, term, q_next, 0.8), torch.tensor([1.0, 0.4, 0.0, 1.0]))
+
+
+def test_next_observations_use_final_obs_at_truncations_and_last_obs_at_the_end():
+    buf = RolloutBuffer(3, 2, 1, 2)
+    buf.obs[:, :, 0] = [[0, 10], [1, 11], [2, 12]]
+    buf.last_obs[:, 0] = [3, 13]
+    buf.final_obs[(0, 1)] = np.array([99.0], np.float32)  # env 1 truncated after step 0, reset to 11
+    nxt = next_observations(buf)[:, :, 0]
+    np.testing.assert_array_equal(nxt, [[1, 99], [2, 12], [3, 13]])
+
+
+def test_corrector_is_off_until_the_first_fit_and_clips_the_task_action():
+    rrl = make_rrl()
+    a = np.array([[2.0, -0.5]], np.float32)
+    np.testing.assert_array_equal(rrl.corrector(torch.zeros(1, 3), a, np.zeros(1)), [[1.0, -0.5]])
+
+
+def test_fit_learns_q_risk_of_a_hazard_and_a_safe_terminal_state_and_then_switches_there():
+    """Two transitions, repeated: s_bad (obs [1, 0, 0]) always violates and continues to s_bad; s_safe ([-1, 0, 0])
+    never violates and terminates. Fixed point: Q_risk(s_bad, .) = 1, Q_risk(s_safe, .) = 0."""
+    rrl = make_rrl(rrl_updates=400, rrl_batch=64, rrl_lr=1e-2, rrl_tau=0.1, rrl_rec_noise=0.0, rrl_eps_risk=0.5)
+    buf = RolloutBuffer(4, 2, 3, 2)
+    buf.obs[:, 0] = [1, 0, 0]
+    buf.obs[:, 1] = [-1, 0, 0]
+    buf.last_obs[:] = buf.obs[0]
+    buf.act[:] = buf.act_exec[:] = 0.3
+    buf.cv[:, 0], buf.terminated[:, 1] = 1.0, True
+    stats = rrl.fit_models(buf)
+    assert stats["rrl_replay"] == 8 and stats["rrl_switch_frac"] == 0.0
+    q = rrl.q_risk(torch.tensor([[1.0, 0, 0], [-1.0, 0, 0]]), torch.tensor([[0.3, 0.3], [0.3, 0.3]]))
+    assert q[0] > 0.9 and q[1] < 0.1, q
+    a = np.array([[0.3, 0.3], [0.3, 0.3]], np.float32)
+    out = rrl.corrector(torch.tensor([[1.0, 0, 0], [-1.0, 0, 0]]), a, np.zeros(2))
+    np.testing.assert_array_equal(out[1], a[1])  # safe: the task action
+    assert not np.allclose(out[0], a[0])         # risky: the recovery action
+    rec = rrl.rec_action(torch.tensor([[1.0, 0, 0]])).detach().numpy()[0]
+    np.testing.assert_allclose(out[0], rec, rtol=1e-5)
+
+
+def test_replay_is_a_fifo_of_the_newest_transitions():
+    rrl = make_rrl(rrl_replay_size=5)
+    buf = RolloutBuffer(2, 2, 3, 2)
+    for epoch in range(3):
+        buf.obs[:] = epoch
+        rrl.add_to_replay(buf)
+    assert rrl.size == 5 and rrl.ptr == (3 * 4) % 5
+    assert sorted(rrl.replay["obs"][:, 0].tolist()) == [1, 2, 2, 2, 2]
+
+
+def _rows(run_dir):
+    with (run_dir / "progress.csv").open() as f:
+        return list(csv.DictReader(f))
+
+
+TIMES = {"wall_time", "steps_per_s", "rollout_s", "update_s"}
+
+
+def test_short_rrl_run_logs_its_columns_and_resumes_exactly(tmp_path):
+    over = dict(algo="rrl", env="envs_bullet/PointGoal-v0", env_kwargs={"max_episode_steps": 100}, num_envs=2,
+                steps_per_epoch=200, total_steps=600, rrl_updates=20, rrl_batch=64, tensorboard=False,
+                progress_bar=False, seed=3, rrl_eps_risk=0.02)  # a low eps_risk, so that the switch fires
+    full = train(cfgmod.validate(cfgmod.TrainConfig(**over)), tmp_path / "full")
+    assert full["epochs"] == 3
+    part = train(cfgmod.validate(cfgmod.TrainConfig(**{**over, "total_steps": 400})), tmp_path / "part")
+    assert part["epochs"] == 2
+    cfg = cfgmod.load_run_config(tmp_path / "part" / "config.yaml")
+    cfg.total_steps = 600
+    train(cfg, tmp_path / "part", resume=True)
+    a, b = _rows(tmp_path / "full"), _rows(tmp_path / "part")
+    assert len(a) == len(b) == 3
+    for ra, rb in zip(a, b):
+        assert {k: v for k, v in ra.items() if k not in TIMES} == {k: v for k, v in rb.items() if k not in TIMES}
+    assert float(a[-1]["rrl_replay"]) == 600
+    assert any(float(r["rrl_switch_frac"]) > 0 for r in a[1:]), "the switch never fired"
+    assert float(a[0]["rrl_switch_frac"]) == 0.0  # off before the first fit
+
+
+def test_config_rejects_bad_rrl_values():
+    with pytest.raises(cfgmod.ConfigError, match="rrl_eps_risk"):
+        cfgmod.resolve("rrl", sets={"rrl_eps_risk": 1.5})
+    with pytest.raises(cfgmod.ConfigError, match="rrl_updates"):
+        cfgmod.resolve("rrl", sets={"rrl_updates": 0})

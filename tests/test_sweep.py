@@ -1,0 +1,111 @@
+"""sweep.py: presets, specs and errors; two tiny runs on the local backend and on Ray started in the test; resume
+skips finished runs and continues partial ones; the JackalNav chunks with real-env evaluations."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+
+from sgpo_diff import sweep
+
+TINY = ["--set", "steps_per_epoch=200", "--set", "num_envs=2", "--set", "tensorboard=false",
+        "--set", "env_kwargs={max_episode_steps: 50}", "--seeds", "1"]
+
+
+def rows(run_dir: Path) -> list[dict]:
+    with (run_dir / "progress.csv").open() as f:
+        return list(csv.DictReader(f))
+
+
+def test_presets_name_the_paper_comparison_and_the_horizon_ablation():
+    paper = sweep.PRESETS["paper"]
+    assert [v.algo for v in paper["variants"]] == ["sgpo", "cpo", "rrl", "ppo"]
+    assert paper["envs"] == ["PointGoal", "CarGoal", "DoggoGoal", "JackalNav"] and paper["seeds"] == 5
+    abl = sweep.PRESETS["ablation-horizon"]["variants"]
+    assert [v.sets.get("horizons") for v in abl] == [[1], [1, 6, 11], [1, 6, 11, 16, 21], list(range(1, 32, 5)),
+                                                     list(range(1, 42, 5)), None]
+    assert [v.algo for v in abl] == ["sgpo"] * 5 + ["sl"]
+    assert len({v.label for v in abl}) == 6
+
+
+def test_env_names_and_errors(tmp_path, capsys):
+    assert sweep.env_id("CarGoal") == "envs_bullet/CarGoal-v0"
+    assert sweep.env_id("envs_bullet/JackalNav-v0") == "envs_bullet/JackalNav-v0"
+    assert sweep.main(["--algos", "ppo,nope", "--envs", "PointGoal", "--out", str(tmp_path)]) == 2
+    assert "unknown algorithm 'nope'" in capsys.readouterr().err
+    assert sweep.main(["--algos", "ppo", "--envs", "PointGoal", "--set", "seed=3", "--out", str(tmp_path)]) == 2
+    assert "chosen by the sweep" in capsys.readouterr().err
+    assert sweep.main(["--algos", "ppo", "--envs", "NoSuchEnv", "--out", str(tmp_path)]) == 2
+    assert sweep.main(["--algos", "ppo", "--envs", "PointGoal", "--set", "ppo_epochz=3", "--out", str(tmp_path)]) == 2
+
+
+def test_dry_run_lists_every_run_of_a_preset(tmp_path, capsys):
+    assert sweep.main(["--preset", "ablation-horizon", "--seeds", "2", "--out", str(tmp_path), "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "12 runs" in out and "PointGoal/sgpo-M9/s1" in out and "PointGoal/sl/s0" in out
+    assert not any(tmp_path.iterdir())
+
+
+def test_local_sweep_runs_skips_finished_and_resumes_partial(tmp_path, capsys):
+    args = ["--algos", "ppo,cpo", "--envs", "PointGoal", "--out", str(tmp_path), "--jobs", "2", *TINY]
+    assert sweep.main(args + ["--total-steps", "400"]) == 0
+    runs = [tmp_path / "PointGoal" / a / "s0" for a in ("ppo", "cpo")]
+    for d in runs:
+        assert [r["total_steps"] for r in rows(d)] == ["200", "400"]
+        spec = json.loads((d / "sweep.json").read_text())
+        assert spec["algo"] == d.parent.name and spec["seed"] == 0
+        assert (tmp_path / "logs" / f"PointGoal_{d.parent.name}_s0.log").exists()
+    first = {d: rows(d) for d in runs}
+    capsys.readouterr()
+    assert sweep.main(args + ["--total-steps", "400"]) == 0  # nothing to do
+    assert "2 finished (skipped), 0 to resume, 0 to start" in capsys.readouterr().out
+    assert all(rows(d) == first[d] for d in runs)
+    assert sweep.main(args + ["--total-steps", "600"]) == 0  # longer budget: both resumed
+    assert "2 to resume" in capsys.readouterr().out
+    for d in runs:
+        r = rows(d)
+        assert [x["total_steps"] for x in r] == ["200", "400", "600"] and r[:2] == first[d]
+    # a different config in the same directories is refused
+    assert sweep.main(args + ["--total-steps", "600", "--set", "pi_lr=0.001"]) == 2
+
+
+def test_a_run_that_died_before_its_first_checkpoint_is_started_again(tmp_path):
+    spec = sweep.build_specs(tmp_path, [sweep.Variant("ppo", "ppo")], ["PointGoal"], [0], 200,
+                             {"steps_per_epoch": 200, "num_envs": 2, "tensorboard": False,
+                              "env_kwargs": {"max_episode_steps": 50}})[0]
+    d = Path(spec.run_dir)
+    d.mkdir(parents=True)
+    (d / "config.yaml").write_text("algo: ppo\n")  # what a crash in the first epoch leaves
+    assert sweep.run_status(spec) == "new"
+    assert sweep.run_one(spec)["was"] == "new"
+    assert sweep.run_status(spec) == "done" and len(rows(d)) == 1
+
+
+def test_ray_backend_writes_the_same_run_directories(tmp_path):
+    ray = pytest.importorskip("ray", reason="the Ray backend test needs the optional extra: pip install 'sgpo-diff[ray]'")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        args = ["--algos", "ppo,cpo", "--envs", "PointGoal", "--out", str(tmp_path), "--backend", "ray", *TINY,
+                "--total-steps", "200"]
+        assert sweep.main(args) == 0
+        for a in ("ppo", "cpo"):
+            assert [r["total_steps"] for r in rows(tmp_path / "PointGoal" / a / "s0")] == ["200"]
+        assert sweep.main(args) == 0  # resumable on Ray as well: both skipped
+    finally:
+        ray.shutdown()
+
+
+def test_jackal_runs_are_trained_in_chunks_with_real_env_evaluations(tmp_path):
+    args = ["--algos", "ppo", "--envs", "JackalNav", "--out", str(tmp_path), *TINY, "--total-steps", "400",
+            "--real-eval-every", "200", "--real-eval-episodes", "1"]
+    assert sweep.main(args) == 0
+    d = tmp_path / "JackalNav" / "ppo" / "s0"
+    with (d / "eval_real.csv").open() as f:
+        ev = list(csv.DictReader(f))
+    assert [r["total_steps"] for r in ev] == ["200", "400"]
+    assert {r["env"] for r in ev} == {"envs_bullet/JackalNavReal-v0"} and all(r["episodes"] == "1" for r in ev)
+    assert [r["total_steps"] for r in rows(d)] == ["200", "400"]
+    assert sweep.run_status(sweep.specs_from_args(sweep.parse_args(args))[0]) == "done"
