@@ -56,9 +56,9 @@ def test_through_gradient_equals_hand_computed_projection_jacobian():
     a = mu + sigma * eps
     assert n @ a > h  # the row is active
     pol = ConstantPolicy(mu, log_std)
-    act = torch.tensor([a])
+    act = torch.tensor(a[None])
     loss = guide_loss(pol, obs, act, act_exec=None, mode="through", safeguard=sg, c_step=c_step,
-                      mu_old=torch.tensor([mu]), log_std_old=torch.tensor([log_std]))
+                      mu_old=torch.tensor(mu[None]), log_std_old=torch.tensor(log_std[None]))
     loss.backward()
     # by hand: L = sum_j (a*_j - mu_j)^2 / (2 sigma_j^2) + log sigma_j + const, a* = P(mu + sigma eps)
     a_star = a - (n @ a - h) * n / (n @ n)
@@ -83,14 +83,14 @@ def test_detach_gives_no_gradient_through_the_projection():
     grads = {}
     for mode in ("detach", "through"):
         pol = ConstantPolicy(mu, log_std)
-        guide_loss(pol, obs, torch.tensor([a]), torch.tensor([a_star]), mode=mode, safeguard=sg,
-                   c_step=torch.tensor([-0.5], dtype=torch.float64), mu_old=torch.tensor([mu]),
-                   log_std_old=torch.tensor([log_std])).backward()
+        guide_loss(pol, obs, torch.tensor(a[None]), torch.tensor(a_star[None]), mode=mode, safeguard=sg,
+                   c_step=torch.tensor([-0.5], dtype=torch.float64), mu_old=torch.tensor(mu[None]),
+                   log_std_old=torch.tensor(log_std[None])).backward()
         grads[mode] = pol.mu.grad.numpy().copy()
     np.testing.assert_allclose(grads["detach"], -(a_star - mu) / sigma**2, atol=1e-10)  # the direct term only
     assert np.abs(grads["through"] - grads["detach"]).max() > 1e-3
     with pytest.raises(ValueError, match="unknown guide_grad 'both'"):
-        guide_loss(ConstantPolicy(mu, log_std), obs, torch.tensor([a]), torch.tensor([a_star]), mode="both")
+        guide_loss(ConstantPolicy(mu, log_std), obs, torch.tensor(a[None]), torch.tensor(a_star[None]), mode="both")
 
 
 def test_untrained_safeguard_changes_nothing():
