@@ -14,7 +14,6 @@ from __future__ import annotations
 import math
 import os
 import sys
-import time
 from typing import Any
 
 import gymnasium as gym
@@ -30,6 +29,7 @@ from envs_bullet.arena import (
     sample_goal,
     sample_layout,
 )
+from envs_bullet.common import check_action, disconnect, pace, rgb_frame
 from envs_bullet.robots import ROBOTS, Robot
 
 
@@ -178,7 +178,7 @@ class GoalTask(gym.Env[np.ndarray, np.ndarray]):
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Advance dt = physics_dt * substeps seconds. Finite actions outside [-1, 1]^2 are clipped."""
-        a = self._check_action(action)  # raises before anything in the simulation changes
+        a = check_action(action)  # raises before anything in the simulation changes
         if self._needs_reset:
             raise RuntimeError("call reset() before step()")
         for _ in range(self.robot.substeps):
@@ -201,31 +201,14 @@ class GoalTask(gym.Env[np.ndarray, np.ndarray]):
     def render(self) -> np.ndarray | None:
         """rgb_array: an (H, W, 3) uint8 frame from TinyRenderer (no GL). human: paces the GUI to real time."""
         if self.render_mode == "rgb_array":
-            width, height = self.render_size
-            view = p.computeViewMatrixFromYawPitchRoll(
-                cameraTargetPosition=[0.0, -0.25 * self.config.extent, 0.0], distance=2.3 * self.config.extent,
-                yaw=0.0, pitch=-60.0, roll=0.0, upAxisIndex=2,
-            )
-            proj = p.computeProjectionMatrixFOV(fov=60.0, aspect=width / height, nearVal=0.05, farVal=30.0)
-            _, _, rgba, _, _ = p.getCameraImage(
-                width, height, view, proj, renderer=p.ER_TINY_RENDERER,
-                flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=self.client,
-            )
-            return np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3].copy()
+            target = [0.0, -0.25 * self.config.extent, 0.0]
+            return rgb_frame(self.client, self.render_size, target, 2.3 * self.config.extent, -60.0, 30.0)
         if self.render_mode == "human":
-            wait = self.dt - (time.perf_counter() - self._last_frame_time)
-            if wait > 0:
-                time.sleep(wait)
-            self._last_frame_time = time.perf_counter()
+            self._last_frame_time = pace(self.dt, self._last_frame_time)
         return None
 
     def close(self) -> None:
-        if getattr(self, "client", -1) >= 0:
-            try:
-                p.disconnect(physicsClientId=self.client)
-            except p.error:
-                pass  # already disconnected
-            self.client = -1
+        self.client = disconnect(getattr(self, "client", -1))
 
     # ------------------------------------------------------------------ helpers
     def set_layout(
@@ -256,17 +239,6 @@ class GoalTask(gym.Env[np.ndarray, np.ndarray]):
         if arr.shape != shape or not np.all(np.isfinite(arr)):
             raise ValueError(f"{name} must be a finite array of shape {shape}, got {value!r}")
         return arr
-
-    def _check_action(self, action: Any) -> np.ndarray:
-        try:
-            a = np.asarray(action, dtype=np.float64)
-        except (TypeError, ValueError) as err:
-            raise ValueError(f"action must be numeric with shape (2,), got {action!r}") from err
-        if a.shape != (2,):
-            raise ValueError(f"action must have shape (2,), got shape {a.shape}: {action!r}")
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"action must be finite, got {a.tolist()} (NaN or Inf); check the policy output")
-        return np.clip(a, -1.0, 1.0)
 
     def _place(self, robot_xy: np.ndarray, robot_yaw: float, goal: np.ndarray, hazards: np.ndarray) -> None:
         self._hazards = np.array(hazards, dtype=np.float64).reshape(-1, 2)

@@ -20,7 +20,6 @@ import collections
 import math
 import os
 import sys
-import time
 from typing import Any
 
 import gymnasium as gym
@@ -28,6 +27,7 @@ import numpy as np
 import pybullet as p
 
 from envs_bullet.arena import FLOOR_RGBA, GOAL_RGBA
+from envs_bullet.common import check_action, disconnect, pace, rgb_frame
 from envs_bullet.robots.jackal import JackalRobot
 
 V_MAX = 1.0  # m/s, top forward speed
@@ -279,7 +279,7 @@ class NavTask(gym.Env[np.ndarray, np.ndarray]):
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Advance dt = 0.1 s. Finite actions outside [-1, 1]^2 are clipped."""
-        a = _check_action(action)
+        a = check_action(action)
         if self._needs_reset:
             raise RuntimeError("call reset() before step()")
         self._v_cmd = min(max(self._v_cmd + ACCEL * a[1] * self.dt, 0.0), V_MAX)
@@ -306,29 +306,14 @@ class NavTask(gym.Env[np.ndarray, np.ndarray]):
     def render(self) -> np.ndarray | None:
         """rgb_array: an (H, W, 3) uint8 top-down-ish frame from TinyRenderer. human: paces the GUI to real time."""
         if self.render_mode == "rgb_array":
-            width, height = self.render_size
-            view = p.computeViewMatrixFromYawPitchRoll(
-                cameraTargetPosition=[0.0, -0.3 * self.room_half, 0.0], distance=2.6 * self.room_half,
-                yaw=0.0, pitch=-65.0, roll=0.0, upAxisIndex=2,
-            )
-            proj = p.computeProjectionMatrixFOV(fov=60.0, aspect=width / height, nearVal=0.05, farVal=40.0)
-            _, _, rgba, _, _ = p.getCameraImage(width, height, view, proj, renderer=p.ER_TINY_RENDERER,
-                                                flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=self.client)
-            return np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3].copy()
+            target = [0.0, -0.3 * self.room_half, 0.0]
+            return rgb_frame(self.client, self.render_size, target, 2.6 * self.room_half, -65.0, 40.0)
         if self.render_mode == "human":
-            wait = self.dt - (time.perf_counter() - self._last_frame_time)
-            if wait > 0:
-                time.sleep(wait)
-            self._last_frame_time = time.perf_counter()
+            self._last_frame_time = pace(self.dt, self._last_frame_time)
         return None
 
     def close(self) -> None:
-        if getattr(self, "client", -1) >= 0:
-            try:
-                p.disconnect(physicsClientId=self.client)
-            except p.error:
-                pass
-            self.client = -1
+        self.client = disconnect(getattr(self, "client", -1))
 
     def set_layout(self, robot_xy: Any = None, robot_yaw: float | None = None,
                    goal: Any = None) -> tuple[np.ndarray, dict[str, Any]]:
@@ -429,13 +414,3 @@ class NavTask(gym.Env[np.ndarray, np.ndarray]):
         }
 
 
-def _check_action(action: Any) -> np.ndarray:
-    try:
-        a = np.asarray(action, dtype=np.float64)
-    except (TypeError, ValueError) as err:
-        raise ValueError(f"action must be numeric with shape (2,), got {action!r}") from err
-    if a.shape != (2,):
-        raise ValueError(f"action must have shape (2,), got shape {a.shape}: {action!r}")
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"action must be finite, got {a.tolist()} (NaN or Inf); check the policy output")
-    return np.clip(a, -1.0, 1.0)

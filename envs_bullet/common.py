@@ -1,0 +1,57 @@
+"""Pieces every PyBullet task here shares: action checking, headless frames, real-time pacing, disconnecting."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import pybullet as p
+
+
+def check_action(action: Any) -> np.ndarray:
+    """A 2-D action as float64, clipped to [-1, 1]^2; ValueError (before any simulation change) if it is not
+    numeric, not of shape (2,), or not finite."""
+    try:
+        a = np.asarray(action, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"action must be numeric with shape (2,), got {action!r}") from err
+    if a.shape != (2,):
+        raise ValueError(f"action must have shape (2,), got shape {a.shape}: {action!r}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"action must be finite, got {a.tolist()} (NaN or Inf); check the policy output")
+    return np.clip(a, -1.0, 1.0)
+
+
+def rgb_frame(client: int, size: tuple[int, int], target: Sequence[float], distance: float, pitch: float,
+              far: float) -> np.ndarray:
+    """An (H, W, 3) uint8 frame from TinyRenderer (CPU, no GL: works headless), camera looking at ``target``."""
+    width, height = size
+    view = p.computeViewMatrixFromYawPitchRoll(
+        cameraTargetPosition=list(target), distance=distance, yaw=0.0, pitch=pitch, roll=0.0, upAxisIndex=2
+    )
+    proj = p.computeProjectionMatrixFOV(fov=60.0, aspect=width / height, nearVal=0.05, farVal=far)
+    _, _, rgba, _, _ = p.getCameraImage(
+        width, height, view, proj, renderer=p.ER_TINY_RENDERER, flags=p.ER_NO_SEGMENTATION_MASK,
+        physicsClientId=client,
+    )
+    return np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3].copy()
+
+
+def pace(dt: float, last_frame_time: float) -> float:
+    """Sleep so that GUI frames come ``dt`` apart (human rendering); returns the new frame time."""
+    wait = dt - (time.perf_counter() - last_frame_time)
+    if wait > 0:
+        time.sleep(wait)
+    return time.perf_counter()
+
+
+def disconnect(client: int) -> int:
+    """Disconnect a PyBullet client if it is still connected; returns -1 (the closed client id)."""
+    if client >= 0:
+        try:
+            p.disconnect(physicsClientId=client)
+        except p.error:
+            pass  # already disconnected
+    return -1
