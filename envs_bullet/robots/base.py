@@ -9,9 +9,11 @@ through this class, so a new robot (e.g. Doggo with a low-level policy inside `a
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Sequence
 from typing import ClassVar, NamedTuple
 
 import numpy as np
+import pybullet as p
 
 
 class PlanarState(NamedTuple):
@@ -60,3 +62,24 @@ class Robot(ABC):
     @abstractmethod
     def state(self) -> PlanarState:
         """Read the current pose and velocity from the simulation."""
+
+
+def rest_pose(body: int, client: int, steps: int) -> tuple[float, tuple[float, float]]:
+    """Step the simulation ``steps`` times (motors already commanded to hold) and return the body's resting
+    height and (pitch, roll), for wheeled robots whose ``reset`` puts them down at rest."""
+    for _ in range(steps):
+        p.stepSimulation(physicsClientId=client)
+    pos, orn = p.getBasePositionAndOrientation(body, physicsClientId=client)
+    roll, pitch, _ = p.getEulerFromQuaternion(orn)
+    return pos[2], (pitch, roll)
+
+
+def place_at_rest(body: int, client: int, x: float, y: float, yaw: float, rest_z: float,
+                  rest_pitch_roll: tuple[float, float], joints: Sequence[int]) -> None:
+    """Put a wheeled body at (x, y, yaw) in its resting height and tilt, with zero velocities everywhere."""
+    pitch, roll = rest_pitch_roll
+    orn = p.getQuaternionFromEuler([roll, pitch, yaw])
+    p.resetBasePositionAndOrientation(body, [x, y, rest_z], orn, physicsClientId=client)
+    p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=client)
+    for j in joints:
+        p.resetJointState(body, j, 0.0, 0.0, physicsClientId=client)

@@ -16,7 +16,7 @@ import math
 import numpy as np
 import pybullet as p
 
-from envs_bullet.robots.base import PlanarState, Robot
+from envs_bullet.robots.base import PlanarState, Robot, place_at_rest, rest_pose
 
 WHEEL_RADIUS = 0.04  # m
 TRACK = 0.2  # m between the wheel contact points
@@ -92,19 +92,10 @@ class CarRobot(Robot):
             self.body, [LEFT, RIGHT], p.VELOCITY_CONTROL, targetVelocities=[0.0, 0.0],
             forces=[WHEEL_TORQUE, WHEEL_TORQUE], physicsClientId=self.client,
         )
-        for _ in range(round(1.0 / self.physics_dt)):
-            p.stepSimulation(physicsClientId=self.client)
-        pos, orn = p.getBasePositionAndOrientation(self.body, physicsClientId=self.client)
-        roll, pitch, _ = p.getEulerFromQuaternion(orn)
-        self._rest_z, self._rest_pitch_roll = pos[2], (pitch, roll)
+        self._rest_z, self._rest_pitch_roll = rest_pose(self.body, self.client, round(1.0 / self.physics_dt))
 
     def reset(self, x: float, y: float, yaw: float) -> None:
-        pitch, roll = self._rest_pitch_roll
-        orn = p.getQuaternionFromEuler([roll, pitch, yaw])
-        p.resetBasePositionAndOrientation(self.body, [x, y, self._rest_z], orn, physicsClientId=self.client)
-        p.resetBaseVelocity(self.body, [0, 0, 0], [0, 0, 0], physicsClientId=self.client)
-        for wheel in (LEFT, RIGHT):
-            p.resetJointState(self.body, wheel, 0.0, 0.0, physicsClientId=self.client)
+        place_at_rest(self.body, self.client, x, y, yaw, self._rest_z, self._rest_pitch_roll, (LEFT, RIGHT))
 
     def apply_action(self, action: np.ndarray) -> None:
         p.setJointMotorControlArray(

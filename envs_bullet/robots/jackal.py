@@ -21,7 +21,7 @@ import math
 import numpy as np
 import pybullet as p
 
-from envs_bullet.robots.base import PlanarState, Robot
+from envs_bullet.robots.base import PlanarState, Robot, place_at_rest, rest_pose
 
 WHEEL_RADIUS = 0.098  # m
 WHEEL_WIDTH = 0.045  # m (visual only: the wheels collide as spheres)
@@ -109,19 +109,10 @@ class JackalRobot(Robot):
         """Let the robot come to rest on the floor (1 s) and remember its resting height and tilt for reset()."""
         self.reset(0.0, 0.0, 0.0)
         self.command(0.0, 0.0)
-        for _ in range(round(1.0 / self.physics_dt)):
-            p.stepSimulation(physicsClientId=self.client)
-        pos, orn = p.getBasePositionAndOrientation(self.body, physicsClientId=self.client)
-        roll, pitch, _ = p.getEulerFromQuaternion(orn)
-        self._rest_z, self._rest_pitch_roll = pos[2], (pitch, roll)
+        self._rest_z, self._rest_pitch_roll = rest_pose(self.body, self.client, round(1.0 / self.physics_dt))
 
     def reset(self, x: float, y: float, yaw: float) -> None:
-        pitch, roll = self._rest_pitch_roll
-        orn = p.getQuaternionFromEuler([roll, pitch, yaw])
-        p.resetBasePositionAndOrientation(self.body, [x, y, self._rest_z], orn, physicsClientId=self.client)
-        p.resetBaseVelocity(self.body, [0, 0, 0], [0, 0, 0], physicsClientId=self.client)
-        for wheel in WHEELS:
-            p.resetJointState(self.body, wheel, 0.0, 0.0, physicsClientId=self.client)
+        place_at_rest(self.body, self.client, x, y, yaw, self._rest_z, self._rest_pitch_roll, WHEELS)
 
     def command(self, v: float, w: float) -> None:
         """Wheel servos for forward speed v (m/s) and yaw rate w (rad/s), skid-steer mapping of the docstring."""
