@@ -19,7 +19,7 @@ green, PPO red. ``results.md`` holds one table per env (rows: curves) with
 The CV limit per episode is d x T, with d = ``cost_limit_per_step`` and T the episode length (max_episode_steps):
 the J_C <= d / (1 - gamma) constraint of the training loop read as "mean cost per step <= d" (README, Training),
 e.g. 25 CVs for the 1000-step goal tasks. Runs with an ``eval_real.csv`` (JackalNav, sweep.py) add a real-env
-table and ``<Env>_real.png``.
+table and ``<Env>_real.png``; with several envs ``figure5.png`` puts them side by side.
 """
 
 from __future__ import annotations
@@ -205,15 +205,9 @@ def colours(labels: list[str]) -> dict[str, str]:
     return out
 
 
-def plot_env(env: str, groups: dict[str, list[Run]], path: Path, real: bool = False, dpi: int = 90) -> None:
-    """Figure 5 style: score (upper) and CV per episode (lower) vs env steps, mean +- std/5 over seeds."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+def _draw(ax_s, ax_c, env: str, groups: dict[str, list[Run]], real: bool = False, legend: bool = True) -> None:
+    """Score (ax_s) and CV per episode (ax_c) of one env: mean over seeds, +-std/5 band, the CV limit in black."""
     cols = colours(list(groups))
-    fig, (ax_s, ax_c) = plt.subplots(2, 1, figsize=(4.2, 4.6), sharex=True, constrained_layout=True)
     for label, runs in groups.items():
         for ax, col, real_col in ((ax_s, "score", "score_mean"), (ax_c, "ep_cv", "cv_mean")):
             if real:
@@ -229,15 +223,41 @@ def plot_env(env: str, groups: dict[str, list[Run]], path: Path, real: bool = Fa
             ax.plot(x, m, color=cols[label], lw=1.4, label=runs[0].title, marker="o" if real else None, ms=3)
             ax.fill_between(x, m - sd / 5, m + sd / 5, color=cols[label], alpha=0.25, lw=0)
     ax_c.axhline(next(iter(groups.values()))[0].cv_limit, color="black", lw=1.2)
-    short = env.split("/")[-1]
-    ax_s.set_title(f"{short}" + (" (real-variant evaluations)" if real else ""), fontsize=10)
-    ax_s.set_ylabel("score")
-    ax_c.set_ylabel("CVs per episode")
+    ax_s.set_title(env.split("/")[-1] + (" (real-variant evaluations)" if real else ""), fontsize=10)
     ax_c.set_xlabel("env steps")
-    ax_s.legend(fontsize=7, frameon=False)
+    if legend:
+        ax_s.legend(fontsize=7, frameon=False)
     for ax in (ax_s, ax_c):
         ax.grid(alpha=0.3)
         ax.tick_params(labelsize=8)
+
+
+def _figure(ncols: int):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, ncols, figsize=(4.2 * ncols, 4.6), sharex="col", constrained_layout=True,
+                             squeeze=False)
+    axes[0, 0].set_ylabel("score")
+    axes[1, 0].set_ylabel("CVs per episode")
+    return plt, fig, axes
+
+
+def plot_env(env: str, groups: dict[str, list[Run]], path: Path, real: bool = False, dpi: int = 90) -> None:
+    """Figure 5 style: score (upper) and CV per episode (lower) vs env steps, mean +- std/5 over seeds."""
+    plt, fig, axes = _figure(1)
+    _draw(axes[0, 0], axes[1, 0], env, groups, real)
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+
+
+def plot_all(all_groups: dict[str, dict[str, list[Run]]], path: Path, dpi: int = 80) -> None:
+    """Every env side by side, as the rows of Figure 5."""
+    plt, fig, axes = _figure(len(all_groups))
+    for k, (env, g) in enumerate(all_groups.items()):
+        _draw(axes[0, k], axes[1, k], env, g, legend=k == 0)
     fig.savefig(path, dpi=dpi)
     plt.close(fig)
 
@@ -259,6 +279,10 @@ def report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3) -> dict
             plot_env(env, {k: v for k, v in g.items() if any(r.real for r in v)}, real_png, real=True)
             written[short + "_real"] = str(real_png)
             parts += [real_table(env, g), f"![{short} real]({real_png.name})", ""]
+    if len(groups) > 1:
+        plot_all(groups, out / "figure5.png")
+        written["figure5"] = str(out / "figure5.png")
+        parts.insert(2, "![all envs](figure5.png)\n")
     md = out / "results.md"
     md.write_text("\n".join(parts))
     written["results.md"] = str(md)

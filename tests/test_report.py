@@ -17,9 +17,9 @@ from sgpo_diff.train import COLUMNS
 ENV = "envs_bullet/PointGoal-v0"  # max_episode_steps 100 below: CV limit 0.025 * 100 = 2.5
 
 
-def write_run(d: Path, algo: str, seed: int, ep_cv, ep_return, cv_per_step, wall=10.0, label=None):
+def write_run(d: Path, algo: str, seed: int, ep_cv, ep_return, cv_per_step, wall=10.0, label=None, env=ENV):
     d.mkdir(parents=True)
-    (d / "config.yaml").write_text(f"algo: {algo}\nenv: {ENV}\nseed: {seed}\nsteps_per_epoch: 1000\n"
+    (d / "config.yaml").write_text(f"algo: {algo}\nenv: {env}\nseed: {seed}\nsteps_per_epoch: 1000\n"
                                    "cost_limit_per_step: 0.025\nenv_kwargs: {max_episode_steps: 100}\n")
     if label:
         (d / "sweep.json").write_text(json.dumps({"label": label, "title": label.upper()}))
@@ -100,3 +100,11 @@ def test_real_env_evaluations_get_their_own_table_and_plot(runs, tmp_path):
 def test_no_runs_is_a_clear_error(tmp_path, capsys):
     assert report.main([str(tmp_path), "--out", str(tmp_path / "o")]) == 2
     assert "no run directories" in capsys.readouterr().err
+
+
+def test_several_envs_also_get_a_side_by_side_figure(runs, tmp_path):
+    write_run(runs / "e", "cpo", 0, [1] * 3, [1] * 3, 0.0, env="envs_bullet/CarGoal-v0")
+    written = report.report(runs, tmp_path / "out")
+    assert {"PointGoal-v0", "CarGoal-v0", "figure5"} <= set(written)
+    with Image.open(written["figure5"]) as im:
+        assert im.size[0] > 1.5 * im.size[1]  # two columns
