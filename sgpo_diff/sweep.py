@@ -224,6 +224,8 @@ def run_one(spec: RunSpec, nice: int = 0) -> dict:
         if done < stop:
             _train(spec, stop, resume, nice)
             resume = True
+            if progress_steps(d) < stop:  # train exits 0 after a Ctrl-C with a checkpoint: stop here too
+                raise RuntimeError(f"interrupted at {progress_steps(d)} of {stop} steps; rerun to resume")
         if spec.real_eval_env and progress_steps(d) >= stop and stop in _missing_evals(spec):
             _evaluate_real_subprocess(spec, nice)
     return {"run_dir": spec.run_dir, "was": status, "s": time.perf_counter() - t0}
