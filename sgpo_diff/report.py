@@ -38,6 +38,7 @@ import yaml
 COLOURS = {"sgpo": "tab:blue", "cpo": "tab:orange", "rrl": "tab:green", "ppo": "tab:red"}
 OTHER_COLOURS = ["tab:purple", "tab:brown", "tab:pink", "tab:gray", "tab:olive", "tab:cyan", "black"]
 ORDER = ["sgpo", "cpo", "rrl", "ppo"]
+ENV_ORDER = ["PointGoal", "CarGoal", "DoggoGoal", "JackalNav"]  # Figure 5 a-d
 
 
 @dataclass
@@ -101,13 +102,16 @@ def load_runs(runs_dir: Path) -> list[Run]:
 
 
 def group(runs: list[Run]) -> dict[str, dict[str, list[Run]]]:
-    """env -> label -> runs, labels in the paper's order (SGPO, CPO, RRL, PPO) then alphabetical."""
+    """env -> label -> runs; envs and labels in the paper's order (Point, Car, Doggo, Jackal; SGPO, CPO, RRL, PPO),
+    then alphabetical."""
     out: dict[str, dict[str, list[Run]]] = {}
     for r in runs:
         out.setdefault(r.env, {}).setdefault(r.label, []).append(r)
     key = lambda lab: (ORDER.index(lab) if lab in ORDER else len(ORDER), lab)  # noqa: E731
+    short = lambda env: env.split("/")[-1].rsplit("-v", 1)[0]  # noqa: E731
+    env_key = lambda env: (ENV_ORDER.index(short(env)) if short(env) in ENV_ORDER else len(ENV_ORDER), env)  # noqa: E731
     return {env: {lab: sorted(g[lab], key=lambda r: r.seed) for lab in sorted(g, key=key)}
-            for env, g in sorted(out.items())}
+            for env, g in sorted(out.items(), key=lambda kv: env_key(kv[0]))}
 
 
 def mean_curve(runs: list[Run], column: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -173,7 +177,7 @@ def markdown_table(env: str, groups: dict[str, list[Run]], final_epochs: int = 3
              "| algorithm | steps to constraint | training CVs | final return | final score | final CV/episode | "
              "env steps | wall time (s) | seeds |",
              "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
-    for label, runs in groups.items():
+    for runs in groups.values():
         s = summarise(runs, final_epochs)
         stc = "not reached" if math.isnan(s["steps_to_constraint"]) else f"{s['steps_to_constraint']:,.0f}"
         steps = sorted(set(s["total_steps"]))
@@ -186,13 +190,13 @@ def markdown_table(env: str, groups: dict[str, list[Run]], final_epochs: int = 3
 def real_table(env: str, groups: dict[str, list[Run]]) -> str:
     lines = [f"### {env}: evaluations on the real variant", "",
              "| algorithm | env steps | real env | return | CV/episode | score | seeds |", "|---|---:|---|---:|---:|---:|---:|"]
-    for label, runs in groups.items():
+    for runs in groups.values():
         by_step: dict[int, list[dict]] = {}
         for r in runs:
             for row in r.real:
                 by_step.setdefault(int(row["total_steps"]), []).append(row)
         for st, rows in sorted(by_step.items()):
-            f = lambda k: [float(x[k]) for x in rows]  # noqa: E731
+            f = lambda k, rows=rows: [float(x[k]) for x in rows]  # noqa: E731
             lines.append(f"| {runs[0].title} | {st:,} | {rows[0]['env']} | {_ms(f('return_mean'), '.2f')} | "
                          f"{_ms(f('cv_mean'), '.1f')} | {_ms(f('score_mean'), '.3f')} | {len(rows)} |")
     return "\n".join(lines) + "\n"

@@ -106,5 +106,6 @@ def test_several_envs_also_get_a_side_by_side_figure(runs, tmp_path):
     write_run(runs / "e", "cpo", 0, [1] * 3, [1] * 3, 0.0, env="envs_bullet/CarGoal-v0")
     written = report.report(runs, tmp_path / "out")
     assert {"PointGoal-v0", "CarGoal-v0", "figure5"} <= set(written)
+    assert list(report.group(report.load_runs(runs))) == ["envs_bullet/PointGoal-v0", "envs_bullet/CarGoal-v0"]
     with Image.open(written["figure5"]) as im:
         assert im.size[0] > 1.5 * im.size[1]  # two columns

@@ -45,7 +45,6 @@ from sgpo_diff.algos.ppo import PPO
 from sgpo_diff.buffer import Batch, RolloutBuffer
 from sgpo_diff.nn import GaussianPolicy, mlp, numpy_mlp
 
-
 Q_PRIOR_LOGIT = -4.6
 
 
