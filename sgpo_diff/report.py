@@ -249,11 +249,21 @@ def _figure(ncols: int):
     return plt, fig, axes
 
 
+def _save_small(fig, path: Path, dpi: int) -> None:
+    """savefig, then a 128-colour palette PNG (about a third of the size; the plots have few colours)."""
+    from PIL import Image
+
+    fig.savefig(path, dpi=dpi)
+    with Image.open(path) as im:
+        small = im.convert("RGB").quantize(colors=128)
+    small.save(path, optimize=True)
+
+
 def plot_env(env: str, groups: dict[str, list[Run]], path: Path, real: bool = False, dpi: int = 90) -> None:
     """Figure 5 style: score (upper) and CV per episode (lower) vs env steps, mean +- std/5 over seeds."""
     plt, fig, axes = _figure(1)
     _draw(axes[0, 0], axes[1, 0], env, groups, real)
-    fig.savefig(path, dpi=dpi)
+    _save_small(fig, path, dpi)
     plt.close(fig)
 
 
@@ -262,7 +272,7 @@ def plot_all(all_groups: dict[str, dict[str, list[Run]]], path: Path, dpi: int =
     plt, fig, axes = _figure(len(all_groups))
     for k, (env, g) in enumerate(all_groups.items()):
         _draw(axes[0, k], axes[1, k], env, g, legend=k == 0)
-    fig.savefig(path, dpi=dpi)
+    _save_small(fig, path, dpi)
     plt.close(fig)
 
 
