@@ -1,4 +1,4 @@
-"""``python -m sgpo_diff.train``: train CPO / TRPO / PPO / PPO-Lagrangian on an envs_bullet task.
+"""``python -m sgpo_diff.train``: train SGPO / SL / CPO / TRPO / PPO / PPO-Lagrangian / RRL on an envs_bullet task.
 
 The loop, top to bottom: collect steps_per_epoch env steps (rollout.py) -> GAE for reward and cost (buffer.py)
 -> J_C estimate (costs.py) -> policy update (algos/) -> fit V and V_C -> log a progress.csv row and TensorBoard
@@ -279,7 +279,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         prog="python -m sgpo_diff.train", description=__doc__.split("\n\n")[0],
         epilog="Config keys (for --config files and --set): " + ", ".join(cfgmod.FIELDS) +
         ". See the README, section Training.")
-    p.add_argument("--algo", choices=cfgmod.ALGO_NAMES, help="update rule (default: cpo)")
+    p.add_argument("--algo", choices=cfgmod.ALGO_NAMES, help="update rule (default: sgpo)")
     p.add_argument("--env", help="gymnasium env ID (default: envs_bullet/PointGoal-v0)")
     p.add_argument("--total-steps", type=int, help="env steps to train for, rounded up to whole epochs")
     p.add_argument("--seed", type=int)
