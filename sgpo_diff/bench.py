@@ -32,6 +32,15 @@ def _time(fn: Callable[[], object], min_seconds: float = 0.3, repeats: int = 5) 
     return min(samples)
 
 
+def machine_reference() -> str:
+    """A fixed pure-Python workload, printed beside the figures: this shared machine's speed drifts by 2-4x over a
+    day, and this line tells runs on a slow moment from slow code."""
+    import timeit
+
+    us = min(timeit.repeat("sum(i * i for i in range(1000))", number=200, repeat=5)) / 200 * 1e6
+    return f"machine reference: a pure-Python loop of 1000 multiply-adds takes {us:.1f} µs"
+
+
 def safeguard_instances(B: int, seed: int = 0, m: int = 2, K: int = 5, kind: str = "random"):
     """Benchmark instances for m=2, K=5 (the paper's horizons {1, 6, 11, 16, 21}) with the box [-1, 1]^m.
 
@@ -130,7 +139,7 @@ def bench_safeguard(quick: bool = False) -> str:
         f"speed ratio cvxpylayers / exact (float64, forward): B=1 {ratio_note[1]:,.0f}x, B=64 {ratio_note[64]:,.0f}x",
         f"max disagreement on 256 instances: exact vs cvxpylayers actions {d_act:.2e}, multipliers {d_lam:.2e}, "
         f"kept prefixes differing {d_kept}; numpy vs torch actions {d_np:.2e}",
-        f"torch threads: {torch.get_num_threads()}",
+        f"torch threads: {torch.get_num_threads()}; {machine_reference()}",
     ]
     return "\n".join(lines)
 

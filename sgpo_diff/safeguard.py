@@ -455,6 +455,9 @@ def _project_numpy(a, G, h, low, high, tol) -> ProjectionResult:
     B, K, m = G.shape
     has_low, has_high = low is not None, high is not None
     sets = _active_sets(m, K, has_low, has_high)  # also enforces the size limit on every path
+    if B == 1:  # the batch-1 rollout path: plain Python (it starts from the clip, so it has the fast path too)
+        action, num_kept, _, lam_rows, lam_box = _project_small(a, G, h, low, high, tol)
+        return ProjectionResult(action, lam_rows, lam_box, num_kept)
     action, easy = _fast_path(a, G, h, low, high, tol)
     lam_rows = np.zeros((B, K), dtype=a.dtype)
     lam_box = np.zeros((B, m, 2), dtype=a.dtype)
@@ -467,7 +470,7 @@ def _project_numpy(a, G, h, low, high, tol) -> ProjectionResult:
         return ProjectionResult(action, lam_rows, lam_box, num_kept)
     hard = np.flatnonzero(~easy)
     lo_h, hi_h = (low[hard] if has_low else None), (high[hard] if has_high else None)
-    if hard.size <= _SMALL_BATCH:  # the rollout path: plain Python, no vectorisation overhead
+    if hard.size <= _SMALL_BATCH:  # few corrections (a rollout over envs): plain Python on those only
         x, kept, _, lr, lb = _project_small(a[hard], G[hard], h[hard], lo_h, hi_h, tol)
         action[hard], num_kept[hard], lam_rows[hard], lam_box[hard] = x, kept, lr, lb
         return ProjectionResult(action, lam_rows, lam_box, num_kept)
