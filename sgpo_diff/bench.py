@@ -45,8 +45,9 @@ def safeguard_instances(B: int, seed: int = 0, m: int = 2, K: int = 5, kind: str
     """Benchmark instances for m=2, K=5 (the paper's horizons {1, 6, 11, 16, 21}) with the box [-1, 1]^m.
 
     ``random``: G ~ N(0, 1), h ~ N(0, 0.7^2), a ~ N(0, 1.5^2): nearly every action is corrected and about
-    half of the instances drop rows -- the hard case. ``rollout``: every row holds with slack at some point
-    of the box and a ~ N(0, 0.5^2), so most actions pass unchanged, as in a rollout.
+    two thirds of the instances drop rows -- the hard case. ``rollout``: a ~ U(-1, 1)^m and each row holds at a
+    with a slack ~ N(1.2, 0.6^2), so about one action in nine is corrected (SGPO's training runs here corrected
+    0.1-7 % of their actions).
     """
     rng = np.random.default_rng(seed)
     G = rng.normal(size=(B, K, m))
@@ -54,9 +55,8 @@ def safeguard_instances(B: int, seed: int = 0, m: int = 2, K: int = 5, kind: str
         a = rng.normal(size=(B, m)) * 1.5
         h = rng.normal(size=(B, K)) * 0.7
     elif kind == "rollout":
-        a = rng.normal(size=(B, m)) * 0.5
-        x0 = rng.uniform(-0.5, 0.5, size=(B, m))
-        h = np.einsum("bkm,bm->bk", G, x0) + rng.uniform(0.0, 1.5, size=(B, K))
+        a = rng.uniform(-1.0, 1.0, size=(B, m))
+        h = np.einsum("bkm,bm->bk", G, a) + rng.normal(1.2, 0.6, size=(B, K))
     else:
         raise ValueError(f"unknown instance kind {kind!r}; choose 'random' or 'rollout'")
     return a, G, h, -np.ones(m), np.ones(m)
