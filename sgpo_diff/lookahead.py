@@ -79,15 +79,22 @@ class LookaheadNet(nn.Module):
         return out[..., : self.act_dim], out[..., self.act_dim]
 
     def forward_numpy(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The same as :meth:`forward` in numpy, without torch's per-op overhead: the rollout path."""
-        first, *rest = self.hidden
-        K, h = first.weight.shape[0], first.weight.shape[2]
-        np_ = lambda t: t.detach().numpy()  # noqa: E731  (views, no copies)
-        w = np_(first.weight).transpose(1, 0, 2).reshape(self.obs_dim, K * h)
-        x = np.tanh(np.asarray(obs) @ w + np_(first.bias).reshape(K * h)).reshape(-1, K, h).transpose(1, 0, 2)
-        for layer in rest:
-            x = np.tanh(x @ np_(layer.weight) + np_(layer.bias))
-        out = (x @ np_(self.out.weight) + np_(self.out.bias)).transpose(1, 0, 2)
+        """The same as :meth:`forward` in numpy, without torch's per-op overhead: the rollout path.
+
+        Uses numpy views of the parameters (they follow in-place updates by the optimiser or ``load_state_dict``;
+        rebuilt if the parameters are replaced, e.g. by ``.to(dtype)``).
+        """
+        first = self.hidden[0]
+        if getattr(self, "_np_key", None) != first.weight.data_ptr():
+            layers = [*self.hidden, self.out]
+            self._np_layers = [(lay.weight.detach().numpy(), lay.bias.detach().numpy()) for lay in layers]
+            self._np_key = first.weight.data_ptr()
+        (w, b), *rest = self._np_layers
+        x = np.tanh(np.matmul(np.asarray(obs)[None], w) + b)  # (K, B, h): every horizon's first layer at once
+        for w, b in rest[:-1]:
+            x = np.tanh(x @ w + b)
+        w, b = rest[-1]
+        out = (x @ w + b).transpose(1, 0, 2)
         return out[..., : self.act_dim], out[..., self.act_dim]
 
     def predict(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
