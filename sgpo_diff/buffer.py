@@ -40,6 +40,7 @@ class RolloutBuffer:
     obs_dim: int
     act_dim: int
     obs: np.ndarray = field(init=False)
+    obs_renormalized: np.ndarray = field(init=False)
     act: np.ndarray = field(init=False)
     act_exec: np.ndarray = field(init=False)
     logp: np.ndarray = field(init=False)
@@ -55,7 +56,10 @@ class RolloutBuffer:
 
     def __post_init__(self) -> None:
         T, N = self.T, self.N
-        self.obs = np.zeros((T, N, self.obs_dim), np.float32)
+        self.obs = np.zeros((T, N, self.obs_dim), np.float32)  # s_t as the rollout's policy saw it
+        # s_t normalised again after the normaliser absorbed this epoch: what the next rollout will feed to
+        # models fitted on this epoch (e.g. SGPO's look-ahead networks inside the safeguard)
+        self.obs_renormalized = np.zeros((T, N, self.obs_dim), np.float32)
         self.act = np.zeros((T, N, self.act_dim), np.float32)
         self.act_exec = np.zeros((T, N, self.act_dim), np.float32)
         for name in ("logp", "rew", "cost", "c_step", "next_c_step", "cv"):

@@ -183,6 +183,7 @@ class Collector:
                 self._reset_envs(ends)
         buf.last_obs[:] = self.normalizer.normalize(self.obs).numpy()
         self.normalizer.update(raw)
+        buf.obs_renormalized[:] = self.normalizer.normalize(raw).numpy()
         return stats
 
     def _reset_envs(self, mask: np.ndarray) -> None:

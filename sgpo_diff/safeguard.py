@@ -92,7 +92,7 @@ def _check_finite(name: str, x: np.ndarray, dims: str, sizes: tuple) -> None:
 
 
 def _validate(a: np.ndarray, G: np.ndarray, h: np.ndarray, low, high) -> tuple:
-    """Check shapes and values; return low/high broadcast to (B, m) (or None)."""
+    """Check shapes and values; return low/high as given, (m,) or (B, m) (or None)."""
     if a.ndim != 2:
         raise _shape_error("a", a.shape, "(B, m): a batch of B actions of dimension m")
     B, m = a.shape
@@ -103,22 +103,22 @@ def _validate(a: np.ndarray, G: np.ndarray, h: np.ndarray, low, high) -> tuple:
     K = G.shape[1]
     if h.shape != (B, K):
         raise _shape_error("h", h.shape, f"(B, K) = ({B}, {K}) to match G of shape {G.shape}")
-    _check_finite("a", a, "(B, m)", (B, m))
-    _check_finite("G", G, "(B, K, m)", (B, K, m))
-    _check_finite("h", h, "(B, K)", (B, K))
+    if not math.isfinite(a.sum() + G.sum() + h.sum()):  # one test for the common all-finite case
+        _check_finite("a", a, "(B, m)", (B, m))
+        _check_finite("G", G, "(B, K, m)", (B, K, m))
+        _check_finite("h", h, "(B, K)", (B, K))
     bounds = []
     for name, v in (("low", low), ("high", high)):
         if v is None:
             bounds.append(None)
             continue
-        if v.shape == (m,):
-            v = v[None] if B == 1 else np.broadcast_to(v, (B, m))
-        elif v.shape != (B, m):
+        if v.shape != (m,) and v.shape != (B, m):
             raise _shape_error(name, v.shape, f"(m,) = ({m},) or (B, m) = ({B}, {m})")
-        _check_finite(name, v, "(m,) or (B, m)", (B, m))
+        _check_finite(name, v, "(m,) or (B, m)", v.shape)
         bounds.append(v)
     low, high = bounds
-    if low is not None and high is not None:
+    if low is not None and high is not None and (low > high).any():
+        low, high = np.broadcast_to(low, (B, m)), np.broadcast_to(high, (B, m))
         bad = low > high
         if bad.any():
             i, j = (int(t[0]) for t in np.nonzero(bad))
@@ -301,17 +301,27 @@ def _split_multipliers(lam_full, K: int, m: int, has_low: bool, has_high: bool):
     return lam_full[:, :K], stack([low_l, high_l], -1)
 
 
-def _fast_path(a, G, h, low, high, tol):
-    """The common case: clip(a) satisfies every row, so it is the projection (k* = K)."""
-    x = a.copy()
-    if low is not None:
-        np.maximum(x, low, out=x)
-    if high is not None:
-        np.minimum(x, high, out=x)
+def _fast_path(clipped, G, h, low, high, tol):
+    """The common cases, where clip(a) (given) is the projection; returns ``(clip(a), ok, k*)``.
+
+    Row k alone is infeasible over the box when ``min_{low <= x <= high} G_k x = sum_j min(G_kj low_j, G_kj high_j)``
+    exceeds h_k, so no prefix that holds it is feasible and k* <= k for the first such k (k_inf). If clip(a)
+    satisfies every row before k_inf, that prefix is feasible and its projection is clip(a): k* = k_inf
+    (k_inf = K when no row is infeasible on its own: the plain case "clip(a) satisfies every row").
+    """
+    x = clipped
+    B, K, _ = G.shape
     norms = np.sqrt((G * G).sum(axis=-1))
     slack = tol * (np.where(norms > 0, norms, 1.0) + np.abs(h))  # the same test as _select, unnormalised
-    ok = (np.einsum("bkm,bm->bk", G, x) - h <= slack).all(axis=1)
-    return x, ok
+    violated = np.matmul(G, x[..., None])[..., 0] - h > slack
+    if low is None or high is None:  # a row is always feasible over an unbounded box unless it is zero
+        alone_infeasible = (norms == 0) & (-h > slack)
+    else:
+        box_min = np.minimum(G * low[:, None, :], G * high[:, None, :])  # low, high: (B, m)
+        alone_infeasible = box_min.sum(axis=-1) - h > slack
+    k_inf = np.where(alone_infeasible.any(axis=1), alone_infeasible.argmax(axis=1), K)
+    ok = ~(violated & (np.arange(K) < k_inf[:, None])).any(axis=1)
+    return x, ok, k_inf
 
 
 def _dot(u, v) -> float:
@@ -455,17 +465,20 @@ def _project_numpy(a, G, h, low, high, tol) -> ProjectionResult:
     B, K, m = G.shape
     has_low, has_high = low is not None, high is not None
     sets = _active_sets(m, K, has_low, has_high)  # also enforces the size limit on every path
-    if B == 1:  # the batch-1 rollout path: plain Python (it starts from the clip, so it has the fast path too)
-        action, num_kept, _, lam_rows, lam_box = _project_small(a, G, h, low, high, tol)
-        return ProjectionResult(action, lam_rows, lam_box, num_kept)
-    action, easy = _fast_path(a, G, h, low, high, tol)
     lam_rows = np.zeros((B, K), dtype=a.dtype)
     lam_box = np.zeros((B, m, 2), dtype=a.dtype)
     if has_low:
         lam_box[..., 0] = 2 * np.maximum(low - a, 0)  # stationarity of the clip: 2 (a* - a) = mu_low
     if has_high:
         lam_box[..., 1] = 2 * np.maximum(a - high, 0)
-    num_kept = np.full(B, K, dtype=np.int64)
+    clipped = np.clip(a, low, high) if has_low or has_high else a.copy()
+    if (np.matmul(G, clipped[..., None])[..., 0] <= h).all():  # the rollout's usual case (no tolerance needed)
+        return ProjectionResult(clipped, lam_rows, lam_box, np.full(B, K, dtype=np.int64))
+    low, high = (None if v is None else np.broadcast_to(v, (B, m)) for v in (low, high))
+    if B == 1:  # the batch-1 rollout path: plain Python (it starts from the clip, so it has the fast path too)
+        action, num_kept, _, lam_rows, lam_box = _project_small(a, G, h, low, high, tol)
+        return ProjectionResult(action, lam_rows, lam_box, num_kept)
+    action, easy, num_kept = _fast_path(clipped, G, h, low, high, tol)
     if easy.all():
         return ProjectionResult(action, lam_rows, lam_box, num_kept)
     hard = np.flatnonzero(~easy)
@@ -672,7 +685,7 @@ def _project_torch(a, G, h, low, high, method, tol, solver_args) -> ProjectionRe
         a = a.to(torch.get_default_dtype())
     conv = lambda v: None if v is None else torch.as_tensor(v, dtype=a.dtype, device=a.device)  # noqa: E731
     G, h, low, high = map(conv, (G, h, low, high))
-    lo_np, hi_np = _validate(
+    _validate(
         *(None if v is None else v.detach().cpu().numpy() for v in (a, G, h, low, high))
     )
     B, m = a.shape

@@ -43,6 +43,11 @@ def test_buffer_contents_and_episode_statistics():
         assert len(buf.final_obs) == 6
         # the envs got different layouts (per-env episode seeds)
         assert len({tuple(np.round(buf.obs[0, i], 5)) for i in range(3)}) == 3
+        # obs: normalised as the rollout saw them (the fresh normaliser is the identity up to its clip);
+        # obs_renormalized: the same states under the normaliser that has absorbed the epoch (the next rollout's)
+        raw = buf.obs.astype(np.float64)
+        np.testing.assert_allclose(col.normalizer.normalize(raw).numpy(), buf.obs_renormalized, atol=1e-6)
+        assert np.abs(buf.obs_renormalized.reshape(-1, 24).mean(0)).max() < 1e-3  # the epoch's own mean is 0
     finally:
         envs.close()
 

@@ -136,6 +136,30 @@ def test_small_and_batched_paths_agree():
         np.testing.assert_allclose(np.concatenate([r.multipliers for r in small]), big.multipliers, atol=1e-7)
 
 
+def test_rows_infeasible_over_the_box_are_dropped_without_a_solve():
+    """The rollout's other common case: a row that no action in the box can satisfy (a tiny g against a large
+    violation, e.g. the robot already inside a hazard). clip(a) is then the answer with k* = that row's index,
+    the same as the dual active-set path gives instance by instance."""
+    rng = np.random.default_rng(11)
+    B, K = 8, 5
+    a = rng.normal(size=(B, 2)) * 1.5
+    G = rng.normal(size=(B, K, 2)) * 1e-3
+    h = rng.uniform(0.01, 0.5, size=(B, K))  # rows before the infeasible one hold comfortably
+    first_bad = rng.integers(0, K, size=B)
+    for i, k in enumerate(first_bad):
+        h[i, k:] = -0.05  # |g| * |box| < 0.05: infeasible on its own
+    low, high = -np.ones(2), np.ones(2)
+    res = project(a, G, h, low, high)
+    np.testing.assert_array_equal(res.num_kept, first_bad)
+    np.testing.assert_array_equal(res.action, np.clip(a, low, high))
+    assert (res.multipliers == 0).all()
+    for i in range(B):  # the independent per-instance path
+        one = project(a[i : i + 1], G[i : i + 1], h[i : i + 1], low, high)
+        assert one.num_kept[0] == first_bad[i]
+        np.testing.assert_allclose(one.action[0], res.action[i], atol=1e-12)
+    check_kkt(a, G, h, low, high, res)
+
+
 def test_kept_prefix_is_longest_feasible():
     """num_kept is a prefix whose problem is feasible while one more row makes it infeasible (by LP)."""
     a, G, h = make_instances(5, 300, 2, 5, "conflict")

@@ -57,11 +57,12 @@ class LookaheadSafeguard:
         G, h = safeguard_rows(g.astype(np.float64), b.astype(np.float64), np.asarray(c_step, np.float64), self.d_step)
         a = np.asarray(action, np.float64)
         res = project(a, G, h, self.low, self.high)
-        moved = np.linalg.norm(res.action - np.clip(a, self.low, self.high), axis=1) > 1e-6
+        d = res.action - a
         self._n += len(a)
-        self._moved += int(moved.sum())
-        self._correction += float(np.linalg.norm(res.action - a, axis=1).sum())
-        self._kept += float(res.num_kept.sum())
+        # a* differs from clip(a) exactly when a kept row has a positive multiplier (stationarity of eq. 8)
+        self._moved += int(np.count_nonzero(res.multipliers.any(axis=1)))
+        self._correction += float(np.sqrt((d * d).sum(axis=1)).sum())
+        self._kept += int(res.num_kept.sum())
         return res.action
 
     def pop_stats(self) -> dict[str, float]:
@@ -156,12 +157,18 @@ class SGPO:
         return stats
 
     def fit_models(self, buf: RolloutBuffer) -> dict[str, float]:
-        """Algorithm 2, line 12: eq. 12 on the epoch's transitions, with the executed actions a*."""
+        """Algorithm 2, line 12: eq. 12 on the epoch's transitions, with the executed actions a*.
+
+        The inputs are the epoch's states normalised as the *next* rollout will normalise them
+        (``buf.obs_renormalized``), since that rollout is where the safeguard uses the fitted networks; with
+        ``buf.obs`` the first epochs' networks would see inputs on another scale (the normaliser starts at the
+        identity and absorbs each epoch after its rollout).
+        """
         targets, valid = lookahead_targets(buf.c_step, buf.next_c_step, buf.terminated, buf.truncated,
                                            self.net.horizons)
         n = buf.T * buf.N
         flat = lambda x: torch.as_tensor(x.reshape(n, *x.shape[2:]), dtype=torch.float32)  # noqa: E731
-        fit = fit_lookahead(self.net, self.opt, flat(buf.obs), flat(buf.act_exec), flat(targets),
+        fit = fit_lookahead(self.net, self.opt, flat(buf.obs_renormalized), flat(buf.act_exec), flat(targets),
                             torch.as_tensor(valid.reshape(n, -1)), self.cfg.lookahead_iters,
                             self.cfg.lookahead_batch, self.cfg.lookahead_holdout, self.gen)
         return {f"lookahead_l1_{i}": float(v) for i, v in zip(self.net.horizons, fit["l1_after"])}
