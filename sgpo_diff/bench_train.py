@@ -1,6 +1,7 @@
 """``bench train``: end-to-end env steps/s (rollout + GAE + update + critics + logging + checkpoint) of CPO on
-PointGoal with 1, 4 and 8 Sync envs. Each row trains a fresh run in a temporary directory; the first epoch (warm
-up: CasADi solver build, allocator) is left out of the figures. Target on the 2-core machine: >= 2500 steps/s.
+PointGoal with 1, 4 and 8 Sync envs, and of SGPO with 8 envs (its wall time per env step against CPO's). Each row
+trains a fresh run in a temporary directory; the first epoch (warm up: CasADi solver build, allocator) is left out
+of the figures. Targets on the 2-core machine: CPO >= 2500 steps/s, SGPO <= 1.3x CPO's time per step.
 """
 
 from __future__ import annotations
@@ -38,11 +39,15 @@ def run(quick: bool = False) -> str:
     epochs, spe = (3, 4000) if quick else (5, 8000)
     lines = ["| algo | env | num_envs | measured steps | end to end (steps/s) | rollout only (steps/s) | "
              "update per epoch (s) | target |", "|---|---|---:|---:|---:|---:|---:|---:|"]
-    for n in (1, 4, 8):
-        m = measure(n, epochs, spe)
-        lines.append(f"| cpo | PointGoal-v0 | {n} | {m['steps']} | {m['end_to_end']:,.0f} | {m['rollout']:,.0f} | "
-                     f"{m['update_s_per_epoch']:.2f} | 2,500 |")
+    per_step = {}
+    for algo, n in (("cpo", 1), ("cpo", 4), ("cpo", 8), ("sgpo", 8)):
+        m = measure(n, epochs, spe, algo)
+        per_step[algo] = 1.0 / m["end_to_end"]
+        lines.append(f"| {algo} | PointGoal-v0 | {n} | {m['steps']} | {m['end_to_end']:,.0f} | {m['rollout']:,.0f} | "
+                     f"{m['update_s_per_epoch']:.2f} | {'2,500' if algo == 'cpo' else '-'} |")
     lines.append(f"\n{epochs} epochs of {spe} steps per row, Sync vector env, torch_threads=1; first epoch excluded.")
+    lines.append(f"SGPO / CPO wall time per env step (8 envs): {per_step['sgpo'] / per_step['cpo']:.2f}x (target <= 1.3x; "
+                 "early epochs, where the safeguard corrects less often than later in training)")
     return "\n".join(lines)
 
 

@@ -18,7 +18,8 @@ import yaml
 
 ALGO_NAMES = ("sgpo", "sl", "cpo", "trpo", "ppo", "ppo-lag", "rrl")
 CHOICES = {"algo": ALGO_NAMES, "vector": ("sync", "async"), "jc_estimator": ("rate", "episode"),
-           "cpo_dual": ("casadi", "closed_form"), "guide_grad": ("detach", "through")}
+           "cpo_dual": ("casadi", "closed_form"), "guide_grad": ("detach", "through"),
+           "lookahead_activation": ("relu", "tanh")}
 
 
 class ConfigError(ValueError):
@@ -81,6 +82,7 @@ class TrainConfig:
     eta: float = 0.1               # guide-loss weight (eq. 11)
     guide_grad: str = "detach"     # detach: a* a fixed target; through: gradient through the projection
     lookahead_hidden: list = field(default_factory=lambda: [64, 64])
+    lookahead_activation: str = "relu"  # hidden activation of the look-ahead MLPs (relu: lower L1 error, faster)
     lookahead_lr: float = 1e-3
     lookahead_iters: int = 64      # Adam minibatch steps per epoch (warm-started across epochs)
     lookahead_batch: int = 512

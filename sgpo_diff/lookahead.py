@@ -26,7 +26,11 @@ import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["LookaheadNet", "fit_lookahead", "lookahead_loss", "lookahead_targets"]
+__all__ = ["ACTIVATIONS", "LookaheadNet", "fit_lookahead", "lookahead_loss", "lookahead_targets"]
+
+
+# hidden-layer activations: (torch, numpy) versions. relu fits several times faster on CPUs where torch.tanh is slow
+ACTIVATIONS = {"tanh": (torch.tanh, np.tanh), "relu": (torch.relu, lambda x: np.maximum(x, 0.0, out=x))}
 
 
 class _EnsembleLinear(nn.Module):
@@ -54,8 +58,13 @@ class LookaheadNet(nn.Module):
         act_dim: int,
         horizons: Sequence[int] = (1, 6, 11, 16, 21),
         hidden: Sequence[int] = (64, 64),
+        activation: str = "relu",
     ) -> None:
         super().__init__()
+        if activation not in ACTIVATIONS:
+            raise ValueError(f"unknown activation {activation!r}; choose one of {tuple(ACTIVATIONS)}")
+        self.activation = activation
+        self._act, self._act_np = ACTIVATIONS[activation]
         horizons = tuple(int(i) for i in horizons)
         if not horizons or any(i < 1 for i in horizons) or list(horizons) != sorted(set(horizons)):
             raise ValueError(f"horizons must be increasing integers >= 1 (nearest first), got {horizons}")
@@ -72,9 +81,9 @@ class LookaheadNet(nn.Module):
         K, h = first.weight.shape[0], first.weight.shape[2]
         # the K first layers share their input: one (B, n) x (n, K h) product, then (K, B, h) for the rest
         w = first.weight.permute(1, 0, 2).reshape(self.obs_dim, K * h)
-        x = torch.tanh(torch.addmm(first.bias.reshape(K * h), obs, w)).reshape(-1, K, h).transpose(0, 1)
+        x = self._act(torch.addmm(first.bias.reshape(K * h), obs, w)).reshape(-1, K, h).transpose(0, 1)
         for layer in rest:
-            x = torch.tanh(layer(x))
+            x = self._act(layer(x))
         out = self.out(x).permute(1, 0, 2)  # (B, K, m + 1)
         return out[..., : self.act_dim], out[..., self.act_dim]
 
@@ -90,9 +99,10 @@ class LookaheadNet(nn.Module):
             self._np_layers = [(lay.weight.detach().numpy(), lay.bias.detach().numpy()) for lay in layers]
             self._np_key = first.weight.data_ptr()
         (w, b), *rest = self._np_layers
-        x = np.tanh(np.matmul(np.asarray(obs)[None], w) + b)  # (K, B, h): every horizon's first layer at once
+        act = self._act_np
+        x = act(np.matmul(np.asarray(obs)[None], w) + b)  # (K, B, h): every horizon's first layer at once
         for w, b in rest[:-1]:
-            x = np.tanh(x @ w + b)
+            x = act(x @ w + b)
         w, b = rest[-1]
         out = (x @ w + b).transpose(1, 0, 2)
         return out[..., : self.act_dim], out[..., self.act_dim]
@@ -100,7 +110,7 @@ class LookaheadNet(nn.Module):
     def predict(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         """Predicted c_step(s_{t+i}) - c_step(s_t) for every horizon: (B, K) = g . a + b."""
         g, b = self(obs)
-        return torch.einsum("bkm,bm->bk", g, act) + b
+        return (g * act[:, None, :]).sum(-1) + b
 
 
 def lookahead_targets(

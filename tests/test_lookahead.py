@@ -117,9 +117,10 @@ def test_loss_ignores_invalid_windows():
     assert per[1] == 0 and torch.isclose(loss, targets[:, 0].abs().mean())
 
 
-def test_numpy_forward_matches_torch():
+@pytest.mark.parametrize("activation", ["relu", "tanh"])
+def test_numpy_forward_matches_torch(activation):
     torch.manual_seed(0)
-    net = LookaheadNet(6, 3, horizons=(1, 4, 9), hidden=(16, 8))
+    net = LookaheadNet(6, 3, horizons=(1, 4, 9), hidden=(16, 8), activation=activation)
     with torch.no_grad():
         for p in net.parameters():
             p.normal_(0.0, 0.5)
@@ -128,3 +129,22 @@ def test_numpy_forward_matches_torch():
     gn, bn = net.forward_numpy(obs.numpy())
     np.testing.assert_allclose(gn, g.detach().numpy(), atol=1e-5)
     np.testing.assert_allclose(bn, b.detach().numpy(), atol=1e-5)
+
+
+def test_each_horizon_is_its_own_network_with_the_chosen_activation():
+    """Horizon k's outputs follow a hand-written MLP with horizon k's parameters (relu or tanh); bad names fail."""
+    torch.manual_seed(1)
+    for activation, f in (("relu", torch.relu), ("tanh", torch.tanh)):
+        net = LookaheadNet(5, 2, horizons=(1, 6), hidden=(7,), activation=activation)
+        with torch.no_grad():
+            for p in net.parameters():
+                p.normal_(0.0, 0.5)
+        obs = torch.randn(4, 5)
+        g, b = net(obs)
+        for k in range(2):
+            hid = f(obs @ net.hidden[0].weight[k] + net.hidden[0].bias[k])
+            out = hid @ net.out.weight[k] + net.out.bias[k]
+            torch.testing.assert_close(g[:, k], out[:, :2])
+            torch.testing.assert_close(b[:, k], out[:, 2])
+    with pytest.raises(ValueError, match="unknown activation 'gelu'"):
+        LookaheadNet(5, 2, activation="gelu")

@@ -169,7 +169,8 @@ def test_fitted_safeguard_cuts_a_random_policys_cvs_on_pointgoal():
     """Look-ahead networks fitted (eq. 12) on 40k steps of a random policy's PointGoal data, then the same random
     policy with and without the safeguard (d_step = -0.1) on fixed seeds: clearly fewer CVs with it.
 
-    Measured with fit seeds 0, 1, 2: 28-49 % fewer CVs (ratios 0.72, 0.59, 0.56 summed over both eval seeds).
+    Measured with fit seeds 0, 1, 2 (relu networks): 31-47 % fewer CVs (ratios 0.57, 0.53, 0.69 summed over both
+    eval seeds; tanh networks: 0.72, 0.59, 0.56).
     """
     torch.manual_seed(0)
     _, data = _random_policy_rollout(seed=1000, steps=5000)
@@ -271,3 +272,25 @@ def test_two_epoch_cli_runs_resume_and_evaluate(tmp_path, algo, extra):
     with_sg = evaluate(run, episodes=1, seed=5)
     without = evaluate(run, episodes=1, seed=5, safeguard=False)
     assert with_sg["safeguard"] and not without["safeguard"] and "sg_intervention" in with_sg
+
+
+def test_checkpoint_records_the_lookahead_activation():
+    """The activation travels with the look-ahead networks; a mismatched config is refused, and a checkpoint
+    without the entry (written before the option existed) is read as tanh."""
+    import gymnasium as gym
+
+    from sgpo_diff.algos.sgpo import SGPO, safeguard_from_state
+    from sgpo_diff.config import resolve
+
+    space = gym.spaces.Box(-1.0, 1.0, (2,))
+    cfg = resolve("sgpo", "envs_bullet/PointGoal-v0", sets={"lookahead_activation": "tanh"})
+    policy = GaussianPolicy(24, 2)
+    algo = SGPO(policy, cfg, torch.Generator().manual_seed(0), space)
+    state = algo.state_dict()
+    assert state["lookahead_activation"] == "tanh"
+    relu = SGPO(policy, resolve("sgpo", "envs_bullet/PointGoal-v0"), torch.Generator().manual_seed(0), space)
+    with pytest.raises(ValueError, match="lookahead_activation=tanh"):
+        relu.load_state_dict(state)
+    old = {k: v for k, v in state.items() if k != "lookahead_activation"}
+    algo.load_state_dict(old)
+    assert safeguard_from_state(cfg, old, policy, space).net.activation == "tanh"

@@ -118,7 +118,8 @@ def resolve_d_step(cfg) -> float:
 
 def safeguard_from_state(cfg, algo_state: dict, policy: GaussianPolicy, action_space) -> LookaheadSafeguard:
     """The safeguard of a saved SGPO/SL run (for evaluation): its look-ahead networks from the checkpoint."""
-    net = LookaheadNet(policy.mu[0].in_features, policy.log_std.numel(), cfg.horizons, tuple(cfg.lookahead_hidden))
+    net = LookaheadNet(policy.mu[0].in_features, policy.log_std.numel(), cfg.horizons, tuple(cfg.lookahead_hidden),
+                       algo_state.get("lookahead_activation", "tanh"))  # checkpoints before the option: tanh
     net.load_state_dict(algo_state["lookahead"])
     return LookaheadSafeguard(net, resolve_d_step(cfg), action_space.low, action_space.high)
 
@@ -134,7 +135,7 @@ class SGPO:
         self.policy, self.cfg, self.gen = policy, cfg, generator
         self.cpo = CPO(policy, cfg, generator)
         obs_dim, act_dim = policy.mu[0].in_features, policy.log_std.numel()
-        self.net = LookaheadNet(obs_dim, act_dim, cfg.horizons, tuple(cfg.lookahead_hidden))
+        self.net = LookaheadNet(obs_dim, act_dim, cfg.horizons, tuple(cfg.lookahead_hidden), cfg.lookahead_activation)
         self.opt = torch.optim.Adam(self.net.parameters(), lr=cfg.lookahead_lr)
         self.safeguard = LookaheadSafeguard(self.net, resolve_d_step(cfg), action_space.low, action_space.high)
         self.corrector = self.safeguard
@@ -174,9 +175,14 @@ class SGPO:
         return {f"lookahead_l1_{i}": float(v) for i, v in zip(self.net.horizons, fit["l1_after"])}
 
     def state_dict(self) -> dict:
-        return {"lookahead": self.net.state_dict(), "lookahead_opt": self.opt.state_dict(), "cpo": self.cpo.state_dict()}
+        return {"lookahead": self.net.state_dict(), "lookahead_activation": self.net.activation,
+                "lookahead_opt": self.opt.state_dict(), "cpo": self.cpo.state_dict()}
 
     def load_state_dict(self, state: dict) -> None:
+        saved = state.get("lookahead_activation", "tanh")  # checkpoints written before the option used tanh
+        if saved != self.net.activation:
+            raise ValueError(f"the checkpoint's look-ahead networks use {saved!r} activations, this config "
+                             f"{self.net.activation!r}; resume with --set lookahead_activation={saved}")
         self.net.load_state_dict(state["lookahead"])
         self.opt.load_state_dict(state["lookahead_opt"])
         self.cpo.load_state_dict(state["cpo"])

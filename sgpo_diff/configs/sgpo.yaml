@@ -13,6 +13,7 @@ d_step: -0.1                   # step-wise limit (eq. 6): -0.1 in simulation
 eta: 0.1                       # guide-loss weight (eq. 11)
 guide_grad: detach
 lookahead_hidden: [64, 64]
+lookahead_activation: relu
 lookahead_lr: 1.0e-3
 lookahead_iters: 64
 lookahead_batch: 512
