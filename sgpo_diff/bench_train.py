@@ -7,6 +7,7 @@ of the figures. Targets on the 2-core machine: CPO >= 2500 steps/s, SGPO <= 1.3x
 from __future__ import annotations
 
 import csv
+import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -31,7 +32,20 @@ def measure(num_envs: int, epochs: int, steps_per_epoch: int, algo: str = "cpo",
     wall = float(rows[-1]["wall_time"]) - float(rows[0]["wall_time"]) + float(rows[0]["rollout_s"]) + float(rows[0]["update_s"])
     steps = len(rows) * steps_per_epoch
     return {"num_envs": num_envs, "steps": steps, "end_to_end": steps / wall, "rollout": steps / roll,
-            "update_s_per_epoch": upd / len(rows), "total_s": total}
+            "update_s_per_epoch": upd / len(rows), "total_s": total,
+            "epoch_s": [float(r["rollout_s"]) + float(r["update_s"]) for r in rows]}
+
+
+def sgpo_cpo_ratio(epochs: int, steps_per_epoch: int, rounds: int = 2) -> tuple[float, float, float]:
+    """SGPO's wall time per env step over CPO's, 8 envs: the runs alternate (cpo, sgpo, cpo, sgpo, ...) and the
+    ratio is of the median epoch times, so a slow spell of a shared machine hits both and moves no median far.
+    Returns (ratio, median CPO epoch s, median SGPO epoch s)."""
+    times: dict[str, list[float]] = {"cpo": [], "sgpo": []}
+    for _ in range(rounds):
+        for algo in times:
+            times[algo] += measure(8, epochs, steps_per_epoch, algo)["epoch_s"]
+    cpo, sgpo = (statistics.median(times[a]) for a in ("cpo", "sgpo"))
+    return sgpo / cpo, cpo, sgpo
 
 
 def run(quick: bool = False) -> str:
@@ -39,15 +53,14 @@ def run(quick: bool = False) -> str:
     epochs, spe = (3, 4000) if quick else (5, 8000)
     lines = ["| algo | env | num_envs | measured steps | end to end (steps/s) | rollout only (steps/s) | "
              "update per epoch (s) | target |", "|---|---|---:|---:|---:|---:|---:|---:|"]
-    per_step = {}
     for algo, n in (("cpo", 1), ("cpo", 4), ("cpo", 8), ("sgpo", 8)):
         m = measure(n, epochs, spe, algo)
-        per_step[algo] = 1.0 / m["end_to_end"]
         lines.append(f"| {algo} | PointGoal-v0 | {n} | {m['steps']} | {m['end_to_end']:,.0f} | {m['rollout']:,.0f} | "
                      f"{m['update_s_per_epoch']:.2f} | {'2,500' if algo == 'cpo' else '-'} |")
     lines.append(f"\n{epochs} epochs of {spe} steps per row, Sync vector env, torch_threads=1; first epoch excluded.")
-    lines.append(f"SGPO / CPO wall time per env step (8 envs): {per_step['sgpo'] / per_step['cpo']:.2f}x (target <= 1.3x; "
-                 "early epochs, where the safeguard corrects less often than later in training)")
+    ratio, cpo, sgpo = sgpo_cpo_ratio(epochs, spe)
+    lines.append(f"SGPO / CPO wall time per env step (8 envs, median epoch of two alternating runs each): {ratio:.2f}x "
+                 f"({sgpo:.2f} s vs {cpo:.2f} s per epoch of {spe}; target <= 1.3x)")
     return "\n".join(lines)
 
 

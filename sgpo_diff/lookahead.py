@@ -30,7 +30,7 @@ __all__ = ["ACTIVATIONS", "LookaheadNet", "fit_lookahead", "lookahead_loss", "lo
 
 
 # hidden-layer activations: (torch, numpy) versions. relu fits several times faster on CPUs where torch.tanh is slow
-ACTIVATIONS = {"tanh": (torch.tanh, np.tanh), "relu": (torch.relu, lambda x: np.maximum(x, 0.0, out=x))}
+ACTIVATIONS = {"tanh": (torch.tanh, lambda x: np.tanh(x, out=x)), "relu": (torch.relu, lambda x: np.maximum(x, 0.0, out=x))}
 
 
 class _EnsembleLinear(nn.Module):
@@ -99,12 +99,16 @@ class LookaheadNet(nn.Module):
             self._np_layers = [(lay.weight.detach().numpy(), lay.bias.detach().numpy()) for lay in layers]
             self._np_key = first.weight.data_ptr()
         (w, b), *rest = self._np_layers
-        act = self._act_np
-        x = act(np.matmul(np.asarray(obs)[None], w) + b)  # (K, B, h): every horizon's first layer at once
+        act = self._act_np  # in place, like the bias additions: fewer temporaries per rollout step
+        x = np.matmul(np.asarray(obs)[None], w)  # (K, B, h): every horizon's first layer at once
+        x += b
         for w, b in rest[:-1]:
-            x = act(x @ w + b)
+            x = act(x) @ w
+            x += b
         w, b = rest[-1]
-        out = (x @ w + b).transpose(1, 0, 2)
+        out = act(x) @ w
+        out += b
+        out = out.transpose(1, 0, 2)
         return out[..., : self.act_dim], out[..., self.act_dim]
 
     def predict(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
