@@ -465,6 +465,10 @@ def _project_numpy(a, G, h, low, high, tol) -> ProjectionResult:
     B, K, m = G.shape
     has_low, has_high = low is not None, high is not None
     sets = _active_sets(m, K, has_low, has_high)  # also enforces the size limit on every path
+    if B == 1:  # the batch-1 rollout path: plain Python (it starts from the clip, so it has the fast path too)
+        low, high = (None if v is None else v.reshape(1, m) for v in (low, high))
+        action, num_kept, _, lam_rows, lam_box = _project_small(a, G, h, low, high, tol)
+        return ProjectionResult(action, lam_rows, lam_box, num_kept)
     lam_rows = np.zeros((B, K), dtype=a.dtype)
     lam_box = np.zeros((B, m, 2), dtype=a.dtype)
     if has_low:
@@ -475,9 +479,6 @@ def _project_numpy(a, G, h, low, high, tol) -> ProjectionResult:
     if (np.matmul(G, clipped[..., None])[..., 0] <= h).all():  # the rollout's usual case (no tolerance needed)
         return ProjectionResult(clipped, lam_rows, lam_box, np.full(B, K, dtype=np.int64))
     low, high = (None if v is None else np.broadcast_to(v, (B, m)) for v in (low, high))
-    if B == 1:  # the batch-1 rollout path: plain Python (it starts from the clip, so it has the fast path too)
-        action, num_kept, _, lam_rows, lam_box = _project_small(a, G, h, low, high, tol)
-        return ProjectionResult(action, lam_rows, lam_box, num_kept)
     action, easy, num_kept = _fast_path(clipped, G, h, low, high, tol)
     if easy.all():
         return ProjectionResult(action, lam_rows, lam_box, num_kept)
