@@ -119,13 +119,11 @@ def _validate(a: np.ndarray, G: np.ndarray, h: np.ndarray, low, high) -> tuple:
     low, high = bounds
     if low is not None and high is not None and (low > high).any():
         low, high = np.broadcast_to(low, (B, m)), np.broadcast_to(high, (B, m))
-        bad = low > high
-        if bad.any():
-            i, j = (int(t[0]) for t in np.nonzero(bad))
-            raise ValueError(
-                f"low > high at batch index {i}, coordinate {j} (low={low[i, j]!r}, high={high[i, j]!r}); "
-                "the action box must satisfy low <= high"
-            )
+        i, j = (int(t[0]) for t in np.nonzero(low > high))
+        raise ValueError(
+            f"low > high at batch index {i}, coordinate {j} (low={low[i, j]!r}, high={high[i, j]!r}); "
+            "the action box must satisfy low <= high"
+        )
     return low, high
 
 
@@ -301,19 +299,18 @@ def _split_multipliers(lam_full, K: int, m: int, has_low: bool, has_high: bool):
     return lam_full[:, :K], stack([low_l, high_l], -1)
 
 
-def _fast_path(clipped, G, h, low, high, tol):
-    """The common cases, where clip(a) (given) is the projection; returns ``(clip(a), ok, k*)``.
+def _fast_path(Gx, G, h, low, high, tol):
+    """The common cases, where x = clip(a) is the projection (``Gx`` = G x); returns ``(ok, k*)`` per instance.
 
     Row k alone is infeasible over the box when ``min_{low <= x <= high} G_k x = sum_j min(G_kj low_j, G_kj high_j)``
     exceeds h_k, so no prefix that holds it is feasible and k* <= k for the first such k (k_inf). If clip(a)
     satisfies every row before k_inf, that prefix is feasible and its projection is clip(a): k* = k_inf
     (k_inf = K when no row is infeasible on its own: the plain case "clip(a) satisfies every row").
     """
-    x = clipped
-    B, K, _ = G.shape
+    K = G.shape[1]
     norms = np.sqrt((G * G).sum(axis=-1))
     slack = tol * (np.where(norms > 0, norms, 1.0) + np.abs(h))  # the same test as _select, unnormalised
-    violated = np.matmul(G, x[..., None])[..., 0] - h > slack
+    violated = Gx - h > slack
     if low is None or high is None:  # a row is always feasible over an unbounded box unless it is zero
         alone_infeasible = (norms == 0) & (-h > slack)
     else:
@@ -321,7 +318,7 @@ def _fast_path(clipped, G, h, low, high, tol):
         alone_infeasible = box_min.sum(axis=-1) - h > slack
     k_inf = np.where(alone_infeasible.any(axis=1), alone_infeasible.argmax(axis=1), K)
     ok = ~(violated & (np.arange(K) < k_inf[:, None])).any(axis=1)
-    return x, ok, k_inf
+    return ok, k_inf
 
 
 def _dot(u, v) -> float:
@@ -475,11 +472,12 @@ def _project_numpy(a, G, h, low, high, tol) -> ProjectionResult:
         lam_box[..., 0] = 2 * np.maximum(low - a, 0)  # stationarity of the clip: 2 (a* - a) = mu_low
     if has_high:
         lam_box[..., 1] = 2 * np.maximum(a - high, 0)
-    clipped = np.clip(a, low, high) if has_low or has_high else a.copy()
-    if (np.matmul(G, clipped[..., None])[..., 0] <= h).all():  # the rollout's usual case (no tolerance needed)
-        return ProjectionResult(clipped, lam_rows, lam_box, np.full(B, K, dtype=np.int64))
+    action = np.clip(a, low, high) if has_low or has_high else a.copy()
+    Gx = np.matmul(G, action[..., None])[..., 0]
+    if (Gx <= h).all():  # the rollout's usual case: clip(a) meets every row (no tolerance needed)
+        return ProjectionResult(action, lam_rows, lam_box, np.full(B, K, dtype=np.int64))
     low, high = (None if v is None else np.broadcast_to(v, (B, m)) for v in (low, high))
-    action, easy, num_kept = _fast_path(clipped, G, h, low, high, tol)
+    easy, num_kept = _fast_path(Gx, G, h, low, high, tol)
     if easy.all():
         return ProjectionResult(action, lam_rows, lam_box, num_kept)
     hard = np.flatnonzero(~easy)

@@ -19,8 +19,6 @@ stored sample (eps = (a - mu_k(s)) / sigma_k), so the guide term's gradient also
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import torch
 
@@ -58,17 +56,9 @@ class LookaheadSafeguard:
         g, b = self.net.forward_numpy(obs.numpy())  # numpy: no torch overhead per rollout step
         G, h = safeguard_rows(g.astype(np.float64), b, np.asarray(c_step, np.float64), self.d_step)
         a = np.asarray(action, np.float64)
-        x = np.clip(a, self.low, self.high)
-        d = x - a
-        self._n += len(a)
-        if math.isfinite(h.sum()) and (np.matmul(G, x[..., None])[..., 0] <= h).all():
-            # the usual step: clip(a) meets every row, so it is a* with all K rows kept; anything else (a violated
-            # row, NaN anywhere) goes to project(), which also validates
-            self._correction += float(np.sqrt((d * d).sum(axis=1)).sum())
-            self._kept += h.size
-            return x
         res = project(a, G, h, self.low, self.high)
         d = res.action - a
+        self._n += len(a)
         # a* differs from clip(a) exactly when a kept row has a positive multiplier (stationarity of eq. 8)
         self._moved += int(np.count_nonzero(res.multipliers.any(axis=1)))
         self._correction += float(np.sqrt((d * d).sum(axis=1)).sum())
