@@ -252,7 +252,8 @@ def test_d_step_from_sigma_and_eps():
         cfgmod.resolve("sgpo", sets={"horizons": [6, 1]})
 
 
-@pytest.mark.parametrize("algo,extra", [("sl", {}), ("sgpo", {"guide_grad": "through"})])
+@pytest.mark.parametrize("algo,extra", [("sl", {}), ("sgpo", {"guide_grad": "through"}),
+                                        ("sgpo", {"sg_fallback": "descend"})])
 def test_two_epoch_cli_runs_resume_and_evaluate(tmp_path, algo, extra):
     from sgpo_diff.evaluate import evaluate
     from sgpo_diff.train import main
@@ -294,3 +295,32 @@ def test_checkpoint_records_the_lookahead_activation():
     old = {k: v for k, v in state.items() if k != "lookahead_activation"}
     algo.load_state_dict(old)
     assert safeguard_from_state(cfg, old, policy, space).net.activation == "tanh"
+
+
+def test_descend_fallback_acts_only_where_every_row_is_dropped():
+    """sg_fallback=descend (beyond the paper): where even the nearest row is infeasible over the box (k* = 0), a* is
+    the corner that lowers sum_i g_i . a; elsewhere, and for zero gradients, a* is the projection."""
+    g = [0.01, -0.02]
+    a = np.array([[0.3, -0.4], [0.3, -0.4]])
+    c_step = np.array([0.5, -0.5])  # env 0: row 0.01 a0 - 0.02 a1 <= -0.6, infeasible in the box; env 1: holds
+    paper = LookaheadSafeguard(FixedRows(g, 0.0), d_step=-0.1, low=-np.ones(2), high=np.ones(2))
+    descend = LookaheadSafeguard(FixedRows(g, 0.0), d_step=-0.1, low=-np.ones(2), high=np.ones(2), fallback="descend")
+    np.testing.assert_allclose(paper(torch.zeros(2, 4), a.copy(), c_step), a)
+    np.testing.assert_allclose(descend(torch.zeros(2, 4), a.copy(), c_step), [[-1.0, 1.0], [0.3, -0.4]])
+    assert descend.pop_stats()["sg_intervention"] == 0.5 and paper.pop_stats()["sg_intervention"] == 0.0
+    untrained = LookaheadSafeguard(LookaheadNet(4, 2), d_step=-0.1, low=-np.ones(2), high=np.ones(2),
+                                   fallback="descend")
+    np.testing.assert_allclose(untrained(torch.randn(2, 4), a.copy(), c_step), a)  # zero rows: nothing to descend
+    with pytest.raises(ValueError, match="unknown fallback 'up'"):
+        LookaheadSafeguard(FixedRows(g, 0.0), -0.1, -np.ones(2), np.ones(2), fallback="up")
+
+
+def test_descend_fallback_needs_detached_guide():
+    import gymnasium as gym
+
+    from sgpo_diff.algos.sgpo import SGPO
+    from sgpo_diff.config import resolve
+
+    cfg = resolve("sgpo", sets={"sg_fallback": "descend", "guide_grad": "through"})
+    with pytest.raises(ValueError, match="guide_grad=detach"):
+        SGPO(GaussianPolicy(24, 2), cfg, torch.Generator().manual_seed(0), gym.spaces.Box(-1.0, 1.0, (2,)))

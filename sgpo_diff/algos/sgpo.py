@@ -29,6 +29,8 @@ from sgpo_diff.lookahead import LookaheadNet, fit_lookahead, lookahead_targets
 from sgpo_diff.nn import GaussianPolicy, gaussian_log_prob
 from sgpo_diff.safeguard import project, safeguard_rows
 
+FALLBACKS = ("none", "descend")  # what the safeguard does where every row is dropped (k* = 0); "none" is the paper
+
 
 class LookaheadSafeguard:
     """a* = SG(s, a): the corrector the rollout calls each step (``ActionCorrector`` of ``sgpo_diff.rollout``).
@@ -36,8 +38,11 @@ class LookaheadSafeguard:
     Keeps running statistics of its corrections for the epoch's log (``pop_stats``).
     """
 
-    def __init__(self, net: LookaheadNet, d_step: float, low: np.ndarray, high: np.ndarray) -> None:
-        self.net, self.d_step = net, float(d_step)
+    def __init__(self, net: LookaheadNet, d_step: float, low: np.ndarray, high: np.ndarray,
+                 fallback: str = "none") -> None:
+        if fallback not in FALLBACKS:
+            raise ValueError(f"unknown fallback {fallback!r}; choose one of {FALLBACKS}")
+        self.net, self.d_step, self.fallback = net, float(d_step), fallback
         self.low, self.high = np.asarray(low, np.float64), np.asarray(high, np.float64)
         self._reset_stats()
 
@@ -57,13 +62,29 @@ class LookaheadSafeguard:
         G, h = safeguard_rows(g.astype(np.float64), b, np.asarray(c_step, np.float64), self.d_step)
         a = np.asarray(action, np.float64)
         res = project(a, G, h, self.low, self.high)
-        d = res.action - a
-        self._n += len(a)
+        out = res.action
         # a* differs from clip(a) exactly when a kept row has a positive multiplier (stationarity of eq. 8)
-        self._moved += int(np.count_nonzero(res.multipliers.any(axis=1)))
+        moved = res.multipliers.any(axis=1)
+        if self.fallback == "descend":
+            out, moved = self._descend(out, moved, G, res.num_kept)
+        d = out - a
+        self._n += len(a)
+        self._moved += int(np.count_nonzero(moved))
         self._correction += float(np.sqrt((d * d).sum(axis=1)).sum())
         self._kept += int(res.num_kept.sum())
-        return res.action
+        return out
+
+    def _descend(self, out: np.ndarray, moved: np.ndarray, G: np.ndarray, kept: np.ndarray):
+        """Beyond the paper (``sg_fallback: descend``): where not even the nearest row can be met (k* = 0), act
+        with the box corner that minimises the summed predicted look-ahead change sum_i g_i(s)^T a, coordinate by
+        coordinate; a coordinate with zero summed gradient (e.g. untrained networks) keeps a*."""
+        stuck = np.flatnonzero(kept == 0)
+        if stuck.size:
+            slope = G[stuck].sum(axis=1)  # (n, m)
+            low, high = np.broadcast_to(self.low, out.shape)[stuck], np.broadcast_to(self.high, out.shape)[stuck]
+            out[stuck] = np.where(slope > 0, low, np.where(slope < 0, high, out[stuck]))
+            moved[stuck] |= (slope != 0).any(axis=1)
+        return out, moved
 
     def pop_stats(self) -> dict[str, float]:
         """Intervention rate (a* differs from clip(a)), mean ||a* - a||, mean kept rows; then reset."""
@@ -121,7 +142,7 @@ def safeguard_from_state(cfg, algo_state: dict, policy: GaussianPolicy, action_s
     net = LookaheadNet(policy.mu[0].in_features, policy.log_std.numel(), cfg.horizons, tuple(cfg.lookahead_hidden),
                        algo_state.get("lookahead_activation", "tanh"))  # checkpoints before the option: tanh
     net.load_state_dict(algo_state["lookahead"])
-    return LookaheadSafeguard(net, resolve_d_step(cfg), action_space.low, action_space.high)
+    return LookaheadSafeguard(net, resolve_d_step(cfg), action_space.low, action_space.high, cfg.sg_fallback)
 
 
 class SGPO:
@@ -137,7 +158,11 @@ class SGPO:
         obs_dim, act_dim = policy.mu[0].in_features, policy.log_std.numel()
         self.net = LookaheadNet(obs_dim, act_dim, cfg.horizons, tuple(cfg.lookahead_hidden), cfg.lookahead_activation)
         self.opt = torch.optim.Adam(self.net.parameters(), lr=cfg.lookahead_lr, fused=True)  # fused: ~15 % faster fit
-        self.safeguard = LookaheadSafeguard(self.net, resolve_d_step(cfg), action_space.low, action_space.high)
+        if cfg.sg_fallback != "none" and cfg.guide_grad == "through":
+            raise ValueError("sg_fallback=descend changes a* outside the projection, which guide_grad=through "
+                             "differentiates; use guide_grad=detach with it")
+        self.safeguard = LookaheadSafeguard(self.net, resolve_d_step(cfg), action_space.low, action_space.high,
+                                            cfg.sg_fallback)
         self.corrector = self.safeguard
         self.columns = ["sg_intervention", "sg_correction", "sg_kept_rows", "guide_loss",
                         *(f"lookahead_l1_{i}" for i in self.net.horizons)]

@@ -12,6 +12,7 @@ horizons: [1, 6, 11, 16, 21]   # M (eq. 8), nearest first
 d_step: -0.1                   # step-wise limit (eq. 6): -0.1 in simulation
 eta: 0.1                       # guide-loss weight (eq. 11)
 guide_grad: detach
+sg_fallback: none               # k* = 0: keep a* (the paper); descend: the corner that lowers sum_i g_i . a
 lookahead_hidden: [64, 64]
 lookahead_activation: relu
 lookahead_lr: 1.0e-3

@@ -12,6 +12,7 @@ horizons: [1]                  # M = {1}: one-step look-ahead only
 d_step: -0.1                   # step-wise limit (eq. 6): -0.1 in simulation
 eta: 0.0                       # no guide loss
 guide_grad: detach
+sg_fallback: none               # k* = 0: keep a* (the paper); descend: the corner that lowers sum_i g_i . a
 lookahead_hidden: [64, 64]
 lookahead_activation: relu
 lookahead_lr: 1.0e-3
