@@ -222,59 +222,83 @@ def _spd_solve(M: list, r: list, eps: float) -> tuple[list, np.ndarray]:
     return nu, ok
 
 
-def _default_tol(dtype) -> float:
-    return 1e-9 if dtype == np.float64 else 1e-5
+DEFAULT_TOL = 1e-9  # relative feasibility tolerance; every decision is taken in float64 (see _tolerance_doc)
+
+
+def _unit_rows(G: np.ndarray, h: np.ndarray):
+    """Rows scaled to unit norm (zero rows stay zero): ``(G_k / |G_k|, h_k / |G_k|, |G_k|)``, overflow-safe.
+
+    The projection and the prefix rule are invariant to scaling a row by a positive factor, so the solvers
+    only ever see unit rows.
+    """
+    big = np.abs(G).max(axis=-1, initial=0.0)
+    safe_big = np.where(big > 0, big, 1.0)
+    Gs = G / safe_big[..., None]
+    norms = np.sqrt(np.einsum("...m,...m->...", Gs, Gs)) * safe_big
+    safe = np.where(norms > 0, norms, 1.0)
+    return G / safe[..., None], h / safe, norms
+
+
+def _instance_scale(a, hn, norms, low, high) -> np.ndarray:
+    """A power of two per instance near max(|a|, |h_k| of the non-zero rows, |box|); 1 where all are zero.
+
+    Dividing by it is exact, keeps every number of the scaled problem below 1 in magnitude (no overflow in
+    the squared terms at any scale) and makes the solver's arithmetic the same at every scale.
+    """
+    v = np.abs(a).max(axis=1, initial=0.0)
+    v = np.maximum(v, np.where(norms > 0, np.abs(hn), 0.0).max(axis=1, initial=0.0))
+    for bound in (low, high):
+        if bound is not None:
+            v = np.maximum(v, np.abs(bound).max(axis=1, initial=0.0))
+    return np.where(v > 0, np.ldexp(1.0, np.frexp(v)[1]), 1.0)
 
 
 def _select(a: np.ndarray, A: np.ndarray, b: np.ndarray, K: int, sets: _ActiveSets, tol: float):
-    """Algorithm 1 by active-set enumeration over a batch (numpy, no autograd).
+    """Algorithm 1 by active-set enumeration over a batch of scaled unit-row instances (float64 numpy).
 
-    Everything is expressed through P = A A^T and r = A a - b of the unit-normalised rows: a candidate S
-    solves  P[S, S] nu = r[S]  and has  x_S = a - A_S^T nu,  residuals  A x_S - b = r - P[:, S] nu  and
-    ||x_S - a||^2 = nu . r[S].  Arrays keep the batch as their last axis so every operation runs over long
-    contiguous loops. Returns the chosen candidate (B,), the kept prefix k* (B,), a* (B, m) and the
-    multipliers (B, m) of the chosen support (0 on padding), rescaled to the original rows.
+    Everything is expressed through P = A A^T and r = A a - b: a candidate S solves  P[S, S] nu = r[S]  and has
+    x_S = a - A_S^T nu,  residuals  A x_S - b = r - P[:, S] nu  and  ||x_S - a||^2 = nu . r[S].  Constraint k
+    counts as violated by candidate S when its residual exceeds ``tol (|b_k| + |a| + |x_S - a|)`` (0 for a
+    zero row, whose residual -b_k is exact): the size of the terms that the residual is computed from, so the
+    test means the same at every scale of the problem. Arrays keep the batch as their last axis so every
+    operation runs over long contiguous loops. Returns the chosen candidate (B,), the kept prefix k* (B,),
+    a* (B, m) and the multipliers nu (B, m) of 1/2 ||x - a||^2 on the chosen support (0 on padding).
     """
     B, n, m = A.shape
-    dtype = a.dtype
-    norms = np.sqrt(np.einsum("bnm,bnm->bn", A, A))
-    safe = np.where(norms > 0, norms, 1.0)
-    An, bn = A / safe[..., None], b / safe  # projection is invariant to row scaling (zero rows stay zero)
-    P = np.zeros((n + m, n + m, B), dtype=dtype)  # indices n.. : the virtual padding constraints
-    P[:n, :n] = (An @ np.swapaxes(An, 1, 2)).transpose(1, 2, 0)
+    P = np.zeros((n + m, n + m, B))  # indices n.. : the virtual padding constraints
+    P[:n, :n] = (A @ np.swapaxes(A, 1, 2)).transpose(1, 2, 0)
     P[range(n, n + m), range(n, n + m)] = 1.0
-    r = np.zeros((n + m, B), dtype=dtype)
-    r[:n] = (np.einsum("bnm,bm->bn", An, a) - bn).T
-    slack = (tol * (1.0 + np.abs(bn))).T  # (n, B)
+    r = np.zeros((n + m, B))
+    r[:n] = (np.einsum("bnm,bm->bn", A, a) - b).T
+    nonzero = (np.abs(A).max(axis=2) > 0).T  # (n, B)
 
     sup = sets.support
     M = [[P[sup[:, i], sup[:, j]] for j in range(m)] for i in range(m)]  # (C, B) each
     rS = [r[sup[:, i]] for i in range(m)]
-    nu, independent = _spd_solve(M, rS, 1e-12 if dtype == np.float64 else 1e-6)
+    nu, independent = _spd_solve(M, rS, 1e-12)
     resid = r[None, :n] - nu[0][:, None, :] * P[sup[:, 0], :n]  # (C, n, B): A x_S - b
     for k in range(1, m):
         resid -= nu[k][:, None, :] * P[sup[:, k], :n]
+    dist2 = sum(nu[k] * rS[k] for k in range(m))  # (C, B)
+    size = np.sqrt((a * a).sum(axis=1))[None] + np.sqrt(np.abs(dist2))  # |a| + |x_S - a|
+    slack = tol * (np.abs(b).T[None] + size[:, None, :]) * nonzero[None]
+    violated = resid > slack
 
-    # Violations coded as the bits of one number per candidate: row j < K weighs 2^(K-1-j), every box bound
-    # 2^K. Then  box satisfied  <=>  code < 2^K,  and the first violated row is  K - bitlength(code mod 2^K).
-    weights = np.concatenate([2.0 ** np.arange(K - 1, -1, -1), np.full(n - K, 2.0**K)]).astype(dtype)
-    code = np.matmul(weights, (resid > slack).astype(dtype))  # (C, B)
-    first_bad = K - np.frexp(np.fmod(code, 2.0**K))[1]
-    usable = independent & (code < 2.0**K) & (first_bad > sets.maxrow[:, None])
+    row_bad = violated[:, :K]
+    first_bad = np.where(row_bad.any(axis=1), row_bad.argmax(axis=1), K)  # (C, B), K: no row violated
+    usable = independent & ~violated[:, K:].any(axis=1) & (first_bad > sets.maxrow[:, None])
     kstar = np.where(usable, first_bad, -1).max(axis=0)  # the longest feasible prefix, >= 0
 
     # among candidates feasible for the kept prefix, the nearest is a*; ties prefer non-negative duals
-    dist2 = sum(nu[k] * rS[k] for k in range(m))
-    dual_ok = functools.reduce(np.minimum, nu) >= -10 * tol * (1.0 + np.sqrt(np.abs(dist2)))
+    dual_ok = functools.reduce(np.minimum, nu) >= -10 * tol * size
     key = np.where(usable & (first_bad == kstar), dist2 + np.where(dual_ok, 0.0, _DUAL_PENALTY), np.inf)
     best = key.argmin(axis=0)
     cols = np.arange(B)
-    nu_best = np.stack([v[best, cols] for v in nu], axis=1)  # (B, m) multipliers of the unit rows
+    nu_best = np.stack([v[best, cols] for v in nu], axis=1)  # (B, m)
     sup_best = sup[best]
-    An_pad = np.concatenate([An, np.zeros((B, m, m), dtype=dtype)], axis=1)
-    action = a - np.einsum("bk,bkm->bm", nu_best, An_pad[cols[:, None], sup_best])
-    safe_pad = np.concatenate([safe, np.ones((B, m), dtype=dtype)], axis=1)
-    return best, kstar.astype(np.int64), action, nu_best / safe_pad[cols[:, None], sup_best]
+    A_pad = np.concatenate([A, np.zeros((B, m, m))], axis=1)
+    action = a - np.einsum("bk,bkm->bm", nu_best, A_pad[cols[:, None], sup_best])
+    return best, kstar.astype(np.int64), action, nu_best
 
 
 def _select_batch(a, A, b, K, sets, tol):
@@ -299,20 +323,35 @@ def _split_multipliers(lam_full, K: int, m: int, has_low: bool, has_high: bool):
     return lam_full[:, :K], stack([low_l, high_l], -1)
 
 
-def _fast_path(Gx, G, h, low, high, tol):
-    """The common cases, where x = clip(a) is the projection (``Gx`` = G x); returns ``(ok, k*)`` per instance.
+def _clip_support(a, low, high, K: int) -> np.ndarray:
+    """The active set of clip(a) in the padded layout of :class:`_ActiveSets`: slot j is the bound that clips
+    coordinate j, else the padding index n + j."""
+    B, m = a.shape
+    n = K + m * ((low is not None) + (high is not None))
+    sup = np.broadcast_to(n + np.arange(m), (B, m)).copy()
+    if high is not None:
+        sup = np.where(a > high, K + np.arange(m), sup)
+    if low is not None:
+        sup = np.where(a < low, K + m * (high is not None) + np.arange(m), sup)
+    return sup
+
+
+def _fast_path(x, a, G, h, low, high, tol):
+    """The common cases, where x = clip(a) is the projection (unit rows); returns ``(ok, k*)`` per instance.
 
     Row k alone is infeasible over the box when ``min_{low <= x <= high} G_k x = sum_j min(G_kj low_j, G_kj high_j)``
     exceeds h_k, so no prefix that holds it is feasible and k* <= k for the first such k (k_inf). If clip(a)
     satisfies every row before k_inf, that prefix is feasible and its projection is clip(a): k* = k_inf
     (k_inf = K when no row is infeasible on its own: the plain case "clip(a) satisfies every row").
+    Without a two-sided box only a zero row with h_k < 0 is infeasible on its own.
     """
     K = G.shape[1]
-    norms = np.sqrt((G * G).sum(axis=-1))
-    slack = tol * (np.where(norms > 0, norms, 1.0) + np.abs(h))  # the same test as _select, unnormalised
-    violated = Gx - h > slack
-    if low is None or high is None:  # a row is always feasible over an unbounded box unless it is zero
-        alone_infeasible = (norms == 0) & (-h > slack)
+    nonzero = np.abs(G).max(axis=-1, initial=0.0) > 0
+    size = np.sqrt((a * a).sum(axis=1)) + np.sqrt(((x - a) ** 2).sum(axis=1))
+    slack = tol * (np.abs(h) + size[:, None]) * nonzero  # the test of _select
+    violated = np.einsum("bkm,bm->bk", G, x) - h > slack
+    if low is None or high is None:
+        alone_infeasible = ~nonzero & (h < 0)
     else:
         box_min = np.minimum(G * low[:, None, :], G * high[:, None, :])  # low, high: (B, m)
         alone_infeasible = box_min.sum(axis=-1) - h > slack
@@ -346,6 +385,24 @@ def _solve_small(M: list, c: list) -> list:
     return x
 
 
+class _Slack:
+    """The feasibility test of :func:`_select` for the plain-Python path: row i is violated at x when
+    ``A_i x - b_i > tol (|b_i| + |a| + |x - a|)``; a zero row when ``b_i < 0``, exactly."""
+
+    def __init__(self, a: list, A: list, b: list, tol: float) -> None:
+        self.a, self.b, self.tol = a, b, tol
+        self.norm_a = math.sqrt(_dot(a, a))
+        self.zero = [not any(row) for row in A]
+
+    def excess(self, A: list, x: list, i: int) -> float:
+        """A_i x - b_i minus the tolerance: > 0 iff row i is violated at x."""
+        v = _dot(A[i], x) - self.b[i]
+        if self.zero[i]:
+            return v
+        dist = math.sqrt(sum((xc - ac) ** 2 for xc, ac in zip(x, self.a)))
+        return v - self.tol * (abs(self.b[i]) + self.norm_a + dist)
+
+
 def _dual_active_set(a: list, A: list, b: list, K: int, tol: float, max_iter: int = 200):
     """Algorithm 1 for one instance by the dual active-set method of Goldfarb and Idnani (plain Python).
 
@@ -358,7 +415,7 @@ def _dual_active_set(a: list, A: list, b: list, K: int, tol: float, max_iter: in
     Returns ``(x, active, u, kept)`` with multipliers ``u`` of 1/2 ||x - a||^2 on the ``active`` indices.
     """
     n = len(A)
-    slack = [tol * (1.0 + abs(bi)) for bi in b]  # the feasibility test of the batched path
+    slack = _Slack(a, A, b, tol)
     x, active, u = list(a), [], []
     for i in range(K, n):  # the box: its projection is the clip, multipliers from 2 (x - a) = -mu n
         j = (i - K) % len(a)  # face i bounds coordinate j, with normal +e_j (high) or -e_j (low)
@@ -368,29 +425,28 @@ def _dual_active_set(a: list, A: list, b: list, K: int, tol: float, max_iter: in
             active.append(i)
             u.append(over)
     considered = list(range(K, n))
-    for k in range(K + 1):
-        if k == K:
-            return x, active, u, K
-        if not any(A[k]):  # a zero row: satisfied iff 0 <= h
-            if -b[k] > slack[k]:
+    for k in range(K):
+        if slack.zero[k]:  # a zero row: satisfied iff 0 <= h
+            if b[k] < 0:
                 return x, active, u, k
             continue
         considered.append(k)
-        if _dot(A[k], x) - b[k] <= slack[k]:
+        if slack.excess(A, x, k) <= 0:
             continue  # the previous optimum satisfies row k: it stays optimal
         saved = (list(x), list(active), list(u))
         if not _dual_active_set_solve(x, active, u, A, b, considered, slack, max_iter):
             return (*saved, k)
-    raise AssertionError("unreachable")
+    return x, active, u, K
 
 
 def _dual_active_set_solve(x, active, u, A, b, considered, slack, max_iter) -> bool:
     """Goldfarb-Idnani iterations over ``considered`` (in place). False when they are infeasible."""
+    m = len(x)
     for _ in range(max_iter):
         p, worst = -1, 0.0
         for i in considered:
-            v = sum(map(operator.mul, A[i], x)) - b[i]
-            if v > worst and v > slack[i] and i not in active:
+            v = slack.excess(A, x, i)
+            if v > worst and i not in active:
                 p, worst = i, v
         if p < 0:
             return True
@@ -399,7 +455,8 @@ def _dual_active_set_solve(x, active, u, A, b, considered, slack, max_iter) -> b
             if active:
                 N = [A[i] for i in active]
                 r = _solve_small([[_dot(Ni, Nj) for Nj in N] for Ni in N], [_dot(Ni, n_p) for Ni in N])
-                z = [n_p[c] - sum(ri * Ni[c] for ri, Ni in zip(r, N)) for c in range(len(x))]
+                # m independent active normals span R^m: n_p lies in their span (exactly 0, whatever rounding says)
+                z = [0.0] * m if len(active) >= m else [n_p[c] - sum(ri * Ni[c] for ri, Ni in zip(r, N)) for c in range(m)]
             else:
                 r, z = [], list(n_p)
             zz = _dot(z, z)
@@ -412,7 +469,7 @@ def _dual_active_set_solve(x, active, u, A, b, considered, slack, max_iter) -> b
                 return False  # n_p is a non-positive combination of active normals: infeasible
             t = min(t1, t2)
             if t2 < float("inf"):
-                for c in range(len(x)):
+                for c in range(m):
                     x[c] -= t * z[c]
             for q in range(len(u)):
                 u[q] -= t * r[q]
@@ -426,9 +483,10 @@ def _dual_active_set_solve(x, active, u, A, b, considered, slack, max_iter) -> b
 
 
 def _project_small(a, G, h, low, high, tol):
-    """Instances one by one with the dual active-set method, in plain Python lists.
+    """Scaled unit-row instances one by one with the dual active-set method, in plain Python lists.
 
-    Returns ``(actions, kept, support, lam_rows, lam_box)``, the support padded like :class:`_ActiveSets`.
+    Returns ``(actions, kept, support, nu)``: the support padded like :class:`_ActiveSets` and the multipliers
+    ``nu`` (B, n) of 1/2 ||x - a||^2.
     """
     B, K, m = G.shape
     n = K + m * ((low is not None) + (high is not None))
@@ -436,91 +494,119 @@ def _project_small(a, G, h, low, high, tol):
     box_rows = (eye if high is not None else []) + ([[-v for v in e] for e in eye] if low is not None else [])
     high_l = high.tolist() if high is not None else [[]] * B
     neg_low_l = (-low).tolist() if low is not None else [[]] * B
-    actions, kept, support, lam_all = [], [], [], []
+    actions, kept, support, nu = [], [], [], []
     for a_i, G_i, h_i, hi_i, nlo_i in zip(a.tolist(), G.tolist(), h.tolist(), high_l, neg_low_l):
-        rows, rhs, scale = [], [], []
-        for g, hk in zip(G_i, h_i):
-            nk = math.hypot(*g)  # unit rows; a zero row stays zero
-            rows.append([v / nk for v in g] if nk > 0 else g)
-            rhs.append(hk / nk if nk > 0 else hk)
-            scale.append(nk if nk > 0 else 1.0)
-        x, active, u, k = _dual_active_set(a_i, rows + box_rows, rhs + hi_i + nlo_i, K, tol)
+        x, active, u, k = _dual_active_set(a_i, G_i + box_rows, h_i + hi_i + nlo_i, K, tol)
         lam = [0.0] * n
         for q, uq in zip(active, u):
-            lam[q] = 2 * uq / (scale[q] if q < K else 1.0)
+            lam[q] = uq
         actions.append(x)
         kept.append(k)
         support.append(active + list(range(n + len(active), n + m)))
-        lam_all.append(lam)
-    lam_full = np.array(lam_all, dtype=a.dtype).reshape(B, n)
-    lam_rows, lam_box = _split_multipliers(lam_full, K, m, low is not None, high is not None)
-    actions = np.array(actions, dtype=a.dtype).reshape(B, m)
-    return actions, np.array(kept, dtype=np.int64), np.array(support, dtype=np.int64), lam_rows, lam_box
+        nu.append(lam)
+    return (np.array(actions).reshape(B, m), np.array(kept, dtype=np.int64),
+            np.array(support, dtype=np.int64).reshape(B, m), np.array(nu).reshape(B, n))
+
+
+def _solve(a, G, h, low, high, tol, sets: _ActiveSets):
+    """Algorithm 1 for a float64 batch: ``(a*, k*, support, row multipliers, box multipliers)``.
+
+    The cheap cases first (clip(a) is the answer); the rest is solved on the scaled unit-row problem
+    (:func:`_unit_rows`, :func:`_instance_scale`), by the dual active-set method for a few instances and by the
+    enumeration for many, and mapped back: x = s x_hat, lambda_k = 2 s nu_k / |G_k|, mu = 2 s nu.
+    """
+    B, K, m = G.shape
+    has_low, has_high = low is not None, high is not None
+    n = sets.n
+    action = np.clip(a, low, high) if has_low or has_high else a.copy()
+    support = _clip_support(a, low, high, K)
+    kstar = np.full(B, K, dtype=np.int64)
+    nu = np.zeros((B, n))
+    if high is not None:
+        nu[:, K : K + m] = np.maximum(a - high, 0)  # stationarity of the clip: x - a = -nu n
+    if low is not None:
+        nu[:, K + m * has_high : n] = np.maximum(low - a, 0)
+    Gx = np.einsum("bkm,bm->bk", G, action)
+    todo = np.flatnonzero(~(Gx <= h).all(axis=1))  # the rollout's usual case: clip(a) meets every row exactly
+    Gn, hn, norms = _unit_rows(G[todo], h[todo])
+    lo_t, hi_t = (None if v is None else v[todo] for v in (low, high))
+    s = _instance_scale(a[todo], hn, norms, lo_t, hi_t)
+    sc = lambda v: None if v is None else v / s[:, None]  # noqa: E731
+    a_s, h_s, lo_s, hi_s = sc(a[todo]), hn / s[:, None], sc(lo_t), sc(hi_t)
+    easy, k_easy = _fast_path(action[todo] / s[:, None], a_s, Gn, h_s, lo_s, hi_s, tol)
+    kstar[todo] = k_easy
+    hard = np.flatnonzero(~easy)
+    if hard.size:
+        idx = todo[hard]
+        pick = lambda v: None if v is None else v[hard]  # noqa: E731
+        if hard.size <= _SMALL_BATCH:  # few corrections (a rollout over envs): plain Python on those only
+            x, k, sup, nu_h = _project_small(a_s[hard], Gn[hard], h_s[hard], pick(lo_s), pick(hi_s), tol)
+        else:
+            A, b = _constraints(Gn[hard], h_s[hard], pick(lo_s), pick(hi_s))
+            best, k, x, nu_s = _select_batch(a_s[hard], A, b, K, sets, tol)
+            sup = sets.support[best]
+            nu_h = np.zeros((hard.size, n + m))
+            np.put_along_axis(nu_h, sup, nu_s, axis=1)  # padding lands in columns n..
+            nu_h = nu_h[:, :n]
+        sh = s[hard][:, None]
+        action[idx], kstar[idx], support[idx] = x * sh, k, sup
+        scale = np.concatenate([np.where(norms[hard] > 0, norms[hard], 1.0), np.ones((hard.size, n - K))], axis=1)
+        nu[idx] = nu_h * sh / scale
+    if has_low or has_high:  # the box holds exactly (a*'s bound coordinates equal the bound)
+        np.clip(action, low, high, out=action)
+    lam_rows, lam_box = _split_multipliers(2 * nu, K, m, has_low, has_high)
+    return action, kstar, support, lam_rows, lam_box
 
 
 def _project_numpy(a, G, h, low, high, tol) -> ProjectionResult:
     B, K, m = G.shape
-    has_low, has_high = low is not None, high is not None
-    sets = _active_sets(m, K, has_low, has_high)  # also enforces the size limit on every path
-    if B == 1:  # the batch-1 rollout path: plain Python (it starts from the clip, so it has the fast path too)
-        low, high = (None if v is None else v.reshape(1, m) for v in (low, high))
-        action, num_kept, _, lam_rows, lam_box = _project_small(a, G, h, low, high, tol)
-        return ProjectionResult(action, lam_rows, lam_box, num_kept)
-    lam_rows = np.zeros((B, K), dtype=a.dtype)
-    lam_box = np.zeros((B, m, 2), dtype=a.dtype)
-    if has_low:
-        lam_box[..., 0] = 2 * np.maximum(low - a, 0)  # stationarity of the clip: 2 (a* - a) = mu_low
-    if has_high:
-        lam_box[..., 1] = 2 * np.maximum(a - high, 0)
-    action = np.clip(a, low, high) if has_low or has_high else a.copy()
-    Gx = np.matmul(G, action[..., None])[..., 0]
-    if (Gx <= h).all():  # the rollout's usual case: clip(a) meets every row (no tolerance needed)
-        return ProjectionResult(action, lam_rows, lam_box, np.full(B, K, dtype=np.int64))
-    low, high = (None if v is None else np.broadcast_to(v, (B, m)) for v in (low, high))
-    easy, num_kept = _fast_path(Gx, G, h, low, high, tol)
-    if easy.all():
-        return ProjectionResult(action, lam_rows, lam_box, num_kept)
-    hard = np.flatnonzero(~easy)
-    lo_h, hi_h = (low[hard] if has_low else None), (high[hard] if has_high else None)
-    if hard.size <= _SMALL_BATCH:  # few corrections (a rollout over envs): plain Python on those only
-        x, kept, _, lr, lb = _project_small(a[hard], G[hard], h[hard], lo_h, hi_h, tol)
-        action[hard], num_kept[hard], lam_rows[hard], lam_box[hard] = x, kept, lr, lb
-        return ProjectionResult(action, lam_rows, lam_box, num_kept)
-    A, b = _constraints(G[hard], h[hard], lo_h, hi_h)
-    best, kstar, x, nu = _select_batch(a[hard], A, b, K, sets, tol)
-    lam_full = np.zeros((x.shape[0], sets.n + m), dtype=a.dtype)
-    np.put_along_axis(lam_full, sets.support[best], 2 * nu, axis=1)  # padding lands in columns n..
-    action[hard] = x
-    lam_rows[hard], lam_box[hard] = _split_multipliers(lam_full[:, : sets.n], K, m, has_low, has_high)
-    num_kept[hard] = kstar
-    return ProjectionResult(action, lam_rows, lam_box, num_kept)
+    sets = _active_sets(m, K, low is not None, high is not None)  # also enforces the size limit on every path
+    f64 = lambda v: None if v is None else np.broadcast_to(np.asarray(v, np.float64), (B, m))  # noqa: E731
+    action, kstar, _, lam_rows, lam_box = _solve(a.astype(np.float64), G.astype(np.float64),
+                                                 h.astype(np.float64), f64(low), f64(high), tol, sets)
+    out = lambda v: v.astype(a.dtype, copy=False)  # noqa: E731
+    return ProjectionResult(out(action), out(lam_rows), out(lam_box), kstar)
 
 
 def _project_exact_torch(a, G, h, low, high, tol) -> ProjectionResult:
-    """Select the active set in numpy, then re-solve it in torch so autograd gives the exact Jacobian."""
+    """Select the active set in float64 numpy, then re-solve it in torch (float64) so that autograd gives the
+    exact Jacobian: the projection onto the active face, ``x = a - A_S^T (A_S A_S^T)^{-1} (A_S a - b_S)``."""
     B, K, m = G.shape
     has_low, has_high = low is not None, high is not None
-    host = lambda t: None if t is None else t.detach().cpu().numpy()  # noqa: E731
+    host = lambda t: None if t is None else t.detach().cpu().numpy().astype(np.float64)  # noqa: E731
     sets = _active_sets(m, K, has_low, has_high)
-    if B <= _SMALL_BATCH:
-        _, kstar, support, _, _ = _project_small(host(a), host(G), host(h), host(low), host(high), tol)
-    else:
-        best, kstar, _, _ = _select_batch(host(a), *_constraints(host(G), host(h), host(low), host(high)), K, sets, tol)
-        support = sets.support[best]
+    _, kstar, support, _, _ = _solve(host(a), host(G), host(h), host(low), host(high), tol, sets)
 
-    A, b = _constraints(G, h, low, high)  # (B, n, m), (B, n) with autograd
+    f64 = lambda t: None if t is None else t.to(torch.float64)  # noqa: E731
+    a64 = f64(a)
+    A, b = _constraints(f64(G), f64(h), f64(low), f64(high))  # (B, n, m), (B, n) with autograd
+    big = A.detach().abs().amax(dim=-1, keepdim=True).clamp_min(torch.finfo(torch.float64).tiny)
+    norms = torch.linalg.vector_norm(A / big, dim=-1) * big[..., 0]  # overflow-safe row norms
+    scale = torch.where(norms > 0, norms, torch.ones_like(norms))
+    An, bn = A / scale[..., None], b / scale
     sup = torch.from_numpy(support).to(a.device)  # (B, m), padded with n..n+m-1
-    mask = (sup < sets.n).to(a.dtype)
-    idx = torch.where(sup < sets.n, sup, torch.zeros_like(sup))
-    AS = torch.gather(A, 1, idx[..., None].expand(B, m, m)) * mask[..., None]  # active normals (rows)
-    bS = torch.gather(b, 1, idx) * mask
+    real = sup < sets.n
+    mask = real.to(torch.float64)
+    idx = torch.where(real, sup, torch.zeros_like(sup))
+    AS = torch.gather(An, 1, idx[..., None].expand(B, m, m)) * mask[..., None]  # active unit normals (rows)
+    bS = torch.gather(bn, 1, idx) * mask
     # x = a - A_S^T nu  with  (A_S A_S^T) nu = A_S a - b_S;  padded slots solve nu = 0
     M = AS @ AS.transpose(1, 2) + torch.diag_embed(1.0 - mask)
-    nu = torch.linalg.solve(M, (AS @ a[..., None])[..., 0] - bS) * mask
-    action = a - (AS.transpose(1, 2) @ nu[..., None])[..., 0]
-    lam_full = torch.zeros(B, sets.n, dtype=a.dtype, device=a.device).scatter_add(1, idx, 2 * nu)
+    nu = torch.linalg.solve(M, (AS @ a64[..., None])[..., 0] - bS) * mask
+    action = a64 - (AS.transpose(1, 2) @ nu[..., None])[..., 0]
+    if has_low or has_high:  # a bound in the support is met exactly; the rest stays in the box
+        lo, hi = f64(low), f64(high)
+        face = torch.arange(m, device=a.device)
+        if hi is not None:
+            action = torch.where((sup[:, :, None] == K + face).any(dim=1), hi, action)
+        if lo is not None:
+            action = torch.where((sup[:, :, None] == K + m * has_high + face).any(dim=1), lo, action)
+        action = torch.clamp(action, lo, hi)
+    lam_full = torch.zeros(B, sets.n, dtype=torch.float64, device=a.device)
+    lam_full = lam_full.scatter_add(1, idx, 2 * nu / torch.gather(scale, 1, idx))
     lam_rows, lam_box = _split_multipliers(lam_full, K, m, has_low, has_high)
-    return ProjectionResult(action, lam_rows, lam_box, torch.from_numpy(kstar).to(a.device))
+    cast = lambda t: t.to(a.dtype)  # noqa: E731
+    return ProjectionResult(cast(action), cast(lam_rows), cast(lam_box), torch.from_numpy(kstar).to(a.device))
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -599,42 +685,58 @@ def _multipliers_nnls(a, x, A, b, tol=1e-6):
 
 
 def _project_cvxpylayers(a, G, h, low, high, solver_args) -> ProjectionResult:
+    """The kept problem solved by a CvxpyLayer on the scaled unit-row instance (so that the conic solver's
+    absolute tolerances mean the same at every scale), mapped back like :func:`_solve`."""
     B, K, m = G.shape
     has_low, has_high = low is not None, high is not None
-    dtype = a.dtype
     to64 = lambda t: None if t is None else t.to(torch.float64)  # noqa: E731
     a64, G64, h64, low64, high64 = map(to64, (a, G, h, low, high))
-    Gn, hn = G64.detach().cpu().numpy(), h64.detach().cpu().numpy()
-    lon = None if low is None else low64.detach().cpu().numpy()
-    hin = None if high is None else high64.detach().cpu().numpy()
-    kstar = _kept_prefix_lp(Gn, hn, lon, hin)
+    big = G64.detach().abs().amax(dim=-1, keepdim=True).clamp_min(torch.finfo(torch.float64).tiny)
+    norms = torch.linalg.vector_norm(G64 / big, dim=-1) * big[..., 0]
+    safe = torch.where(norms > 0, norms, torch.ones_like(norms))
+    Gn, hn = G64 / safe[..., None], h64 / safe
+    host = lambda t: None if t is None else t.detach().cpu().numpy()  # noqa: E731
+    s_np = _instance_scale(host(a64), host(hn), host(norms), host(low64), host(high64))
+    s = torch.from_numpy(s_np).to(a.device)[:, None]
+    sc = lambda t: None if t is None else t / s  # noqa: E731
+    a_s, h_s, lo_s, hi_s = sc(a64), hn / s, sc(low64), sc(high64)
+    Gnp, hnp, lon, hin = host(Gn), host(h_s), host(lo_s), host(hi_s)
+    kstar = _kept_prefix_lp(Gnp, hnp, lon, hin)
 
     keep = torch.from_numpy(np.arange(K)[None, :] < kstar[:, None]).to(a.device)
-    G_kept = torch.where(keep[..., None], G64, torch.zeros_like(G64))  # dropped row: 0 . x <= 1
-    h_kept = torch.where(keep, h64, torch.ones_like(h64))
-    params = [a64, G_kept, h_kept] + [t for t in (low64, high64) if t is not None]
+    G_kept = torch.where(keep[..., None], Gn, torch.zeros_like(Gn))  # dropped row: 0 . x <= 1
+    h_kept = torch.where(keep, h_s, torch.ones_like(h_s))
+    params = [a_s, G_kept, h_kept] + [t for t in (lo_s, hi_s) if t is not None]
     args = {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iters": 100_000}
     args.update(solver_args or {})
-    (x,) = _layer(m, K, has_low, has_high)(*params, solver_args=args)
+    (y,) = _layer(m, K, has_low, has_high)(*params, solver_args=args)
 
-    xn = x.detach().cpu().numpy()
-    A, b = _constraints(G_kept.detach().cpu().numpy(), h_kept.detach().cpu().numpy(), lon, hin)
-    viol = np.einsum("bnm,bm->bn", A, xn) - b
-    bad = ~np.isfinite(xn).all(axis=1) | (viol > 1e-5 * (1 + np.abs(b))).any(axis=1)
+    yn = y.detach().cpu().numpy()
+    A, b = _constraints(host(G_kept), host(h_kept), lon, hin)
+    viol = np.einsum("bnm,bm->bn", A, yn) - b
+    bad = ~np.isfinite(yn).all(axis=1) | (viol > 1e-6 * (1 + np.abs(b))).any(axis=1)
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
         raise RuntimeError(
             f"cvxpylayers returned an infeasible or non-finite action at batch index {i} "
-            f"(max violation {viol[i].max():.3g}); try tighter solver_args or method='exact'"
+            f"(max violation {viol[i].max():.3g} on the scaled problem); try tighter solver_args or method='exact'"
         )
-    lam_full = _multipliers_nnls(a64.detach().cpu().numpy(), xn, A, b)
-    lam_rows, lam_box = _split_multipliers(lam_full, K, m, has_low, has_high)
-    as_t = lambda v: torch.as_tensor(v, dtype=dtype, device=a.device)  # noqa: E731
-    return ProjectionResult(x.to(dtype), as_t(lam_rows), as_t(lam_box), torch.from_numpy(kstar).to(a.device))
+    lam_full = _multipliers_nnls(host(a_s), yn, A, b)
+    row_scale = np.concatenate([host(safe), np.ones((B, A.shape[1] - K))], axis=1)
+    lam_rows, lam_box = _split_multipliers(lam_full * s_np[:, None] / row_scale, K, m, has_low, has_high)
+    as_t = lambda v: torch.as_tensor(v, dtype=a.dtype, device=a.device)  # noqa: E731
+    return ProjectionResult((y * s).to(a.dtype), as_t(lam_rows), as_t(lam_box), torch.from_numpy(kstar).to(a.device))
 
 
 # --------------------------------------------------------------------------------------------------------
 # Public API
+
+_DTYPES = (np.float32, np.float64)
+
+
+def _dtype_error(dtype) -> TypeError:
+    return TypeError(f"project() supports float32 and float64 inputs, got {dtype}; cast the inputs first "
+                     "(numpy: .astype(np.float32), torch: .float())")
 
 
 def project(
@@ -654,47 +756,60 @@ def project(
         a: (B, m) sampled actions.
         G: (B, K, m) look-ahead rows, nearest horizon first; row i reads ``G[:, i] @ a* <= h[:, i]``.
         h: (B, K) right-hand sides.
-        low, high: optional (m,) or (B, m) action box, never dropped.
+        low, high: optional (m,) or (B, m) action box, never dropped. Leave both out for the paper's eq. 8,
+            whose feasible set is a set in R^m (the caller clips a* to the action box afterwards).
         method: ``"exact"`` (active-set enumeration, autograd) or ``"cvxpylayers"``.
-        tol: feasibility tolerance of the exact method, relative to ``1 + |h|`` for unit-norm rows
-            (default 1e-9 in float64, 1e-5 in float32).
+        tol: relative feasibility tolerance of the exact method (default 1e-9): on the unit-row problem, row k
+            counts as met by x when ``G_k x - h_k <= tol (|h_k| + |a| + |x - a|)``, a zero row when h_k >= 0.
+            Every decision is taken in float64 whatever the input dtype, so results do not change when a row
+            is scaled by a positive factor or the whole problem by any factor.
         solver_args: extra solver arguments for ``method="cvxpylayers"``.
 
     Torch tensors in give torch tensors out (differentiable in a, G, h, low, high). Numpy arrays in run
-    the exact method entirely in numpy (the fast batch-1 rollout path) and give numpy arrays out.
+    the exact method entirely in numpy (the fast batch-1 rollout path) and give numpy arrays out. Inputs are
+    float32 or float64 (integers are read as float64); B = 0 and K = 0 are allowed.
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
+    if tol is not None and not (math.isfinite(tol) and tol >= 0):
+        raise ValueError(f"tol must be a finite number >= 0, got {tol!r}")
+    tol = DEFAULT_TOL if tol is None else float(tol)
     if isinstance(a, torch.Tensor):
         return _project_torch(a, G, h, low, high, method, tol, solver_args)
     a = np.asarray(a)
-    if a.dtype.kind != "f":
+    if a.dtype.kind in "biu":
         a = a.astype(np.float64)
+    if a.dtype not in _DTYPES:
+        raise _dtype_error(a.dtype)
     if method == "cvxpylayers":
         res = _project_torch(torch.from_numpy(np.ascontiguousarray(a)), G, h, low, high, method, tol, solver_args)
         return ProjectionResult(*(v.numpy() for v in (res.action, res.multipliers, res.box_multipliers, res.num_kept)))
     conv = lambda v: None if v is None else np.asarray(v, dtype=a.dtype)  # noqa: E731
     G, h, low, high = map(conv, (G, h, low, high))
     low, high = _validate(a, G, h, low, high)
-    return _project_numpy(a, G, h, low, high, _default_tol(a.dtype) if tol is None else tol)
+    return _project_numpy(a, G, h, low, high, tol)
 
 
 def _project_torch(a, G, h, low, high, method, tol, solver_args) -> ProjectionResult:
-    if not a.is_floating_point():
-        a = a.to(torch.get_default_dtype())
+    if not a.is_floating_point() and not a.is_complex():
+        a = a.to(torch.float64)
+    if a.dtype not in (torch.float32, torch.float64):
+        raise _dtype_error(a.dtype)
+    for name, v in (("G", G), ("h", h), ("low", low), ("high", high)):
+        if isinstance(v, torch.Tensor) and v.is_floating_point() and v.dtype not in (torch.float32, torch.float64):
+            raise _dtype_error(f"{v.dtype} (argument {name})")
     conv = lambda v: None if v is None else torch.as_tensor(v, dtype=a.dtype, device=a.device)  # noqa: E731
     G, h, low, high = map(conv, (G, h, low, high))
-    _validate(
-        *(None if v is None else v.detach().cpu().numpy() for v in (a, G, h, low, high))
-    )
+    _validate(*(None if v is None else v.detach().cpu().numpy() for v in (a, G, h, low, high)))
     B, m = a.shape
     if low is not None and low.shape == (m,):
         low = low.expand(B, m)
     if high is not None and high.shape == (m,):
         high = high.expand(B, m)
     if method == "cvxpylayers":
+        if B == 0 or G.shape[1] == 0:  # nothing for the conic solver: the exact path's answer (the clip)
+            return _project_exact_torch(a, G, h, low, high, tol)
         return _project_cvxpylayers(a, G, h, low, high, solver_args)
-    tol = _default_tol(a.detach().cpu().numpy().dtype) if tol is None else tol
     return _project_exact_torch(a, G, h, low, high, tol)
 
 
