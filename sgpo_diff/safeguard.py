@@ -528,6 +528,9 @@ def _solve(a, G, h, low, high, tol, sets: _ActiveSets):
         nu[:, K + m * has_high : n] = np.maximum(low - a, 0)
     Gx = np.einsum("bkm,bm->bk", G, action)
     todo = np.flatnonzero(~(Gx <= h).all(axis=1))  # the rollout's usual case: clip(a) meets every row exactly
+    if todo.size == 0:
+        lam_rows, lam_box = _split_multipliers(2 * nu, K, m, has_low, has_high)
+        return action, kstar, support, lam_rows, lam_box
     Gn, hn, norms = _unit_rows(G[todo], h[todo])
     lo_t, hi_t = (None if v is None else v[todo] for v in (low, high))
     s = _instance_scale(a[todo], hn, norms, lo_t, hi_t)
@@ -583,11 +586,14 @@ def _project_exact_torch(a, G, h, low, high, tol) -> ProjectionResult:
     big = A.detach().abs().amax(dim=-1, keepdim=True).clamp_min(torch.finfo(torch.float64).tiny)
     norms = torch.linalg.vector_norm(A / big, dim=-1) * big[..., 0]  # overflow-safe row norms
     scale = torch.where(norms > 0, norms, torch.ones_like(norms))
-    An, bn = A / scale[..., None], b / scale
+    n = sets.n  # a zero row n stands in for the padded slots (and for every slot when there is no constraint)
+    An = torch.cat([A / scale[..., None], A.new_zeros(B, 1, m)], dim=1)
+    bn = torch.cat([b / scale, b.new_zeros(B, 1)], dim=1)
+    scale = torch.cat([scale, scale.new_ones(B, 1)], dim=1)
     sup = torch.from_numpy(support).to(a.device)  # (B, m), padded with n..n+m-1
-    real = sup < sets.n
+    real = sup < n
     mask = real.to(torch.float64)
-    idx = torch.where(real, sup, torch.zeros_like(sup))
+    idx = torch.where(real, sup, torch.full_like(sup, n))
     AS = torch.gather(An, 1, idx[..., None].expand(B, m, m)) * mask[..., None]  # active unit normals (rows)
     bS = torch.gather(bn, 1, idx) * mask
     # x = a - A_S^T nu  with  (A_S A_S^T) nu = A_S a - b_S;  padded slots solve nu = 0
@@ -602,8 +608,8 @@ def _project_exact_torch(a, G, h, low, high, tol) -> ProjectionResult:
         if lo is not None:
             action = torch.where((sup[:, :, None] == K + m * has_high + face).any(dim=1), lo, action)
         action = torch.clamp(action, lo, hi)
-    lam_full = torch.zeros(B, sets.n, dtype=torch.float64, device=a.device)
-    lam_full = lam_full.scatter_add(1, idx, 2 * nu / torch.gather(scale, 1, idx))
+    lam_full = torch.zeros(B, n + 1, dtype=torch.float64, device=a.device)
+    lam_full = lam_full.scatter_add(1, idx, 2 * nu / torch.gather(scale, 1, idx))[:, :n]
     lam_rows, lam_box = _split_multipliers(lam_full, K, m, has_low, has_high)
     cast = lambda t: t.to(a.dtype)  # noqa: E731
     return ProjectionResult(cast(action), cast(lam_rows), cast(lam_box), torch.from_numpy(kstar).to(a.device))
@@ -710,6 +716,8 @@ def _project_cvxpylayers(a, G, h, low, high, solver_args) -> ProjectionResult:
     args = {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iters": 100_000}
     args.update(solver_args or {})
     (y,) = _layer(m, K, has_low, has_high)(*params, solver_args=args)
+    if has_low or has_high:
+        y = torch.clamp(y, lo_s, hi_s)  # the conic solver meets the box only to its tolerance
 
     yn = y.detach().cpu().numpy()
     A, b = _constraints(host(G_kept), host(h_kept), lon, hin)
