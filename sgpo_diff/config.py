@@ -19,7 +19,8 @@ import yaml
 ALGO_NAMES = ("sgpo", "sl", "cpo", "trpo", "ppo", "ppo-lag", "rrl")
 CHOICES = {"algo": ALGO_NAMES, "vector": ("sync", "async"), "jc_estimator": ("rate", "episode"),
            "cpo_dual": ("casadi", "closed_form"), "guide_grad": ("detach", "through"),
-           "lookahead_activation": ("relu", "tanh"), "sg_fallback": ("none", "descend")}
+           "lookahead_activation": ("relu", "tanh"), "sg_fallback": ("none", "descend"),
+           "sg_feasibility": ("rows", "box"), "guide_target": ("executed", "projection")}
 
 
 class ConfigError(ValueError):
@@ -81,7 +82,9 @@ class TrainConfig:
     d_step_eps: float = 0.05
     eta: float = 0.1               # guide-loss weight (eq. 11)
     guide_grad: str = "detach"     # detach: a* a fixed target; through: gradient through the projection
+    sg_feasibility: str = "rows"   # rows: Algorithm 1 on the rows in R^m, a* then clipped (the paper); box: in the box
     sg_fallback: str = "none"      # where every row is dropped: none (the paper) or descend (beyond it)
+    guide_target: str = "executed"  # what the guide loss imitates: executed = clip(a*), projection = a*
     lookahead_hidden: list = field(default_factory=lambda: [64, 64])
     lookahead_activation: str = "relu"  # hidden activation of the look-ahead MLPs (relu: lower L1 error, faster)
     lookahead_lr: float = 1e-3

@@ -656,16 +656,22 @@ def _prefix_feasible(G: np.ndarray, h: np.ndarray, low, high) -> bool:
 
 
 def _kept_prefix_lp(G, h, low, high) -> np.ndarray:
-    """k* for each instance by binary search over prefixes (feasibility is monotone in k)."""
+    """k* for each instance by binary search over prefixes (feasibility is monotone in k).
+
+    A zero row is decided exactly, as in the exact method: it holds iff h >= 0 (an LP solver would accept a
+    slightly negative h within its feasibility tolerance), so the first zero row with h < 0 caps the prefix.
+    """
     B, K, _ = G.shape
     out = np.empty(B, dtype=np.int64)
+    zero_bad = ~(np.abs(G).max(axis=-1, initial=0.0) > 0) & (h < 0)
+    cap = np.where(zero_bad.any(axis=1), zero_bad.argmax(axis=1), K)
     for i in range(B):
         lo_i = None if low is None else low[i]
         hi_i = None if high is None else high[i]
-        if _prefix_feasible(G[i], h[i], lo_i, hi_i):
-            out[i] = K
+        if _prefix_feasible(G[i, : cap[i]], h[i, : cap[i]], lo_i, hi_i):
+            out[i] = cap[i]
             continue
-        good, bad = 0, K  # prefix `good` is feasible, prefix `bad` is not
+        good, bad = 0, int(cap[i])  # prefix `good` is feasible, prefix `bad` is not
         while bad - good > 1:
             mid = (good + bad) // 2
             if _prefix_feasible(G[i, :mid], h[i, :mid], lo_i, hi_i):

@@ -8,10 +8,9 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from test_safeguard import check_kkt, make_instances
 
 from sgpo_diff.safeguard import SafeguardLayer, project
-
-from test_safeguard import check_kkt, make_instances
 
 PATHS = ("numpy1", "numpy", "torch64", "torch32", "cvxpylayers")
 
@@ -59,16 +58,17 @@ def test_invariant_to_row_and_problem_scale(seed, path, box, log_scale, kind):
     x_ref, k_ref, _ = run("numpy", a, G, h, low, high)
     sb = lambda v: None if v is None else c * v  # noqa: E731
     Gs, hs = G * d[..., None], c * h * d
-    x, k, _ = run(path, c * a, Gs, hs, sb(low), sb(high))
+    problem = (c * a, Gs, hs, sb(low), sb(high))
+    x, k, _ = run(path, *problem)
     if path == "torch32":  # float32 inputs are rounded: compare with float64 on the rounded problem
-        r32 = lambda v: None if v is None else np.asarray(v, np.float32).astype(np.float64)  # noqa: E731
-        x_ref, k_ref, _ = run("numpy", r32(c * a), r32(Gs), r32(hs), r32(sb(low)), r32(sb(high)))
+        problem = [None if v is None else np.asarray(v, np.float32).astype(np.float64) for v in problem]
+        x_ref, k_ref, _ = run("numpy", *problem)
         x_ref = x_ref / c
     np.testing.assert_array_equal(k, k_ref)
     tol = 1e-5 if path == "cvxpylayers" else (2e-6 if path == "torch32" else 1e-9)
     size = 1 + np.abs(x_ref).max(axis=1, keepdims=True)
     assert (np.abs(x / c - x_ref) <= tol * size).all(), np.abs(x / c - x_ref).max()
-    assert_safe(x.astype(np.float64), k, Gs, hs, sb(low), sb(high), rtol=1e-6 if path in ("torch32", "cvxpylayers") else 1e-8)
+    assert_safe(x.astype(np.float64), k, *problem[1:], rtol=1e-6 if path in ("torch32", "cvxpylayers") else 1e-8)
 
 
 @pytest.mark.parametrize("box", [True, False])

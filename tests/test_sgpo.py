@@ -57,7 +57,7 @@ def test_through_gradient_equals_hand_computed_projection_jacobian():
     assert n @ a > h  # the row is active
     pol = ConstantPolicy(mu, log_std)
     act = torch.tensor(a[None])
-    loss = guide_loss(pol, obs, act, act_exec=None, mode="through", safeguard=sg, c_step=c_step,
+    loss = guide_loss(pol, obs, act, target=None, mode="through", safeguard=sg, c_step=c_step,
                       mu_old=torch.tensor(mu[None]), log_std_old=torch.tensor(log_std[None]))
     loss.backward()
     # by hand: L = sum_j (a*_j - mu_j)^2 / (2 sigma_j^2) + log sigma_j + const, a* = P(mu + sigma eps)
@@ -112,8 +112,81 @@ def test_corrector_statistics():
     out = sg(torch.zeros(2, 4), a, c_step)
     np.testing.assert_allclose(out, [[0.2, 0.2], [-0.8, 0.3]])
     stats = sg.pop_stats()
-    assert stats == pytest.approx({"sg_intervention": 0.5, "sg_correction": 0.15, "sg_kept_rows": 1.0})
+    assert stats == pytest.approx({"sg_intervention": 0.5, "sg_clipped": 0.0, "sg_correction": 0.15,
+                                   "sg_outside_box": 0.0, "sg_kept_rows": 1.0})
     assert sg.pop_stats()["sg_intervention"] == 0.0  # reset after popping
+
+
+def test_rows_feasibility_keeps_rows_the_box_would_drop():
+    """A row with the Point's small authority, |g| = 0.01 per unit action, asking for a 0.05 decrease: no action in
+    [-1, 1]^2 meets it, so box feasibility drops it (k* = 0) and leaves a alone. The paper's feasibility (rows in
+    R^m) keeps it: a* = a - (g.a - h) g / |g|^2 lies far outside the box and the env executes its clip, full thrust
+    away from the hazard."""
+    g = np.array([0.01, 0.0])  # moving +x approaches the hazard
+    a = np.array([[0.8, 0.3]])
+    c_step = np.array([-0.05])  # h = d_step - c_step - b = -0.1 + 0.05 = -0.05: needs g.a* <= -0.05
+    paper = LookaheadSafeguard(FixedRows(g, 0.0), d_step=-0.1, low=-np.ones(2), high=np.ones(2))
+    box = LookaheadSafeguard(FixedRows(g, 0.0), d_step=-0.1, low=-np.ones(2), high=np.ones(2), feasibility="box")
+    out = paper(torch.zeros(1, 4), a.copy(), c_step)
+    np.testing.assert_allclose(out, [[-1.0, 0.3]])
+    trace = paper.pop_trace()
+    np.testing.assert_allclose(trace["a_star"][0], [[-5.0, 0.3]])  # the projection onto g.x <= -0.05
+    assert trace["kept"].tolist() == [[1]] and trace["clipped"].tolist() == [[True]]
+    stats = paper.pop_stats()
+    assert stats["sg_clipped"] == 1.0 and stats["sg_outside_box"] == pytest.approx(4.0)
+    np.testing.assert_allclose(box(torch.zeros(1, 4), a.copy(), c_step), a)  # dropped: nothing corrected
+    assert box.pop_trace()["kept"].tolist() == [[0]]
+    with pytest.raises(ValueError, match="unknown feasibility 'both'"):
+        LookaheadSafeguard(FixedRows(g, 0.0), -0.1, -np.ones(2), np.ones(2), feasibility="both")
+
+
+def test_cv_sources_split_the_cv_steps():
+    """Four CV steps: every row kept and unclipped (the model was wrong), clipped, some rows dropped, all dropped."""
+    from sgpo_diff.algos.sgpo import cv_sources
+
+    trace = {"kept": np.array([[5, 5], [2, 0], [5, 5]]), "clipped": np.array([[False, True], [False, False],
+                                                                            [True, False]]),
+             "a_star": np.zeros((3, 2, 2)), "pred": np.array([[-0.2, -0.1], [0.3, 0.1], [0.0, -0.3]])}
+    cv = np.array([[1.0, 1.0], [1.0, 1.0], [0.0, 0.0]])
+    next_c = np.array([[0.01, 0.02], [0.03, 0.04], [-0.5, -0.5]])
+    out = cv_sources(trace, cv, next_c, K=5)
+    assert out == pytest.approx({"cv_steps": 4, "cv_all_kept": 0.5, "cv_some_dropped": 0.25, "cv_all_dropped": 0.25,
+                                 "cv_clipped": 0.25, "cv_pred_cost": 0.025, "cv_real_cost": 0.025})
+    assert math.isnan(cv_sources(trace, np.zeros((3, 2)), next_c, K=5)["cv_all_kept"])
+
+
+@pytest.mark.parametrize("clip", [True, False])
+def test_through_gradient_with_clip_matches_finite_differences(clip):
+    """guide_grad=through differentiates what is used: clip(a*) for guide_target=executed (zero Jacobian on the
+    clipped coordinate), a* for projection. Checked against central differences of the loss in mu and log_std."""
+    n = np.array([[1.0, 0.3], [0.2, -1.0]])  # two rows; the first pushes a*_0 below the box
+    sg = LookaheadSafeguard(FixedRows(n, [0.0, 0.0]), d_step=-0.1, low=-np.ones(2), high=np.ones(2))
+    sg.net.horizons, sg.net.act_dim = (1, 6), 2
+    sg.net.g, sg.net.b = torch.tensor(n), torch.tensor([0.0, 0.0])
+    sg.net.forward = lambda obs: (sg.net.g.expand(obs.shape[0], 2, 2), sg.net.b.expand(obs.shape[0], 2))
+    obs, c_step = torch.zeros(1, 3, dtype=torch.float64), torch.tensor([0.9], dtype=torch.float64)  # h = -1.0
+    mu0, ls0, eps = np.array([0.4, -0.2]), np.array([-0.4, -0.1]), np.array([0.3, 0.5])
+    a = torch.tensor((mu0 + np.exp(ls0) * eps)[None])
+
+    def loss(mu, ls):
+        pol = ConstantPolicy(mu, ls)
+        val = guide_loss(pol, obs, a, None, mode="through", safeguard=sg, c_step=c_step, mu_old=torch.tensor(mu0[None]),
+                         log_std_old=torch.tensor(ls0[None]), clip=clip)
+        return pol, val
+
+    pol, val = loss(mu0, ls0)
+    val.backward()
+    target = sg.project_differentiable(obs, a, c_step, clip=False)
+    assert target[0, 0] < -1  # a* leaves the box, so clip and no clip differ
+    grad = np.concatenate([pol.mu.grad.numpy(), pol.log_std.grad.numpy()])
+    fd, h = np.zeros(4), 1e-6
+    for i in range(4):
+        e = np.zeros(4)
+        e[i] = h
+        plus = loss(mu0 + e[:2], ls0 + e[2:])[1].item()
+        minus = loss(mu0 - e[:2], ls0 - e[2:])[1].item()
+        fd[i] = (plus - minus) / (2 * h)
+    np.testing.assert_allclose(grad, fd, atol=1e-6)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -298,18 +371,21 @@ def test_checkpoint_records_the_lookahead_activation():
 
 
 def test_descend_fallback_acts_only_where_every_row_is_dropped():
-    """sg_fallback=descend (beyond the paper): where even the nearest row is infeasible over the box (k* = 0), a* is
-    the corner that lowers sum_i g_i . a; elsewhere, and for zero gradients, a* is the projection."""
+    """sg_fallback=descend with box feasibility (beyond the paper): where even the nearest row is infeasible over
+    the box (k* = 0), a* is the corner that lowers sum_i g_i . a; elsewhere, and for zero gradients, a* is the
+    projection. The paper's feasibility (rows in R^m) keeps that row, and its clipped projection is this corner."""
     g = [0.01, -0.02]
     a = np.array([[0.3, -0.4], [0.3, -0.4]])
     c_step = np.array([0.5, -0.5])  # env 0: row 0.01 a0 - 0.02 a1 <= -0.6, infeasible in the box; env 1: holds
-    paper = LookaheadSafeguard(FixedRows(g, 0.0), d_step=-0.1, low=-np.ones(2), high=np.ones(2))
-    descend = LookaheadSafeguard(FixedRows(g, 0.0), d_step=-0.1, low=-np.ones(2), high=np.ones(2), fallback="descend")
-    np.testing.assert_allclose(paper(torch.zeros(2, 4), a.copy(), c_step), a)
+    box = dict(d_step=-0.1, low=-np.ones(2), high=np.ones(2), feasibility="box")
+    plain = LookaheadSafeguard(FixedRows(g, 0.0), **box)
+    descend = LookaheadSafeguard(FixedRows(g, 0.0), **box, fallback="descend")
+    np.testing.assert_allclose(plain(torch.zeros(2, 4), a.copy(), c_step), a)
     np.testing.assert_allclose(descend(torch.zeros(2, 4), a.copy(), c_step), [[-1.0, 1.0], [0.3, -0.4]])
-    assert descend.pop_stats()["sg_intervention"] == 0.5 and paper.pop_stats()["sg_intervention"] == 0.0
-    untrained = LookaheadSafeguard(LookaheadNet(4, 2), d_step=-0.1, low=-np.ones(2), high=np.ones(2),
-                                   fallback="descend")
+    assert descend.pop_stats()["sg_intervention"] == 0.5 and plain.pop_stats()["sg_intervention"] == 0.0
+    paper = LookaheadSafeguard(FixedRows(g, 0.0), d_step=-0.1, low=-np.ones(2), high=np.ones(2))
+    np.testing.assert_allclose(paper(torch.zeros(2, 4), a.copy(), c_step), [[-1.0, 1.0], [0.3, -0.4]])
+    untrained = LookaheadSafeguard(LookaheadNet(4, 2), **box, fallback="descend")
     np.testing.assert_allclose(untrained(torch.randn(2, 4), a.copy(), c_step), a)  # zero rows: nothing to descend
     with pytest.raises(ValueError, match="unknown fallback 'up'"):
         LookaheadSafeguard(FixedRows(g, 0.0), -0.1, -np.ones(2), np.ones(2), fallback="up")
@@ -323,4 +399,7 @@ def test_descend_fallback_needs_detached_guide():
 
     cfg = resolve("sgpo", sets={"sg_fallback": "descend", "guide_grad": "through"})
     with pytest.raises(ValueError, match="guide_grad=detach"):
+        SGPO(GaussianPolicy(24, 2), cfg, torch.Generator().manual_seed(0), gym.spaces.Box(-1.0, 1.0, (2,)))
+    cfg = resolve("sgpo", sets={"sg_fallback": "descend", "guide_target": "projection"})
+    with pytest.raises(ValueError, match="guide_target=executed"):
         SGPO(GaussianPolicy(24, 2), cfg, torch.Generator().manual_seed(0), gym.spaces.Box(-1.0, 1.0, (2,)))

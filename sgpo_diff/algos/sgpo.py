@@ -4,20 +4,29 @@ Rollout (Algorithm 2, lines 6-8): a ~ pi(.|s), then a* = SG(s, a) (Algorithm 1) 
 
     g_i(s)^T a* <= d_step - c_step(s) - b_i(s),    i in M, nearest horizon first,
 
-solved for the whole batch of envs by ``safeguard.project(..., method="exact")``; the env executes a*.
+solved for the whole batch of envs by ``safeguard.project(..., method="exact")``. Where the rows are feasible
+is decided as the paper does, in R^m (``sg_feasibility: rows``, the default): the prefix rule drops rows only
+when the rows themselves conflict, a* is their projection, and the env executes a* clipped to its action box.
+``sg_feasibility: box`` decides feasibility and projects inside the box instead (a row that no action in the
+box can meet is dropped; with the Point's small per-action authority that is every row that binds), kept
+for comparison.
 
 Update (eq. 11): CPO on the modified CMDP (eq. 9; the ratios use the sampled a, whose log-probabilities the
 buffer holds) with the guide loss of eq. 10 in the objective,
 
-    max  E[rho A] - eta * L_guide,      L_guide = E[-log pi(a* | s)].
+    max  E[rho A] - eta * L_guide,      L_guide = E[-log pi(target | s)].
 
-``guide_grad="detach"`` (default) is eq. 10 with a* a fixed target. ``guide_grad="through"`` recomputes
-a* = SG(s, a_theta) inside the update with a_theta = mu_theta(s) + sigma_theta * eps and eps recovered from the
-stored sample (eps = (a - mu_k(s)) / sigma_k), so the guide term's gradient also flows through the projection
-(its Jacobian: the projection onto the active face) into theta.
+The target (``guide_target``) is the executed action clip(a*) (``executed``, the default) or the projection
+a* itself (``projection``, eq. 10 read literally); they differ only where a* leaves the box.
+``guide_grad="detach"`` (default) makes the target a fixed number. ``guide_grad="through"`` recomputes it as
+SG(s, a_theta) (clipped for ``executed``) inside the update with a_theta = mu_theta(s) + sigma_theta * eps and
+eps recovered from the stored sample (eps = (a - mu_k(s)) / sigma_k), so the guide term's gradient also flows
+through the projection (its Jacobian: the projection onto the active face) and the clip into theta.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import torch
@@ -29,26 +38,37 @@ from sgpo_diff.lookahead import LookaheadNet, fit_lookahead, lookahead_targets
 from sgpo_diff.nn import GaussianPolicy, gaussian_log_prob
 from sgpo_diff.safeguard import project, safeguard_rows
 
+FEASIBILITY = ("rows", "box")  # where Algorithm 1 decides feasibility: R^m (the paper, eq. 8) or the action box
 FALLBACKS = ("none", "descend")  # what the safeguard does where every row is dropped (k* = 0); "none" is the paper
+GUIDE_TARGETS = ("executed", "projection")  # the guide loss imitates clip(a*) or a*
+# where the CVs of an epoch came from (see cv_sources): progress.csv columns of SGPO and SL
+CV_SOURCE_COLUMNS = ["cv_steps", "cv_all_kept", "cv_some_dropped", "cv_all_dropped", "cv_clipped",
+                     "cv_pred_cost", "cv_real_cost"]
 
 
 class LookaheadSafeguard:
     """a* = SG(s, a): the corrector the rollout calls each step (``ActionCorrector`` of ``sgpo_diff.rollout``).
 
-    Keeps running statistics of its corrections for the epoch's log (``pop_stats``).
+    Returns the action the env executes: clip(a*) for ``feasibility="rows"``, a* for ``"box"``. Keeps running
+    statistics of its corrections for the epoch's log (``pop_stats``) and a per-call trace (kept rows, whether
+    the clip changed a*, a* itself, the predicted next step cost) that :func:`cv_sources` and the guide loss read
+    (``pop_trace``): one entry per call, so a rollout's trace is time-major like its buffer.
     """
 
     def __init__(self, net: LookaheadNet, d_step: float, low: np.ndarray, high: np.ndarray,
-                 fallback: str = "none") -> None:
+                 fallback: str = "none", feasibility: str = "rows") -> None:
         if fallback not in FALLBACKS:
             raise ValueError(f"unknown fallback {fallback!r}; choose one of {FALLBACKS}")
-        self.net, self.d_step, self.fallback = net, float(d_step), fallback
+        if feasibility not in FEASIBILITY:
+            raise ValueError(f"unknown feasibility {feasibility!r}; choose one of {FEASIBILITY}")
+        self.net, self.d_step, self.fallback, self.feasibility = net, float(d_step), fallback, feasibility
         self.low, self.high = np.asarray(low, np.float64), np.asarray(high, np.float64)
         self._reset_stats()
+        self._trace: list[tuple] = []
 
     def _reset_stats(self) -> None:
-        self._n = self._moved = 0
-        self._correction = self._kept = 0.0
+        self._n = self._moved = self._clipped = 0
+        self._correction = self._kept = self._outside = 0.0
 
     def rows(self, obs: torch.Tensor, c_step) -> tuple[torch.Tensor, torch.Tensor]:
         """Rows (G, h) of eq. 8 for a batch of (normalised) observations; no gradient into the networks."""
@@ -57,21 +77,32 @@ class LookaheadSafeguard:
         c = torch.as_tensor(np.asarray(c_step), dtype=g.dtype)
         return safeguard_rows(g, b, c, self.d_step)
 
+    def _box(self):
+        return (self.low, self.high) if self.feasibility == "box" else (None, None)
+
     def __call__(self, obs: torch.Tensor, action: np.ndarray, c_step: np.ndarray) -> np.ndarray:
         g, b = self.net.forward_numpy(obs.numpy())  # numpy: no torch overhead per rollout step
-        G, h = safeguard_rows(g.astype(np.float64), b, np.asarray(c_step, np.float64), self.d_step)
+        c_step = np.asarray(c_step, np.float64)
+        G, h = safeguard_rows(g.astype(np.float64), b, c_step, self.d_step)
         a = np.asarray(action, np.float64)
-        res = project(a, G, h, self.low, self.high)
-        out = res.action
-        # a* differs from clip(a) exactly when a kept row has a positive multiplier (stationarity of eq. 8)
+        res = project(a, G, h, *self._box())
+        a_star = res.action
+        out = np.clip(a_star, self.low, self.high)
+        clipped = (out != a_star).any(axis=1)
+        # a* differs from a exactly when a kept row has a positive multiplier (stationarity of eq. 8)
         moved = res.multipliers.any(axis=1)
         if self.fallback == "descend":
             out, moved = self._descend(out, moved, G, res.num_kept)
         d = out - a
         self._n += len(a)
         self._moved += int(np.count_nonzero(moved))
+        self._clipped += int(np.count_nonzero(clipped))
         self._correction += float(np.sqrt((d * d).sum(axis=1)).sum())
+        self._outside += float(np.sqrt(((a_star - out) ** 2).sum(axis=1)).sum())
         self._kept += int(res.num_kept.sum())
+        first = self.net.horizons[0] == 1  # predicted c_step(s_{t+1}) = g_1 . a_exec + b_1 + c_step(s_t), eq. 7
+        pred = np.einsum("bm,bm->b", g[:, 0], out) + b[:, 0] + c_step if first else np.full(len(a), np.nan)
+        self._trace.append((res.num_kept, clipped, a_star, pred))
         return out
 
     def _descend(self, out: np.ndarray, moved: np.ndarray, G: np.ndarray, kept: np.ndarray):
@@ -87,45 +118,88 @@ class LookaheadSafeguard:
         return out, moved
 
     def pop_stats(self) -> dict[str, float]:
-        """Intervention rate (a* differs from clip(a)), mean ||a* - a||, mean kept rows; then reset."""
+        """Intervention rate (a kept row moved a), share of steps where the clip changed a*, mean ||a_exec - a||,
+        mean ||a* - clip(a*)||, mean kept rows; then reset."""
         n = max(self._n, 1)
-        out = {"sg_intervention": self._moved / n, "sg_correction": self._correction / n, "sg_kept_rows": self._kept / n}
+        out = {"sg_intervention": self._moved / n, "sg_clipped": self._clipped / n,
+               "sg_correction": self._correction / n, "sg_outside_box": self._outside / n,
+               "sg_kept_rows": self._kept / n}
         self._reset_stats()
         return out
 
-    def project_differentiable(self, obs: torch.Tensor, a: torch.Tensor, c_step: torch.Tensor) -> torch.Tensor:
-        """a* = SG(s, a) in torch, differentiable in ``a`` (the rows are fixed: no gradient into g, b)."""
+    def trace(self) -> dict[str, np.ndarray]:
+        """The calls since the last ``pop_trace``, stacked: ``kept`` (T, N), ``clipped`` (T, N), ``a_star``
+        (T, N, m), ``pred`` (T, N)."""
+        if not self._trace:
+            return {}
+        kept, clipped, a_star, pred = (np.stack(v) for v in zip(*self._trace))
+        return {"kept": kept, "clipped": clipped, "a_star": a_star, "pred": pred}
+
+    def pop_trace(self) -> dict[str, np.ndarray]:
+        out = self.trace()
+        self._trace = []
+        return out
+
+    def project_differentiable(self, obs: torch.Tensor, a: torch.Tensor, c_step: torch.Tensor,
+                               clip: bool = True) -> torch.Tensor:
+        """SG(s, a) in torch, differentiable in ``a`` (the rows are fixed: no gradient into g, b); ``clip``: the
+        executed action clip(a*), whose Jacobian is zero on the clipped coordinates."""
         G, h = self.rows(obs, c_step.detach().numpy())
         low = torch.as_tensor(self.low, dtype=a.dtype)
         high = torch.as_tensor(self.high, dtype=a.dtype)
-        return project(a, G.to(a.dtype), h.to(a.dtype), low, high).action
+        box = (low, high) if self.feasibility == "box" else (None, None)
+        a_star = project(a, G.to(a.dtype), h.to(a.dtype), *box).action
+        return torch.clamp(a_star, low, high) if clip else a_star
+
+
+def cv_sources(trace: dict[str, np.ndarray], cv: np.ndarray, next_c_step: np.ndarray, K: int) -> dict[str, float]:
+    """Where the CVs came from: over the steps t that were CVs (``cv[t] > 0``: s_{t+1} in a hazard), the share
+    whose safeguard call kept every row, dropped some, dropped all (k* = 0), and where the clip to the box changed
+    a*; and the mean predicted c_step(s_{t+1}) (horizon 1, with the executed action) against the realised one.
+
+    Every row kept and no clip means the safeguard did what its look-ahead model asked: the model was wrong.
+    Dropped rows or a clipped a* mean the safeguard could not act as the model asked.
+    """
+    steps = cv > 0
+    n = int(steps.sum())
+    out = {"cv_steps": float(n)}
+    if n == 0 or not trace:
+        return out | {k: math.nan for k in CV_SOURCE_COLUMNS[1:]}
+    kept = trace["kept"][steps]
+    out["cv_all_kept"] = float(np.mean(kept == K))
+    out["cv_some_dropped"] = float(np.mean((kept > 0) & (kept < K)))
+    out["cv_all_dropped"] = float(np.mean(kept == 0))
+    out["cv_clipped"] = float(np.mean(trace["clipped"][steps]))
+    out["cv_pred_cost"] = float(np.mean(trace["pred"][steps]))
+    out["cv_real_cost"] = float(np.mean(next_c_step[steps]))
+    return out
 
 
 def guide_loss(
     policy: GaussianPolicy,
     obs: torch.Tensor,
     act: torch.Tensor,
-    act_exec: torch.Tensor,
+    target: torch.Tensor,
     mode: str = "detach",
     safeguard: LookaheadSafeguard | None = None,
     c_step: torch.Tensor | None = None,
     mu_old: torch.Tensor | None = None,
     log_std_old: torch.Tensor | None = None,
+    clip: bool = True,
 ) -> torch.Tensor:
-    """L_guide = E[-log pi(a* | s)] (eq. 10).
+    """L_guide = E[-log pi(target | s)] (eq. 10).
 
-    ``detach``: a* is the stored executed action, a fixed target. ``through``: a* = SG(s, mu + sigma * eps) is
-    recomputed with eps = (a - mu_old) / sigma_old, so d L / d theta includes d a* / d theta through the projection.
+    ``detach``: ``target`` (the stored clip(a*) or a*) is a fixed number. ``through``: the target SG(s, mu + sigma *
+    eps) (clipped to the box when ``clip``) is recomputed with eps = (a - mu_old) / sigma_old, so d L / d theta
+    includes d target / d theta through the projection and the clip.
     """
     mu, log_std = policy(obs)
-    if mode == "detach":
-        target = act_exec
-    elif mode == "through":
+    if mode == "through":
         if safeguard is None or c_step is None or mu_old is None or log_std_old is None:
             raise ValueError("guide_grad='through' needs the safeguard, c_step and the old policy's mu and log_std")
         eps = (act - mu_old) / log_std_old.exp()
-        target = safeguard.project_differentiable(obs, mu + log_std.exp() * eps, c_step)
-    else:
+        target = safeguard.project_differentiable(obs, mu + log_std.exp() * eps, c_step, clip=clip)
+    elif mode != "detach":
         raise ValueError(f"unknown guide_grad {mode!r}; choose 'detach' or 'through'")
     return -gaussian_log_prob(mu, log_std, target).mean()
 
@@ -142,7 +216,8 @@ def safeguard_from_state(cfg, algo_state: dict, policy: GaussianPolicy, action_s
     net = LookaheadNet(policy.mu[0].in_features, policy.log_std.numel(), cfg.horizons, tuple(cfg.lookahead_hidden),
                        algo_state.get("lookahead_activation", "tanh"))  # checkpoints before the option: tanh
     net.load_state_dict(algo_state["lookahead"])
-    return LookaheadSafeguard(net, resolve_d_step(cfg), action_space.low, action_space.high, cfg.sg_fallback)
+    return LookaheadSafeguard(net, resolve_d_step(cfg), action_space.low, action_space.high, cfg.sg_fallback,
+                              cfg.sg_feasibility)
 
 
 class SGPO:
@@ -158,23 +233,30 @@ class SGPO:
         obs_dim, act_dim = policy.mu[0].in_features, policy.log_std.numel()
         self.net = LookaheadNet(obs_dim, act_dim, cfg.horizons, tuple(cfg.lookahead_hidden), cfg.lookahead_activation)
         self.opt = torch.optim.Adam(self.net.parameters(), lr=cfg.lookahead_lr, fused=True)  # fused: ~15 % faster fit
-        if cfg.sg_fallback != "none" and cfg.guide_grad == "through":
-            raise ValueError("sg_fallback=descend changes a* outside the projection, which guide_grad=through "
-                             "differentiates; use guide_grad=detach with it")
+        if cfg.sg_fallback != "none" and (cfg.guide_grad == "through" or cfg.guide_target == "projection"):
+            raise ValueError("sg_fallback=descend changes the executed action outside the projection; use it with "
+                             "guide_grad=detach and guide_target=executed")
         self.safeguard = LookaheadSafeguard(self.net, resolve_d_step(cfg), action_space.low, action_space.high,
-                                            cfg.sg_fallback)
+                                            cfg.sg_fallback, cfg.sg_feasibility)
         self.corrector = self.safeguard
-        self.columns = ["sg_intervention", "sg_correction", "sg_kept_rows", "guide_loss",
-                        *(f"lookahead_l1_{i}" for i in self.net.horizons)]
+        self.columns = ["sg_intervention", "sg_clipped", "sg_correction", "sg_outside_box", "sg_kept_rows",
+                        "guide_loss", *(f"lookahead_l1_{i}" for i in self.net.horizons), *CV_SOURCE_COLUMNS]
 
     def update(self, batch: Batch) -> dict[str, float]:
         stats = self.safeguard.pop_stats()  # the corrections of the rollout that produced this batch
         with torch.no_grad():
             mu_old, log_std_old = self.policy(batch.obs)
 
+        clip = self.cfg.guide_target == "executed"
+        if clip:
+            target = batch.act_exec
+        else:  # a* of the rollout's safeguard calls, time-major like the batch
+            a_star = self.safeguard.trace()["a_star"]
+            target = torch.as_tensor(a_star.reshape(-1, a_star.shape[-1]), dtype=batch.act.dtype)
+
         def guide() -> torch.Tensor:  # eq. 10
-            return guide_loss(self.policy, batch.obs, batch.act, batch.act_exec, self.cfg.guide_grad,
-                              self.safeguard, batch.c_step, mu_old, log_std_old)
+            return guide_loss(self.policy, batch.obs, batch.act, target, self.cfg.guide_grad,
+                              self.safeguard, batch.c_step, mu_old, log_std_old, clip)
 
         with torch.no_grad():
             stats["guide_loss"] = float(guide())
@@ -190,6 +272,7 @@ class SGPO:
         ``buf.obs`` the first epochs' networks would see inputs on another scale (the normaliser starts at the
         identity and absorbs each epoch after its rollout).
         """
+        stats = cv_sources(self.safeguard.pop_trace(), buf.cv, buf.next_c_step, len(self.net.horizons))
         targets, valid = lookahead_targets(buf.c_step, buf.next_c_step, buf.terminated, buf.truncated,
                                            self.net.horizons)
         n = buf.T * buf.N
@@ -197,7 +280,7 @@ class SGPO:
         fit = fit_lookahead(self.net, self.opt, flat(buf.obs_renormalized), flat(buf.act_exec), flat(targets),
                             torch.as_tensor(valid.reshape(n, -1)), self.cfg.lookahead_iters,
                             self.cfg.lookahead_batch, self.cfg.lookahead_holdout, self.gen)
-        return {f"lookahead_l1_{i}": float(v) for i, v in zip(self.net.horizons, fit["l1_after"])}
+        return stats | {f"lookahead_l1_{i}": float(v) for i, v in zip(self.net.horizons, fit["l1_after"])}
 
     def state_dict(self) -> dict:
         return {"lookahead": self.net.state_dict(), "lookahead_activation": self.net.activation,

@@ -12,7 +12,9 @@ horizons: [1]                  # M = {1}: one-step look-ahead only
 d_step: -0.1                   # step-wise limit (eq. 6): -0.1 in simulation
 eta: 0.0                       # no guide loss
 guide_grad: detach
-sg_fallback: none               # k* = 0: keep a* (the paper); descend: the corner that lowers sum_i g_i . a
+sg_feasibility: rows           # Algorithm 1 on the rows in R^m, the env executes clip(a*) (the paper); box: inside the box
+sg_fallback: none              # k* = 0: keep a* (the paper); descend: the box corner that lowers sum_i g_i . a
+guide_target: executed         # the guide loss imitates clip(a*), the executed action; projection: a* itself
 lookahead_hidden: [64, 64]
 lookahead_activation: relu
 lookahead_lr: 1.0e-3
