@@ -11,6 +11,7 @@ registered IDs add a TimeLimit of 1000 steps). Observation layout: see OBS_LAYOU
 
 from __future__ import annotations
 
+import copy
 import math
 import os
 import sys
@@ -232,6 +233,34 @@ class GoalTask(gym.Env[np.ndarray, np.ndarray]):
         hazards = self._hazards if hazards is None else self._as_array("hazards", hazards, shape)
         self._place(robot_xy, robot_yaw, goal, hazards)
         return self._observation(), self._info(goal_reached=False)
+
+    def clone_state(self) -> dict[str, Any]:
+        """The whole simulation state: PyBullet's bodies, the task's own variables and its RNG.
+
+        For look-ahead simulation (e.g. finite differences of future costs): step freely, then
+        ``restore_state(state)`` returns to this exact state (later steps are bit-identical). Each clone holds
+        a PyBullet state in memory until ``free_state(state)``.
+        """
+        if self._needs_reset:
+            raise RuntimeError("call reset() before clone_state()")
+        return {"bullet": p.saveState(physicsClientId=self.client), "goal": self._goal.copy(),
+                "pose": self._pose.copy(), "velocity": self._velocity.copy(), "accel": self._accel.copy(),
+                "yaw_rate": self._yaw_rate, "goal_dist": self._goal_dist,
+                "rng": copy.deepcopy(self.np_random.bit_generator.state)}
+
+    def restore_state(self, state: dict[str, Any]) -> None:
+        """Return to a state from :meth:`clone_state` (the clone stays valid)."""
+        p.restoreState(state["bullet"], physicsClientId=self.client)
+        if not np.array_equal(self._goal, state["goal"]):
+            self._goal = state["goal"].copy()
+            self.arena.move_goal(self._goal)
+        self._pose[:], self._velocity[:], self._accel[:] = state["pose"], state["velocity"], state["accel"]
+        self._yaw_rate, self._goal_dist = state["yaw_rate"], state["goal_dist"]
+        self.np_random.bit_generator.state = copy.deepcopy(state["rng"])
+
+    def free_state(self, state: dict[str, Any]) -> None:
+        """Release a clone's PyBullet state."""
+        p.removeState(state["bullet"], physicsClientId=self.client)
 
     @staticmethod
     def _as_array(name: str, value: Any, shape: tuple[int, ...]) -> np.ndarray:
