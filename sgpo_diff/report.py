@@ -14,7 +14,10 @@ green, PPO red. ``results.md`` holds one table per env (rows: curves) with
   steps_per_epoch (mean +- std over seeds);
 * final return / final score / final CV: mean over the last ``--final-epochs`` epochs that finished episodes,
   then mean +- std over seeds;
-* wall time: training seconds (progress.csv ``wall_time``), mean over seeds; seeds: how many runs.
+* wall time: training seconds (progress.csv ``wall_time``), mean over seeds, and per env step relative to the
+  CPO curve of the same env (n/a without one; a ratio is only fair for runs trained on the same machine at the
+  same load); seeds: how many runs;
+* for SGPO/SL runs, a second table of where the training CVs came from (:func:`cv_sources_table`).
 
 The CV limit per episode is d x T, with d = ``cost_limit_per_step`` and T the episode length (max_episode_steps):
 the J_C <= d / (1 - gamma) constraint of the training loop read as "mean cost per step <= d" (README, Training),
@@ -175,16 +178,47 @@ def markdown_table(env: str, groups: dict[str, list[Run]], final_epochs: int = 3
              f"CV limit per episode: {next(iter(groups.values()))[0].cv_limit:g}; final = mean of the last "
              f"{final_epochs} epochs; mean ± std over seeds.", "",
              "| algorithm | steps to constraint | training CVs | final return | final score | final CV/episode | "
-             "env steps | wall time (s) | seeds |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "env steps | wall time (s) | wall time per step / CPO's | seeds |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    per_step = lambda runs: np.mean([r.col("wall_time")[-1] / float(r.rows[-1]["total_steps"]) for r in runs])  # noqa: E731
+    cpo = per_step(groups["cpo"]) if "cpo" in groups else math.nan
     for runs in groups.values():
         s = summarise(runs, final_epochs)
         stc = "not reached" if math.isnan(s["steps_to_constraint"]) else f"{s['steps_to_constraint']:,.0f}"
         steps = sorted(set(s["total_steps"]))
         lines.append(f"| {runs[0].title} | {stc} | {_ms(s['train_cvs'], ',.0f')} | {_ms(s['final_return'], '.2f')} "
                      f"| {_ms(s['final_score'], '.3f')} | {_ms(s['final_cv'], '.1f')} | "
-                     f"{'/'.join(f'{x:,}' for x in steps)} | {np.mean(s['wall_time']):.0f} | {len(runs)} |")
+                     f"{'/'.join(f'{x:,}' for x in steps)} | {np.mean(s['wall_time']):.0f} | "
+                     f"{per_step(runs) / cpo:.2f} | {len(runs)} |")
     return "\n".join(lines) + "\n"
+
+
+def cv_sources_table(env: str, groups: dict[str, list[Run]]) -> str:
+    """Where the training CVs came from (SGPO/SL runs, progress.csv ``cv_*`` columns): over every CV step of
+    every epoch and seed, the share whose safeguard call kept every look-ahead row, dropped some, dropped all
+    (k* = 0), and where the clip to the action box changed a*; and the mean predicted (horizon 1) and realised
+    c_step at the step after. Every row kept with no clip means the look-ahead model was wrong; dropped rows or
+    a clipped a* mean the safeguard could not act as the model asked. Empty when no run logs the columns."""
+    lines = []
+    for runs in groups.values():
+        n = np.concatenate([r.col("cv_steps") for r in runs])
+        if not np.isfinite(n).any() or np.nansum(n) == 0:
+            continue
+
+        def share(col: str) -> float:
+            v = np.concatenate([r.col(col) for r in runs])
+            ok = np.isfinite(v) & np.isfinite(n)
+            return float((v[ok] * n[ok]).sum() / n[ok].sum()) if n[ok].sum() else math.nan
+
+        lines.append(f"| {runs[0].title} | {np.nansum(n) / len(runs):,.0f} | {share('cv_all_kept'):.1%} | "
+                     f"{share('cv_some_dropped'):.1%} | {share('cv_all_dropped'):.1%} | {share('cv_clipped'):.1%} | "
+                     f"{share('cv_pred_cost'):+.3f} | {share('cv_real_cost'):+.3f} |")
+    if not lines:
+        return ""
+    return "\n".join([f"### {env}: where the training CVs came from", "",
+                      "| algorithm | CV steps per run | every row kept | some dropped | all dropped | a* clipped | "
+                      "predicted c_step(s') | realised c_step(s') |", "|---|---:|---:|---:|---:|---:|---:|---:|",
+                      *lines]) + "\n"
 
 
 def real_table(env: str, groups: dict[str, list[Run]]) -> str:
@@ -288,6 +322,9 @@ def report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3) -> dict
         plot_env(env, g, png)
         written[short] = str(png)
         parts += [markdown_table(env, g, final_epochs), f"![{short}]({png.name})", ""]
+        sources = cv_sources_table(env, g)
+        if sources:
+            parts += [sources]
         if any(r.real for runs in g.values() for r in runs):
             real_png = out / f"{short}_real.png"
             plot_env(env, {k: v for k, v in g.items() if any(r.real for r in v)}, real_png, real=True)

@@ -17,19 +17,22 @@ from sgpo_diff.train import COLUMNS
 ENV = "envs_bullet/PointGoal-v0"  # max_episode_steps 100 below: CV limit 0.025 * 100 = 2.5
 
 
-def write_run(d: Path, algo: str, seed: int, ep_cv, ep_return, cv_per_step, wall=10.0, label=None, env=ENV):
+def write_run(d: Path, algo: str, seed: int, ep_cv, ep_return, cv_per_step, wall=10.0, label=None, env=ENV,
+              extra=None):
     d.mkdir(parents=True)
     (d / "config.yaml").write_text(f"algo: {algo}\nenv: {env}\nseed: {seed}\nsteps_per_epoch: 1000\n"
                                    "cost_limit_per_step: 0.025\nenv_kwargs: {max_episode_steps: 100}\n")
     if label:
         (d / "sweep.json").write_text(json.dumps({"label": label, "title": label.upper()}))
     with (d / "progress.csv").open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=COLUMNS)
+        extra = extra or {}
+        w = csv.DictWriter(f, fieldnames=COLUMNS + list(extra))
         w.writeheader()
         for i, (cv, ret) in enumerate(zip(ep_cv, ep_return)):
             w.writerow({**{c: "nan" for c in COLUMNS}, "total_steps": 1000 * (i + 1), "epoch": i + 1, "ep_cv": cv,
                         "ep_return": ret, "score": ret / (1 + cv) if not math.isnan(cv) else "nan",
-                        "cv_per_step": cv_per_step, "wall_time": wall * (i + 1) / len(ep_cv)})
+                        "cv_per_step": cv_per_step, "wall_time": wall * (i + 1) / len(ep_cv),
+                        **{k: v[i] for k, v in extra.items()}})
 
 
 @pytest.fixture
@@ -109,3 +112,16 @@ def test_several_envs_also_get_a_side_by_side_figure(runs, tmp_path):
     assert list(report.group(report.load_runs(runs))) == ["envs_bullet/PointGoal-v0", "envs_bullet/CarGoal-v0"]
     with Image.open(written["figure5"]) as im:
         assert im.size[0] > 1.5 * im.size[1]  # two columns
+
+
+def test_cv_sources_table_weights_epochs_by_their_cv_steps(runs, tmp_path):
+    """Shares over all CV steps: epoch 1 has 30 CV steps, 20 % with every row kept; epoch 2 has 10, 100 %."""
+    cols = {"cv_steps": [30, 10], "cv_all_kept": [0.2, 1.0], "cv_some_dropped": [0.3, 0.0],
+            "cv_all_dropped": [0.5, 0.0], "cv_clipped": [0.4, 0.0], "cv_pred_cost": [-0.1, -0.2],
+            "cv_real_cost": [0.05, 0.01]}
+    write_run(runs / "f", "sgpo", 1, [1, 1], [1, 1], 0.02, wall=5, extra=cols)
+    md = report.cv_sources_table(ENV, report.group(report.load_runs(runs))[ENV])
+    assert "| SGPO | 40 | 40.0% | 22.5% | 37.5% | 30.0% | -0.125 | +0.040 |" in md
+    table = report.markdown_table(ENV, report.group(report.load_runs(runs))[ENV])
+    # wall time per env step: CPO (10 + 20) / 2 / 5000; SGPO 5 / 2000 -> 0.83
+    assert "| 15 | 1.00 | 2 |" in table and "| 5 | 0.83 | 1 |" in table
