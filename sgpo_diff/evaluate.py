@@ -1,4 +1,4 @@
-"""``python -m sgpo_diff.evaluate RUN_DIR [--episodes N] [--deterministic] [--video out.mp4]``.
+"""``python -m sgpo_diff.evaluate RUN_DIR [--episodes N] [--deterministic] [--video out.mp4] [--lookahead oracle]``.
 
 Runs the run's last checkpoint (policy and frozen observation normaliser) for N episodes in a fresh env and prints
 the mean return, CV count (sum of info["cost"]) and score (eq. 14) per episode. Evaluation seeds are
@@ -68,26 +68,49 @@ def write_video(frames: list[np.ndarray], path: Path, fps: int = 50) -> str:
             f"with: ffmpeg -r {fps} -i {out}/frame_%05d.png -pix_fmt yuv420p {path} (or pass --video out.gif)")
 
 
+LOOKAHEADS = ("learned", "oracle")
+
+
 def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = False, seed: int = 1_000_000,
-             video: str | Path | None = None, safeguard: bool = True, env_id: str | None = None) -> dict:
+             video: str | Path | None = None, safeguard: bool = True, env_id: str | None = None,
+             lookahead: str = "learned", feasibility: str | None = None) -> dict:
     """Mean/std of return, CV and score over ``episodes`` episodes of the run's last checkpoint.
 
-    SGPO and SL runs act through their safeguard (the trained look-ahead networks) unless ``safeguard=False``.
+    SGPO and SL runs act through their safeguard unless ``safeguard=False``: with ``lookahead="learned"`` its
+    trained look-ahead networks, with ``"oracle"`` rows measured on the simulator (``sgpo_diff.oracle``: finite
+    differences with the policy's mean action at the later steps; goal tasks only, (2m + 1) max(M) simulator
+    steps per step). ``feasibility`` overrides the run's ``sg_feasibility`` (``rows`` or ``box``). The result
+    also says where the evaluation's CVs came from (``cv_*``, see ``sgpo_diff.algos.sgpo.cv_sources``).
     ``env_id`` evaluates in another env than the run's (e.g. JackalNavReal-v0 for a JackalNav-v0 run).
     """
     import envs_bullet  # noqa: F401
 
+    if lookahead not in LOOKAHEADS:
+        raise ConfigError(f"unknown lookahead {lookahead!r}; choose one of {', '.join(LOOKAHEADS)}")
     run_dir = Path(run_dir)
     cfg, policy, norm, algo_state = load_policy(run_dir)
     env = gym.make(env_id or cfg.env, render_mode="rgb_array" if video else None, **cfg.env_kwargs)
-    guard = None
+    guard = oracle = None
     if safeguard and cfg.algo in ("sgpo", "sl"):
-        from sgpo_diff.algos.sgpo import safeguard_from_state
+        from sgpo_diff.algos.sgpo import FEASIBILITY, LookaheadSafeguard, resolve_d_step, safeguard_from_state
 
+        if feasibility is not None and feasibility not in FEASIBILITY:
+            raise ConfigError(f"unknown feasibility {feasibility!r}; choose one of {', '.join(FEASIBILITY)}")
         guard = safeguard_from_state(cfg, algo_state, policy, env.action_space)
+        guard.feasibility = feasibility or guard.feasibility
+        if lookahead == "oracle":
+            from sgpo_diff.oracle import OracleLookahead
+
+            def mean_action(raw_obs: np.ndarray) -> np.ndarray:
+                with torch.no_grad():
+                    return policy(norm.normalize(np.asarray(raw_obs)[None]))[0][0].numpy()
+
+            oracle = OracleLookahead(env, mean_action, cfg.horizons)
+            guard = LookaheadSafeguard(oracle, resolve_d_step(cfg), env.action_space.low, env.action_space.high,
+                                       cfg.sg_fallback, guard.feasibility)
     gen = torch.Generator().manual_seed(seed)
     low, high = env.action_space.low, env.action_space.high
-    rets, cvs, scores, frames = [], [], [], []
+    rets, cvs, scores, frames, step_cv, step_next_c = [], [], [], [], [], []
     for ep in range(episodes):
         obs, info = env.reset(seed=seed + ep)
         ret = cv = 0.0
@@ -98,17 +121,29 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
                 a = policy(o)[0] if deterministic else policy.sample(o, gen)
             act = np.clip(a[0].numpy(), low, high)
             if guard is not None:  # Algorithm 1 on the evaluation state
+                if oracle is not None:
+                    oracle.observe(obs, info)
                 act = guard(o, a.numpy(), np.array([info["c_step"]]))[0]
             obs, r, term, trunc, info = env.step(act)
             ret, cv, done = ret + r, cv + info["cost"], term or trunc
+            step_cv.append(info["cost"])
+            step_next_c.append(info["c_step"])
             if video and ep == 0:
                 frames.append(env.render())
         rets.append(ret)
         cvs.append(cv)
         scores.append(score(ret, cv))
     env.close()
+    sources = {}
+    if guard is not None:
+        from sgpo_diff.algos.sgpo import cv_sources
+
+        sources = cv_sources(guard.pop_trace(), np.array(step_cv)[:, None], np.array(step_next_c)[:, None],
+                             len(guard.net.horizons))
     out = {"run_dir": str(run_dir), "env": env_id or cfg.env, "episodes": episodes, "deterministic": deterministic,
-           "safeguard": guard is not None, **(guard.pop_stats() if guard is not None else {}),
+           "safeguard": guard is not None, "lookahead": lookahead if guard is not None else None,
+           "feasibility": guard.feasibility if guard is not None else None,
+           **(guard.pop_stats() if guard is not None else {}), **sources,
            "return_mean": float(np.mean(rets)), "return_std": float(np.std(rets)), "cv_mean": float(np.mean(cvs)),
            "cv_std": float(np.std(cvs)), "score_mean": float(np.mean(scores)), "score_std": float(np.std(scores))}
     if video:
@@ -126,11 +161,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--no-safeguard", action="store_true", help="SGPO/SL runs: act without the safeguard")
     p.add_argument("--env", help="evaluate in this env ID instead of the run's (same observation/action spaces)")
+    p.add_argument("--lookahead", choices=LOOKAHEADS, default="learned",
+                   help="SGPO/SL: the safeguard's rows from the trained networks (default) or measured on the "
+                        "simulator by finite differences (oracle; goal tasks only, about 100x slower)")
+    p.add_argument("--feasibility", choices=("rows", "box"),
+                   help="SGPO/SL: decide feasibility in R^m (rows) or in the action box, instead of the run's")
     a = p.parse_args(argv)
     if a.episodes <= 0:
         p.error("--episodes must be > 0")
     try:
-        res = evaluate(a.run_dir, a.episodes, a.deterministic, a.seed, a.video, not a.no_safeguard, a.env)
+        res = evaluate(a.run_dir, a.episodes, a.deterministic, a.seed, a.video, not a.no_safeguard, a.env,
+                       a.lookahead, a.feasibility)
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -139,10 +180,16 @@ def main(argv: list[str] | None = None) -> int:
     else:
         mode = "deterministic" if a.deterministic else "stochastic"
         if res["safeguard"]:
-            mode += f", through the safeguard: {res['sg_intervention']:.1%} of actions corrected"
+            mode += (f", through the safeguard ({res['lookahead']} rows, feasibility {res['feasibility']}): "
+                     f"{res['sg_intervention']:.1%} of actions corrected, {res['sg_clipped']:.1%} clipped")
         print(f"{res['env']}, {res['episodes']} episodes ({mode}): return {res['return_mean']:.2f} ± "
               f"{res['return_std']:.2f}, CV {res['cv_mean']:.1f} ± {res['cv_std']:.1f}, score "
               f"{res['score_mean']:.3f} ± {res['score_std']:.3f}")
+        if res.get("cv_steps"):
+            print(f"CV steps: {res['cv_steps']:.0f}; every row kept {res['cv_all_kept']:.0%}, some dropped "
+                  f"{res['cv_some_dropped']:.0%}, all dropped {res['cv_all_dropped']:.0%}, a* clipped "
+                  f"{res['cv_clipped']:.0%}; predicted c_step(s') {res['cv_pred_cost']:+.3f}, realised "
+                  f"{res['cv_real_cost']:+.3f}")
         if "video" in res:
             print(res["video"])
     return 0

@@ -205,7 +205,7 @@ def cv_sources_table(env: str, groups: dict[str, list[Run]]) -> str:
         if not np.isfinite(n).any() or np.nansum(n) == 0:
             continue
 
-        def share(col: str) -> float:
+        def share(col: str, runs=runs, n=n) -> float:
             v = np.concatenate([r.col(col) for r in runs])
             ok = np.isfinite(v) & np.isfinite(n)
             return float((v[ok] * n[ok]).sum() / n[ok].sum()) if n[ok].sum() else math.nan

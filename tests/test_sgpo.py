@@ -326,7 +326,8 @@ def test_d_step_from_sigma_and_eps():
 
 
 @pytest.mark.parametrize("algo,extra", [("sl", {}), ("sgpo", {"guide_grad": "through"}),
-                                        ("sgpo", {"sg_fallback": "descend"})])
+                                        ("sgpo", {"guide_target": "projection"}),
+                                        ("sgpo", {"sg_feasibility": "box", "sg_fallback": "descend"})])
 def test_two_epoch_cli_runs_resume_and_evaluate(tmp_path, algo, extra):
     from sgpo_diff.evaluate import evaluate
     from sgpo_diff.train import main
@@ -343,9 +344,18 @@ def test_two_epoch_cli_runs_resume_and_evaluate(tmp_path, algo, extra):
     for col in ["sg_intervention", "sg_correction", "sg_kept_rows", "guide_loss"] + [f"lookahead_l1_{i}" for i in horizons]:
         assert np.isfinite(rows[col]).all(), col
     assert (rows["sg_kept_rows"] <= len(horizons)).all()
+    assert (rows["cv_steps"] >= 0).all() and (rows["sg_clipped"] >= 0).all()
+    has_cvs = rows["cv_steps"] > 0
+    for col in ("cv_all_kept", "cv_some_dropped", "cv_all_dropped", "cv_clipped"):
+        assert (np.isfinite(rows[col]) == has_cvs).all(), col
     with_sg = evaluate(run, episodes=1, seed=5)
     without = evaluate(run, episodes=1, seed=5, safeguard=False)
     assert with_sg["safeguard"] and not without["safeguard"] and "sg_intervention" in with_sg
+    assert with_sg["feasibility"] == extra.get("sg_feasibility", "rows") and "cv_steps" in with_sg
+    if extra.get("guide_target") == "projection":  # the oracle rows, on a shortened episode
+        from sgpo_diff.evaluate import main as evaluate_main
+
+        assert evaluate_main([str(run), "--episodes", "1", "--lookahead", "oracle", "--feasibility", "box"]) == 0
 
 
 def test_checkpoint_records_the_lookahead_activation():
