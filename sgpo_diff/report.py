@@ -173,6 +173,10 @@ def summarise(runs: list[Run], final_epochs: int = 3) -> dict:
     }
 
 
+def _ratio(x: float, y: float) -> str:
+    return f"{x / y:.2f}" if math.isfinite(x / y) else "n/a"
+
+
 def markdown_table(env: str, groups: dict[str, list[Run]], final_epochs: int = 3) -> str:
     lines = [f"### {env}", "",
              f"CV limit per episode: {next(iter(groups.values()))[0].cv_limit:g}; final = mean of the last "
@@ -189,7 +193,7 @@ def markdown_table(env: str, groups: dict[str, list[Run]], final_epochs: int = 3
         lines.append(f"| {runs[0].title} | {stc} | {_ms(s['train_cvs'], ',.0f')} | {_ms(s['final_return'], '.2f')} "
                      f"| {_ms(s['final_score'], '.3f')} | {_ms(s['final_cv'], '.1f')} | "
                      f"{'/'.join(f'{x:,}' for x in steps)} | {np.mean(s['wall_time']):.0f} | "
-                     f"{per_step(runs) / cpo:.2f} | {len(runs)} |")
+                     f"{_ratio(per_step(runs), cpo)} | {len(runs)} |")
     return "\n".join(lines) + "\n"
 
 

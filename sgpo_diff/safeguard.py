@@ -394,13 +394,14 @@ class _Slack:
         self.norm_a = math.sqrt(_dot(a, a))
         self.zero = [not any(row) for row in A]
 
-    def excess(self, A: list, x: list, i: int) -> float:
-        """A_i x - b_i minus the tolerance: > 0 iff row i is violated at x."""
-        v = _dot(A[i], x) - self.b[i]
-        if self.zero[i]:
-            return v
-        dist = math.sqrt(sum((xc - ac) ** 2 for xc, ac in zip(x, self.a)))
-        return v - self.tol * (abs(self.b[i]) + self.norm_a + dist)
+    def at(self, x: list) -> list:
+        """The tolerance of every row at x."""
+        base = self.norm_a + math.sqrt(sum((xc - ac) ** 2 for xc, ac in zip(x, self.a)))
+        return [0.0 if z else self.tol * (abs(bi) + base) for z, bi in zip(self.zero, self.b)]
+
+    def excess(self, A: list, x: list, i: int, at: list | None = None) -> float:
+        """A_i x - b_i minus the tolerance (``at``: :meth:`at` of x, if already computed): > 0 iff violated."""
+        return _dot(A[i], x) - self.b[i] - (self.at(x) if at is None else at)[i]
 
 
 def _dual_active_set(a: list, A: list, b: list, K: int, tol: float, max_iter: int = 200):
@@ -443,9 +444,9 @@ def _dual_active_set_solve(x, active, u, A, b, considered, slack, max_iter) -> b
     """Goldfarb-Idnani iterations over ``considered`` (in place). False when they are infeasible."""
     m = len(x)
     for _ in range(max_iter):
-        p, worst = -1, 0.0
+        p, worst, at = -1, 0.0, slack.at(x)
         for i in considered:
-            v = slack.excess(A, x, i)
+            v = slack.excess(A, x, i, at)
             if v > worst and i not in active:
                 p, worst = i, v
         if p < 0:
@@ -508,8 +509,9 @@ def _project_small(a, G, h, low, high, tol):
             np.array(support, dtype=np.int64).reshape(B, m), np.array(nu).reshape(B, n))
 
 
-def _solve(a, G, h, low, high, tol, sets: _ActiveSets):
-    """Algorithm 1 for a float64 batch: ``(a*, k*, support, row multipliers, box multipliers)``.
+def _solve(a, G, h, low, high, tol, sets: _ActiveSets, need_support: bool = False):
+    """Algorithm 1 for a float64 batch: ``(a*, k*, support, row multipliers, box multipliers)`` (the support, in
+    the padded layout of :class:`_ActiveSets`, only with ``need_support``).
 
     The cheap cases first (clip(a) is the answer); the rest is solved on the scaled unit-row problem
     (:func:`_unit_rows`, :func:`_instance_scale`), by the dual active-set method for a few instances and by the
@@ -519,26 +521,33 @@ def _solve(a, G, h, low, high, tol, sets: _ActiveSets):
     has_low, has_high = low is not None, high is not None
     n = sets.n
     action = np.clip(a, low, high) if has_low or has_high else a.copy()
-    support = _clip_support(a, low, high, K)
     kstar = np.full(B, K, dtype=np.int64)
+    Gx = np.matmul(G, action[..., None])[..., 0]
+    todo = np.flatnonzero(~(Gx <= h).all(axis=1))  # the rollout's usual case: clip(a) meets every row exactly
+    support = _clip_support(a, low, high, K) if need_support else None
+    if todo.size == 0:
+        lam_box = np.zeros((B, m, 2))
+        if has_low:
+            lam_box[..., 0] = 2 * np.maximum(low - a, 0)  # stationarity of the clip: 2 (a* - a) = mu_low
+        if has_high:
+            lam_box[..., 1] = 2 * np.maximum(a - high, 0)
+        return action, kstar, support, np.zeros((B, K)), lam_box
     nu = np.zeros((B, n))
     if high is not None:
         nu[:, K : K + m] = np.maximum(a - high, 0)  # stationarity of the clip: x - a = -nu n
     if low is not None:
         nu[:, K + m * has_high : n] = np.maximum(low - a, 0)
-    Gx = np.einsum("bkm,bm->bk", G, action)
-    todo = np.flatnonzero(~(Gx <= h).all(axis=1))  # the rollout's usual case: clip(a) meets every row exactly
-    if todo.size == 0:
-        lam_rows, lam_box = _split_multipliers(2 * nu, K, m, has_low, has_high)
-        return action, kstar, support, lam_rows, lam_box
     Gn, hn, norms = _unit_rows(G[todo], h[todo])
     lo_t, hi_t = (None if v is None else v[todo] for v in (low, high))
     s = _instance_scale(a[todo], hn, norms, lo_t, hi_t)
     sc = lambda v: None if v is None else v / s[:, None]  # noqa: E731
     a_s, h_s, lo_s, hi_s = sc(a[todo]), hn / s[:, None], sc(lo_t), sc(hi_t)
-    easy, k_easy = _fast_path(action[todo] / s[:, None], a_s, Gn, h_s, lo_s, hi_s, tol)
-    kstar[todo] = k_easy
-    hard = np.flatnonzero(~easy)
+    if todo.size <= _SMALL_BATCH:  # the dual active-set method covers the shortcuts' cases at no extra cost
+        hard = np.arange(todo.size)
+    else:
+        easy, k_easy = _fast_path(action[todo] / s[:, None], a_s, Gn, h_s, lo_s, hi_s, tol)
+        kstar[todo] = k_easy
+        hard = np.flatnonzero(~easy)
     if hard.size:
         idx = todo[hard]
         pick = lambda v: None if v is None else v[hard]  # noqa: E731
@@ -552,7 +561,9 @@ def _solve(a, G, h, low, high, tol, sets: _ActiveSets):
             np.put_along_axis(nu_h, sup, nu_s, axis=1)  # padding lands in columns n..
             nu_h = nu_h[:, :n]
         sh = s[hard][:, None]
-        action[idx], kstar[idx], support[idx] = x * sh, k, sup
+        action[idx], kstar[idx] = x * sh, k
+        if need_support:
+            support[idx] = sup
         scale = np.concatenate([np.where(norms[hard] > 0, norms[hard], 1.0), np.ones((hard.size, n - K))], axis=1)
         nu[idx] = nu_h * sh / scale
     if has_low or has_high:  # the box holds exactly (a*'s bound coordinates equal the bound)
@@ -565,8 +576,8 @@ def _project_numpy(a, G, h, low, high, tol) -> ProjectionResult:
     B, K, m = G.shape
     sets = _active_sets(m, K, low is not None, high is not None)  # also enforces the size limit on every path
     f64 = lambda v: None if v is None else np.broadcast_to(np.asarray(v, np.float64), (B, m))  # noqa: E731
-    action, kstar, _, lam_rows, lam_box = _solve(a.astype(np.float64), G.astype(np.float64),
-                                                 h.astype(np.float64), f64(low), f64(high), tol, sets)
+    action, kstar, _, lam_rows, lam_box = _solve(a.astype(np.float64, copy=False), G.astype(np.float64, copy=False),
+                                                 h.astype(np.float64, copy=False), f64(low), f64(high), tol, sets)
     out = lambda v: v.astype(a.dtype, copy=False)  # noqa: E731
     return ProjectionResult(out(action), out(lam_rows), out(lam_box), kstar)
 
@@ -576,9 +587,9 @@ def _project_exact_torch(a, G, h, low, high, tol) -> ProjectionResult:
     exact Jacobian: the projection onto the active face, ``x = a - A_S^T (A_S A_S^T)^{-1} (A_S a - b_S)``."""
     B, K, m = G.shape
     has_low, has_high = low is not None, high is not None
-    host = lambda t: None if t is None else t.detach().cpu().numpy().astype(np.float64)  # noqa: E731
+    host = lambda t: None if t is None else t.detach().cpu().numpy().astype(np.float64, copy=False)  # noqa: E731
     sets = _active_sets(m, K, has_low, has_high)
-    _, kstar, support, _, _ = _solve(host(a), host(G), host(h), host(low), host(high), tol, sets)
+    _, kstar, support, _, _ = _solve(host(a), host(G), host(h), host(low), host(high), tol, sets, need_support=True)
 
     f64 = lambda t: None if t is None else t.to(torch.float64)  # noqa: E731
     a64 = f64(a)
