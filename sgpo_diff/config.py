@@ -276,5 +276,7 @@ def save(cfg: TrainConfig, path: str | Path) -> None:
 def load_run_config(path: str | Path) -> TrainConfig:
     """A run directory's saved ``config.yaml``, checked like any other layer."""
     data = load_yaml(path)
+    if data.get("algo") in ("sgpo", "sl") and "sg_feasibility" not in data:
+        data["sg_feasibility"] = "box"  # runs saved before the key existed decided feasibility in the box
     values = {k: check_value(k, v, str(path)) for k, v in data.items()}
     return validate(TrainConfig(**values))

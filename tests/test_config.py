@@ -97,3 +97,17 @@ def test_cli_help_and_errors(tmp_path, capsys):
     with pytest.raises(SystemExit):
         train_main(["--algo", "sac"])
     assert not any(tmp_path.iterdir())  # nothing was created by the failed runs
+
+
+def test_runs_saved_before_sg_feasibility_load_with_box_feasibility(tmp_path):
+    """A saved SGPO/SL config without the key was trained with feasibility in the action box."""
+    cfg = cfgmod.resolve("sgpo")
+    assert cfg.sg_feasibility == "rows" and cfg.guide_target == "executed"  # the paper's default
+    cfgmod.save(cfg, tmp_path / "config.yaml")
+    assert cfgmod.load_run_config(tmp_path / "config.yaml").sg_feasibility == "rows"
+    data = yaml.safe_load((tmp_path / "config.yaml").read_text())
+    del data["sg_feasibility"]
+    (tmp_path / "config.yaml").write_text(yaml.safe_dump(data))
+    assert cfgmod.load_run_config(tmp_path / "config.yaml").sg_feasibility == "box"
+    with pytest.raises(cfgmod.ConfigError, match="sg_feasibility"):
+        cfgmod.resolve("sgpo", sets={"sg_feasibility": "inside"})
