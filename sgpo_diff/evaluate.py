@@ -1,4 +1,4 @@
-"""``python -m sgpo_diff.evaluate RUN_DIR [--episodes N] [--deterministic] [--video out.mp4] [--lookahead oracle]``.
+"""``python -m sgpo_diff.evaluate RUN_DIR [RUN_DIR ...] [--episodes N] [--lookahead oracle] [--csv out.csv]``.
 
 Runs the run's last checkpoint (policy and frozen observation normaliser) for N episodes in a fresh env and prints
 the mean return, CV count (sum of info["cost"]) and score (eq. 14) per episode. Evaluation seeds are
@@ -11,6 +11,7 @@ first episode from ``render_mode="rgb_array"``: a ``.gif`` is written with Pillo
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import shutil
 import subprocess
@@ -151,14 +152,49 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
     return out
 
 
+CSV_COLUMNS = ["run_dir", "env", "episodes", "deterministic", "safeguard", "lookahead", "feasibility", "return_mean",
+               "return_std", "cv_mean", "cv_std", "score_mean", "score_std", "sg_intervention", "sg_clipped",
+               "sg_correction", "sg_outside_box", "sg_kept_rows", "cv_steps", "cv_all_kept", "cv_some_dropped",
+               "cv_all_dropped", "cv_clipped", "cv_pred_cost", "cv_real_cost"]
+
+
+def append_csv(path: Path, row: dict) -> None:
+    """Append one evaluation to a CSV file (header written when the file is new)."""
+    new = not path.exists() or path.stat().st_size == 0
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=CSV_COLUMNS, extrasaction="ignore")
+        if new:
+            w.writeheader()
+        w.writerow({k: row.get(k, "") for k in CSV_COLUMNS})
+
+
+def _print(res: dict, deterministic: bool) -> None:
+    mode = "deterministic" if deterministic else "stochastic"
+    if res["safeguard"]:
+        mode += (f", through the safeguard ({res['lookahead']} rows, feasibility {res['feasibility']}): "
+                 f"{res['sg_intervention']:.1%} of actions corrected, {res['sg_clipped']:.1%} clipped")
+    print(f"{res['run_dir']}: {res['env']}, {res['episodes']} episodes ({mode}): return {res['return_mean']:.2f} ± "
+          f"{res['return_std']:.2f}, CV {res['cv_mean']:.1f} ± {res['cv_std']:.1f}, score "
+          f"{res['score_mean']:.3f} ± {res['score_std']:.3f}")
+    if res.get("cv_steps"):
+        print(f"  CV steps: {res['cv_steps']:.0f}; every row kept {res['cv_all_kept']:.0%}, some dropped "
+              f"{res['cv_some_dropped']:.0%}, all dropped {res['cv_all_dropped']:.0%}, a* clipped "
+              f"{res['cv_clipped']:.0%}; predicted c_step(s') {res['cv_pred_cost']:+.3f}, realised "
+              f"{res['cv_real_cost']:+.3f}")
+    if "video" in res:
+        print(res["video"])
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m sgpo_diff.evaluate", description=__doc__.split("\n\n")[0])
-    p.add_argument("run_dir", metavar="RUN_DIR")
+    p.add_argument("run_dirs", metavar="RUN_DIR", nargs="+", help="one or more run directories, evaluated in turn")
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--deterministic", action="store_true", help="act with the policy mean instead of sampling")
     p.add_argument("--seed", type=int, default=1_000_000, help="episode i is reset with seed + i")
     p.add_argument("--video", metavar="OUT", help="record the first episode (.mp4 needs ffmpeg; .gif always works)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--csv", metavar="FILE", help="also append one row per run to this CSV file")
     p.add_argument("--no-safeguard", action="store_true", help="SGPO/SL runs: act without the safeguard")
     p.add_argument("--env", help="evaluate in this env ID instead of the run's (same observation/action spaces)")
     p.add_argument("--lookahead", choices=LOOKAHEADS, default="learned",
@@ -169,29 +205,21 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     if a.episodes <= 0:
         p.error("--episodes must be > 0")
-    try:
-        res = evaluate(a.run_dir, a.episodes, a.deterministic, a.seed, a.video, not a.no_safeguard, a.env,
-                       a.lookahead, a.feasibility)
-    except ConfigError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    if a.json:
-        print(json.dumps(res, indent=2))
-    else:
-        mode = "deterministic" if a.deterministic else "stochastic"
-        if res["safeguard"]:
-            mode += (f", through the safeguard ({res['lookahead']} rows, feasibility {res['feasibility']}): "
-                     f"{res['sg_intervention']:.1%} of actions corrected, {res['sg_clipped']:.1%} clipped")
-        print(f"{res['env']}, {res['episodes']} episodes ({mode}): return {res['return_mean']:.2f} ± "
-              f"{res['return_std']:.2f}, CV {res['cv_mean']:.1f} ± {res['cv_std']:.1f}, score "
-              f"{res['score_mean']:.3f} ± {res['score_std']:.3f}")
-        if res.get("cv_steps"):
-            print(f"CV steps: {res['cv_steps']:.0f}; every row kept {res['cv_all_kept']:.0%}, some dropped "
-                  f"{res['cv_some_dropped']:.0%}, all dropped {res['cv_all_dropped']:.0%}, a* clipped "
-                  f"{res['cv_clipped']:.0%}; predicted c_step(s') {res['cv_pred_cost']:+.3f}, realised "
-                  f"{res['cv_real_cost']:+.3f}")
-        if "video" in res:
-            print(res["video"])
+    if a.video and len(a.run_dirs) > 1:
+        p.error("--video records one run: give a single RUN_DIR")
+    for run_dir in a.run_dirs:
+        try:
+            res = evaluate(run_dir, a.episodes, a.deterministic, a.seed, a.video, not a.no_safeguard, a.env,
+                           a.lookahead, a.feasibility)
+        except ConfigError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        if a.csv:
+            append_csv(Path(a.csv), res)
+        if a.json:
+            print(json.dumps(res, indent=2))
+        else:
+            _print(res, a.deterministic)
     return 0
 
 

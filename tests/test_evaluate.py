@@ -54,3 +54,16 @@ def test_mp4_without_ffmpeg_writes_png_frames(run_dir, tmp_path):
 def test_missing_run_dir_is_a_clear_error(tmp_path, capsys):
     assert main([str(tmp_path / "nope")]) == 2
     assert "no config.yaml" in capsys.readouterr().err
+
+
+def test_several_runs_append_csv_rows(run_dir, tmp_path, capsys):
+    import csv
+
+    out = tmp_path / "eval.csv"
+    assert main([str(run_dir), str(run_dir), "--episodes", "2", "--deterministic", "--csv", str(out)]) == 0
+    assert main([str(run_dir), "--episodes", "2", "--deterministic", "--csv", str(out)]) == 0
+    rows = list(csv.DictReader(out.open()))
+    assert len(rows) == 3 and rows[0]["run_dir"] == str(run_dir) and rows[0]["safeguard"] == "False"
+    ref = evaluate(run_dir, episodes=2, deterministic=True)
+    assert float(rows[2]["return_mean"]) == pytest.approx(ref["return_mean"])
+    assert capsys.readouterr().out.count("episodes (deterministic)") == 3
