@@ -20,7 +20,8 @@ ALGO_NAMES = ("sgpo", "sl", "cpo", "trpo", "ppo", "ppo-lag", "rrl")
 CHOICES = {"algo": ALGO_NAMES, "vector": ("sync", "async"), "jc_estimator": ("rate", "episode"),
            "cpo_dual": ("casadi", "closed_form"), "guide_grad": ("detach", "through"),
            "lookahead_activation": ("relu", "tanh"), "sg_fallback": ("none", "descend"),
-           "sg_feasibility": ("rows", "box"), "guide_target": ("executed", "projection")}
+           "sg_feasibility": ("rows", "box"), "guide_target": ("executed", "projection"),
+           "sg_executed": ("clip", "nearest_in_box")}
 
 
 class ConfigError(ValueError):
@@ -83,6 +84,7 @@ class TrainConfig:
     eta: float = 0.1               # guide-loss weight (eq. 11)
     guide_grad: str = "detach"     # detach: a* a fixed target; through: gradient through the projection
     sg_feasibility: str = "rows"   # rows: Algorithm 1 on the rows in R^m, a* then clipped (the paper); box: in the box
+    sg_executed: str = "clip"      # rows: execute clip(a*) (the paper) or nearest_in_box (beyond it)
     sg_fallback: str = "none"      # where every row is dropped: none (the paper) or descend (beyond it)
     guide_target: str = "executed"  # what the guide loss imitates: executed = clip(a*), projection = a*
     lookahead_hidden: list = field(default_factory=lambda: [64, 64])

@@ -140,6 +140,27 @@ def test_rows_feasibility_keeps_rows_the_box_would_drop():
         LookaheadSafeguard(FixedRows(g, 0.0), -0.1, -np.ones(2), np.ones(2), feasibility="both")
 
 
+def test_nearest_in_box_executes_the_box_point_that_meets_the_rows():
+    """sg_executed=nearest_in_box: where a* (the projection in R^m) leaves the box and its clip violates a row that
+    the box can meet, the projection onto row ∩ box is executed instead; a row the box cannot meet: clip(a*)."""
+    g = np.array([1.0, 1.0])
+    a = np.array([[0.9, 0.9], [0.9, 0.9]])
+    c_step = np.array([1.6, 3.1])  # h = -0.1 - c_step: x0 + x1 <= -1.7 (a* inside the box), <= -3.2 (box cannot)
+    kw = dict(d_step=-0.1, low=-np.ones(2), high=np.ones(2))
+    for executed in ("clip", "nearest_in_box"):
+        guard = LookaheadSafeguard(FixedRows(g, 0.0), **kw, executed=executed)
+        np.testing.assert_allclose(guard(torch.zeros(2, 4), a, c_step), [[-0.85, -0.85], [-1.0, -1.0]])
+    g2 = np.array([2.0, 0.5])  # unequal weights: clip(a*) and the box projection differ
+    c_step = np.array([2.1, 2.1])  # 2 x0 + 0.5 x1 <= -2.2: a* = (-1.19, 0.38), its clip (-1, 0.38) violates
+    out_clip = LookaheadSafeguard(FixedRows(g2, 0.0), **kw)(torch.zeros(2, 4), a, c_step)
+    out_near = LookaheadSafeguard(FixedRows(g2, 0.0), **kw, executed="nearest_in_box")(torch.zeros(2, 4), a, c_step)
+    assert (out_clip @ g2 > -2.2 + 1e-3).all()  # the clipped projection violates the row
+    np.testing.assert_allclose(out_near, [[-1.0, -0.4], [-1.0, -0.4]], atol=1e-12)
+    assert (np.abs(out_near) <= 1).all()
+    with pytest.raises(ValueError, match="unknown executed action"):
+        LookaheadSafeguard(FixedRows(g, 0.0), **kw, executed="teleport")
+
+
 def test_cv_sources_split_the_cv_steps():
     """Four CV steps: every row kept and unclipped (the model was wrong), clipped, some rows dropped, all dropped."""
     from sgpo_diff.algos.sgpo import cv_sources
@@ -410,6 +431,8 @@ def test_descend_fallback_needs_detached_guide():
     cfg = resolve("sgpo", sets={"sg_fallback": "descend", "guide_grad": "through"})
     with pytest.raises(ValueError, match="guide_grad=detach"):
         SGPO(GaussianPolicy(24, 2), cfg, torch.Generator().manual_seed(0), gym.spaces.Box(-1.0, 1.0, (2,)))
-    cfg = resolve("sgpo", sets={"sg_fallback": "descend", "guide_target": "projection"})
-    with pytest.raises(ValueError, match="guide_target=executed"):
-        SGPO(GaussianPolicy(24, 2), cfg, torch.Generator().manual_seed(0), gym.spaces.Box(-1.0, 1.0, (2,)))
+    for sets in ({"sg_fallback": "descend", "guide_target": "projection"},
+                 {"sg_executed": "nearest_in_box", "guide_grad": "through"}):
+        with pytest.raises(ValueError, match="guide_grad=detach and guide_target=executed"):
+            SGPO(GaussianPolicy(24, 2), resolve("sgpo", sets=sets), torch.Generator().manual_seed(0),
+                 gym.spaces.Box(-1.0, 1.0, (2,)))

@@ -40,6 +40,7 @@ from sgpo_diff.safeguard import project, safeguard_rows
 
 FEASIBILITY = ("rows", "box")  # where Algorithm 1 decides feasibility: R^m (the paper, eq. 8) or the action box
 FALLBACKS = ("none", "descend")  # what the safeguard does where every row is dropped (k* = 0); "none" is the paper
+EXECUTED = ("clip", "nearest_in_box")  # rows feasibility: execute clip(a*) (the paper) or the kept rows' nearest box point
 GUIDE_TARGETS = ("executed", "projection")  # the guide loss imitates clip(a*) or a*
 # where the CVs of an epoch came from (see cv_sources): progress.csv columns of SGPO and SL
 CV_SOURCE_COLUMNS = ["cv_steps", "cv_all_kept", "cv_some_dropped", "cv_all_dropped", "cv_clipped",
@@ -56,12 +57,15 @@ class LookaheadSafeguard:
     """
 
     def __init__(self, net: LookaheadNet, d_step: float, low: np.ndarray, high: np.ndarray,
-                 fallback: str = "none", feasibility: str = "rows") -> None:
+                 fallback: str = "none", feasibility: str = "rows", executed: str = "clip") -> None:
         if fallback not in FALLBACKS:
             raise ValueError(f"unknown fallback {fallback!r}; choose one of {FALLBACKS}")
         if feasibility not in FEASIBILITY:
             raise ValueError(f"unknown feasibility {feasibility!r}; choose one of {FEASIBILITY}")
+        if executed not in EXECUTED:
+            raise ValueError(f"unknown executed action {executed!r}; choose one of {EXECUTED}")
         self.net, self.d_step, self.fallback, self.feasibility = net, float(d_step), fallback, feasibility
+        self.executed = executed
         self.low, self.high = np.asarray(low, np.float64), np.asarray(high, np.float64)
         self._reset_stats()
         self._trace: list[tuple] = []
@@ -89,6 +93,8 @@ class LookaheadSafeguard:
         a_star = res.action
         out = np.clip(a_star, self.low, self.high)
         clipped = (out != a_star).any(axis=1)
+        if self.executed == "nearest_in_box" and clipped.any():
+            out = self._nearest_in_box(a, G, h, res.num_kept, out, clipped)
         # a* differs from a exactly when a kept row has a positive multiplier (stationarity of eq. 8)
         moved = res.multipliers.any(axis=1)
         if self.fallback == "descend":
@@ -103,6 +109,20 @@ class LookaheadSafeguard:
         first = self.net.horizons[0] == 1  # predicted c_step(s_{t+1}) = g_1 . a_exec + b_1 + c_step(s_t), eq. 7
         pred = np.einsum("bm,bm->b", g[:, 0], out) + b[:, 0] + c_step if first else np.full(len(a), np.nan)
         self._trace.append((res.num_kept, clipped, a_star, pred))
+        return out
+
+    def _nearest_in_box(self, a, G, h, kept, out, clipped):
+        """Beyond the paper (``sg_executed: nearest_in_box``): where clip(a*) differs from a* and the kept rows
+        meet the action box, execute the projection of a onto (kept rows) ∩ box, the nearest action the env can
+        run that meets them; elsewhere clip(a*)."""
+        idx = np.flatnonzero(clipped)
+        K = G.shape[1]
+        keep = np.arange(K)[None, :] < kept[idx, None]
+        Gk = np.where(keep[..., None], G[idx], 0.0)  # dropped rows become 0 . x <= 1
+        hk = np.where(keep, h[idx], 1.0)
+        res = project(a[idx], Gk, hk, self.low, self.high)
+        inside = res.num_kept == K
+        out[idx[inside]] = res.action[inside]
         return out
 
     def _descend(self, out: np.ndarray, moved: np.ndarray, G: np.ndarray, kept: np.ndarray):
@@ -217,7 +237,7 @@ def safeguard_from_state(cfg, algo_state: dict, policy: GaussianPolicy, action_s
                        algo_state.get("lookahead_activation", "tanh"))  # checkpoints before the option: tanh
     net.load_state_dict(algo_state["lookahead"])
     return LookaheadSafeguard(net, resolve_d_step(cfg), action_space.low, action_space.high, cfg.sg_fallback,
-                              cfg.sg_feasibility)
+                              cfg.sg_feasibility, cfg.sg_executed)
 
 
 class SGPO:
@@ -233,11 +253,12 @@ class SGPO:
         obs_dim, act_dim = policy.mu[0].in_features, policy.log_std.numel()
         self.net = LookaheadNet(obs_dim, act_dim, cfg.horizons, tuple(cfg.lookahead_hidden), cfg.lookahead_activation)
         self.opt = torch.optim.Adam(self.net.parameters(), lr=cfg.lookahead_lr, fused=True)  # fused: ~15 % faster fit
-        if cfg.sg_fallback != "none" and (cfg.guide_grad == "through" or cfg.guide_target == "projection"):
-            raise ValueError("sg_fallback=descend changes the executed action outside the projection; use it with "
-                             "guide_grad=detach and guide_target=executed")
+        if (cfg.sg_fallback != "none" or cfg.sg_executed != "clip") and (cfg.guide_grad == "through"
+                                                                        or cfg.guide_target == "projection"):
+            raise ValueError("sg_fallback=descend and sg_executed=nearest_in_box change the executed action outside "
+                             "the projection; use them with guide_grad=detach and guide_target=executed")
         self.safeguard = LookaheadSafeguard(self.net, resolve_d_step(cfg), action_space.low, action_space.high,
-                                            cfg.sg_fallback, cfg.sg_feasibility)
+                                            cfg.sg_fallback, cfg.sg_feasibility, cfg.sg_executed)
         self.corrector = self.safeguard
         self.columns = ["sg_intervention", "sg_clipped", "sg_correction", "sg_outside_box", "sg_kept_rows",
                         "guide_loss", *(f"lookahead_l1_{i}" for i in self.net.horizons), *CV_SOURCE_COLUMNS]
