@@ -6,8 +6,9 @@ Given a sampled action ``a`` and look-ahead rows ``G_i a* <= h_i`` (nearest hori
     k*  = the largest k such that  P_k = {x : G_i x <= h_i for i < k,  low <= x <= high}  is non-empty
     a*  = argmin_{x in P_k*} ||x - a||^2                                   (eq. 8 over the kept prefix)
 
-Rows i >= k* are dropped, farthest horizon first (Algorithm 1, lines 3-9). The box is never dropped; with
-every row dropped, a* is ``a`` clipped to the box. The KKT conditions of the kept problem read
+Rows i >= k* are dropped, farthest horizon first (Algorithm 1, lines 3-9). Without ``low``/``high`` the sets are
+in R^m, as in the paper's eq. 8 (SGPO then clips a* to the action box itself). With a box, the box is never
+dropped, and with every row dropped a* is ``a`` clipped to the box. The KKT conditions of the kept problem read
 
     2 (a* - a) + sum_i lam_i G_i + sum_j (mu_high_j - mu_low_j) e_j = 0,   lam, mu >= 0,
     lam_i (G_i a* - h_i) = 0,   mu_low_j (low_j - a*_j) = 0,   mu_high_j (a*_j - high_j) = 0.
@@ -24,12 +25,19 @@ Two methods solve the same problem:
   without autograd; the chosen active set is then re-solved in torch so that gradients with respect to
   ``a``, ``G``, ``h``, ``low`` and ``high`` are exact (the Jacobian of the projection on its active face).
   With numpy inputs the whole path stays in numpy: the batch-1 rollout path with no torch overhead.
+  A few instances (a rollout step) take the dual active-set method of Goldfarb and Idnani instead.
 * ``method="cvxpylayers"`` solves the kept problem with a DPP ``CvxpyLayer`` (built once per shape, cached).
   The prefix k* is decided *before* the layer solves, by LP feasibility checks (scipy's HiGHS), because an
   infeasible instance makes the conic solver return garbage and can fail a whole batch; dropped rows are
   replaced by the trivially satisfied row ``0 . x <= 1``. The returned actions are checked for feasibility.
   Multipliers are recovered from the solution by non-negative least squares on the stationarity condition
   (no gradient flows through them).
+
+Both decide on the same scaled problem, in float64 whatever the input dtype: unit rows (the projection is
+invariant to scaling a row by a positive factor) and every number divided by a power of two near the
+instance's largest |a|, |h_k| or bound (exact, and equivariant under scaling the whole problem). A constraint
+counts as met by a candidate x within ``tol (|h_k| + |a| + |x - a|)``, the size of the terms its residual is
+computed from; a zero row exactly when h_k >= 0.
 """
 
 from __future__ import annotations
