@@ -93,6 +93,7 @@ class LookaheadSafeguard:
         a_star = res.action
         out = np.clip(a_star, self.low, self.high)
         clipped = (out != a_star).any(axis=1)
+        self._outside += float(np.sqrt(((a_star - out) ** 2).sum(axis=1)).sum())
         if self.executed == "nearest_in_box" and clipped.any():
             out = self._nearest_in_box(a, G, h, res.num_kept, out, clipped)
         # a* differs from a exactly when a kept row has a positive multiplier (stationarity of eq. 8)
@@ -104,7 +105,6 @@ class LookaheadSafeguard:
         self._moved += int(np.count_nonzero(moved))
         self._clipped += int(np.count_nonzero(clipped))
         self._correction += float(np.sqrt((d * d).sum(axis=1)).sum())
-        self._outside += float(np.sqrt(((a_star - out) ** 2).sum(axis=1)).sum())
         self._kept += int(res.num_kept.sum())
         first = self.net.horizons[0] == 1  # predicted c_step(s_{t+1}) = g_1 . a_exec + b_1 + c_step(s_t), eq. 7
         pred = np.einsum("bm,bm->b", g[:, 0], out) + b[:, 0] + c_step if first else np.full(len(a), np.nan)
