@@ -86,17 +86,20 @@ def bench_safeguard(quick: bool = False) -> str:
         add("exact numpy", "1", "forward", _time(one, budget), 1,
             f"{kind} instances: {corrected:.0%} corrected, {dropped:.0%} drop rows")
 
-    # SGPO's rollout call: numpy, the batch of 8 envs at once (vectorised shortcuts, plain Python for the rest)
+    # SGPO's rollout call: numpy, the batch of 8 envs at once (vectorised shortcuts, plain Python for the rest);
+    # with the box (sg_feasibility: box) and without it (rows in R^m, the default: the caller clips)
     for kind in ("random", "rollout"):
         a, G, h, lo, hi = safeguard_instances(8 * 500, seed=3, kind=kind)
         items = [(a[i : i + 8], G[i : i + 8], h[i : i + 8]) for i in range(0, len(a), 8)]
-        it = iter(range(10**9))
+        for box, where in (((lo, hi), "box"), ((None, None), "no box")):
+            it = iter(range(10**9))
 
-        def eight(items=items, it=it, lo=lo, hi=hi):
-            a8, G8, h8 = items[next(it) % len(items)]
-            return project(a8, G8, h8, lo, hi)
+            def eight(items=items, it=it, box=box):
+                a8, G8, h8 = items[next(it) % len(items)]
+                return project(a8, G8, h8, *box)
 
-        add("exact numpy", "8", "forward", _time(eight, budget), 8, f"{kind} instances (a rollout step of 8 envs)")
+            add("exact numpy", "8", "forward", _time(eight, budget), 8,
+                f"{kind} instances, {where} (a rollout step of 8 envs)")
 
     # batched torch path, float32 (the default dtype of policies)
     a, G, h, lo, hi = safeguard_instances(65536, seed=2)
