@@ -225,6 +225,29 @@ def cv_sources_table(env: str, groups: dict[str, list[Run]]) -> str:
                       *lines]) + "\n"
 
 
+def evaluations_table(paths: list[Path]) -> str:
+    """Test-time evaluations (CSV files written by ``python -m sgpo_diff.evaluate ... --csv FILE``), one table per
+    env: a row per file (its name without .csv names the runs it holds) and way of acting (safeguard off, or on
+    with learned or oracle rows and a feasibility), mean ± std over the runs of their per-episode means."""
+    rows: dict[tuple, list[dict]] = {}
+    for path in paths:
+        for r in _read_csv(Path(path)):
+            mode = ("no safeguard" if r["safeguard"] != "True" else f"{r['lookahead']} rows, {r['feasibility']}")
+            rows.setdefault((r["env"], Path(path).stem, mode), []).append(r)
+    lines, env_done = [], None
+    for (env, name, mode), rs in sorted(rows.items(), key=lambda kv: kv[0][0]):
+        if env != env_done:
+            lines += ["", f"### {env}: test-time evaluations", "",
+                      "| runs | acting | seeds | episodes each | return | CV/episode | score |",
+                      "|---|---|---:|---:|---:|---:|---:|"]
+            env_done = env
+        f = lambda k, rs=rs: [_float(x[k]) for x in rs]  # noqa: E731
+        episodes = "/".join(sorted({x["episodes"] for x in rs}))
+        lines.append(f"| {name} | {mode} | {len(rs)} | {episodes} | {_ms(f('return_mean'), '.2f')} | "
+                     f"{_ms(f('cv_mean'), '.1f')} | {_ms(f('score_mean'), '.3f')} |")
+    return "\n".join(lines[1:]) + "\n" if lines else ""
+
+
 def real_table(env: str, groups: dict[str, list[Run]]) -> str:
     lines = [f"### {env}: evaluations on the real variant", "",
              "| algorithm | env steps | real env | return | CV/episode | score | seeds |", "|---|---:|---|---:|---:|---:|---:|"]
@@ -314,8 +337,10 @@ def plot_all(all_groups: dict[str, dict[str, list[Run]]], path: Path, dpi: int =
     plt.close(fig)
 
 
-def report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3) -> dict[str, str]:
-    """Write the plots and ``results.md`` into ``out``; returns {name: path}."""
+def report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3,
+           evaluations: list[str | Path] | None = None) -> dict[str, str]:
+    """Write the plots and ``results.md`` into ``out`` (with the tables of ``evaluations``, CSV files of
+    ``sgpo_diff.evaluate --csv``); returns {name: path}."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     groups = group(load_runs(Path(runs_dir)))
@@ -338,6 +363,8 @@ def report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3) -> dict
         plot_all(groups, out / "figure5.png")
         written["figure5"] = str(out / "figure5.png")
         parts.insert(2, "![all envs](figure5.png)\n")
+    if evaluations:
+        parts += [evaluations_table([Path(e) for e in evaluations])]
     md = out / "results.md"
     md.write_text("\n".join(parts))
     written["results.md"] = str(md)
@@ -349,12 +376,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("runs_dir", metavar="RUNS_DIR")
     p.add_argument("--out", required=True, metavar="DIR", help="where the PNGs and results.md go")
     p.add_argument("--final-epochs", type=int, default=3, help="epochs averaged for the final return/score")
+    p.add_argument("--evaluations", nargs="+", metavar="CSV", default=[],
+                   help="test-time evaluation CSVs (python -m sgpo_diff.evaluate ... --csv FILE) to tabulate too")
     a = p.parse_args(argv)
     if a.final_epochs <= 0:
         print("error: --final-epochs must be > 0", file=sys.stderr)
         return 2
     try:
-        written = report(a.runs_dir, a.out, a.final_epochs)
+        missing = [e for e in a.evaluations if not Path(e).is_file()]
+        if missing:
+            raise FileNotFoundError(f"evaluation CSV {missing[0]} does not exist")
+        written = report(a.runs_dir, a.out, a.final_epochs, a.evaluations)
     except FileNotFoundError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

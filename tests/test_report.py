@@ -125,3 +125,21 @@ def test_cv_sources_table_weights_epochs_by_their_cv_steps(runs, tmp_path):
     table = report.markdown_table(ENV, report.group(report.load_runs(runs))[ENV])
     # wall time per env step: CPO (10 + 20) / 2 / 5000; SGPO 5 / 2000 -> 0.83
     assert "| 15 | 1.00 | 2 |" in table and "| 5 | 0.83 | 1 |" in table
+
+
+def test_evaluation_csvs_get_a_table_per_env(runs, tmp_path):
+    from sgpo_diff.evaluate import append_csv
+
+    base = {"env": ENV, "episodes": 30, "deterministic": False}
+    for seed, (ret, cv) in enumerate([(2.0, 1.0), (4.0, 3.0)]):
+        append_csv(tmp_path / "sgpo.csv", {**base, "run_dir": f"r{seed}", "safeguard": True, "lookahead": "learned",
+                                           "feasibility": "rows", "return_mean": ret, "cv_mean": cv, "score_mean": 1.0})
+        append_csv(tmp_path / "sgpo.csv", {**base, "run_dir": f"r{seed}", "safeguard": False, "return_mean": ret,
+                                           "cv_mean": 10 * cv, "score_mean": 0.5})
+    out = tmp_path / "out"
+    assert report.main([str(runs), "--out", str(out), "--evaluations", str(tmp_path / "sgpo.csv")]) == 0
+    md = (out / "results.md").read_text()
+    assert "test-time evaluations" in md
+    assert "| sgpo | learned rows, rows | 2 | 30 | 3.00 ± 1.00 | 2.0 ± 1.0 | 1.000 ± 0.000 |" in md
+    assert "| sgpo | no safeguard | 2 | 30 | 3.00 ± 1.00 | 20.0 ± 10.0 | 0.500 ± 0.000 |" in md
+    assert report.main([str(runs), "--out", str(out), "--evaluations", str(tmp_path / "nope.csv")]) == 2
