@@ -402,14 +402,16 @@ class _Slack:
         self.norm_a = math.sqrt(_dot(a, a))
         self.zero = [not any(row) for row in A]
 
-    def at(self, x: list) -> list:
-        """The tolerance of every row at x."""
-        base = self.norm_a + math.sqrt(sum((xc - ac) ** 2 for xc, ac in zip(x, self.a)))
-        return [0.0 if z else self.tol * (abs(bi) + base) for z, bi in zip(self.zero, self.b)]
+    def base(self, x: list) -> float:
+        """|a| + |x - a|, the part of the tolerance that depends on x."""
+        return self.norm_a + math.sqrt(sum((xc - ac) ** 2 for xc, ac in zip(x, self.a)))
 
-    def excess(self, A: list, x: list, i: int, at: list | None = None) -> float:
-        """A_i x - b_i minus the tolerance (``at``: :meth:`at` of x, if already computed): > 0 iff violated."""
-        return _dot(A[i], x) - self.b[i] - (self.at(x) if at is None else at)[i]
+    def excess(self, A: list, x: list, i: int, base: float | None = None) -> float:
+        """A_i x - b_i minus the tolerance (``base``: :meth:`base` of x, if already computed): > 0 iff violated."""
+        v = _dot(A[i], x) - self.b[i]
+        if self.zero[i]:
+            return v
+        return v - self.tol * (abs(self.b[i]) + (self.base(x) if base is None else base))
 
 
 def _dual_active_set(a: list, A: list, b: list, K: int, tol: float, max_iter: int = 200):
@@ -452,9 +454,9 @@ def _dual_active_set_solve(x, active, u, A, b, considered, slack, max_iter) -> b
     """Goldfarb-Idnani iterations over ``considered`` (in place). False when they are infeasible."""
     m = len(x)
     for _ in range(max_iter):
-        p, worst, at = -1, 0.0, slack.at(x)
+        p, worst, base = -1, 0.0, slack.base(x)
         for i in considered:
-            v = slack.excess(A, x, i, at)
+            v = slack.excess(A, x, i, base)
             if v > worst and i not in active:
                 p, worst = i, v
         if p < 0:
