@@ -135,16 +135,17 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
         cvs.append(cv)
         scores.append(score(ret, cv))
     env.close()
-    sources = {}
+    sources = stats = {}
     if guard is not None:
         from sgpo_diff.algos.sgpo import cv_sources
 
+        stats = guard.pop_stats()
         sources = cv_sources(guard.pop_trace(), np.array(step_cv)[:, None], np.array(step_next_c)[:, None],
                              len(guard.net.horizons))
     out = {"run_dir": str(run_dir), "env": env_id or cfg.env, "episodes": episodes, "deterministic": deterministic,
            "safeguard": guard is not None, "lookahead": lookahead if guard is not None else None,
            "feasibility": guard.feasibility if guard is not None else None,
-           **(guard.pop_stats() if guard is not None else {}), **sources,
+           **stats, **sources,
            "return_mean": float(np.mean(rets)), "return_std": float(np.std(rets)), "cv_mean": float(np.mean(cvs)),
            "cv_std": float(np.std(cvs)), "score_mean": float(np.mean(scores)), "score_std": float(np.std(scores))}
     if video:

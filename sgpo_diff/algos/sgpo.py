@@ -67,12 +67,9 @@ class LookaheadSafeguard:
         self.net, self.d_step, self.fallback, self.feasibility = net, float(d_step), fallback, feasibility
         self.executed = executed
         self.low, self.high = np.asarray(low, np.float64), np.asarray(high, np.float64)
-        self._reset_stats()
-        self._trace: list[tuple] = []
-
-    def _reset_stats(self) -> None:
-        self._n = self._moved = self._clipped = 0
-        self._correction = self._kept = self._outside = 0.0
+        self._trace: list[tuple] = []  # per call: a, a*, executed, kept, moved, g_1, b_1, c_step
+        self._stats_from = 0  # the first call of the trace not yet counted in _sums
+        self._sums = np.zeros(6)  # steps, moved, clipped, ||a_exec - a||, ||a* - clip(a*)||, kept rows
 
     def rows(self, obs: torch.Tensor, c_step) -> tuple[torch.Tensor, torch.Tensor]:
         """Rows (G, h) of eq. 8 for a batch of (normalised) observations; no gradient into the networks."""
@@ -86,29 +83,22 @@ class LookaheadSafeguard:
 
     def __call__(self, obs: torch.Tensor, action: np.ndarray, c_step: np.ndarray) -> np.ndarray:
         g, b = self.net.forward_numpy(obs.numpy())  # numpy: no torch overhead per rollout step
-        c_step = np.asarray(c_step, np.float64)
+        c_step = np.array(c_step, np.float64)  # a copy: the trace keeps it
         G, h = safeguard_rows(g.astype(np.float64), b, c_step, self.d_step)
-        a = np.asarray(action, np.float64)
+        a = np.array(action, np.float64)
         res = project(a, G, h, *self._box())
         a_star = res.action
         out = np.clip(a_star, self.low, self.high)
-        clipped = (out != a_star).any(axis=1)
-        self._outside += float(np.sqrt(((a_star - out) ** 2).sum(axis=1)).sum())
-        if self.executed == "nearest_in_box" and clipped.any():
-            out = self._nearest_in_box(a, G, h, res.num_kept, out, clipped)
+        if self.executed == "nearest_in_box":
+            clipped = (out != a_star).any(axis=1)
+            if clipped.any():
+                out = self._nearest_in_box(a, G, h, res.num_kept, out, clipped)
         # a* differs from a exactly when a kept row has a positive multiplier (stationarity of eq. 8)
         moved = res.multipliers.any(axis=1)
         if self.fallback == "descend":
             out, moved = self._descend(out, moved, G, res.num_kept)
-        d = out - a
-        self._n += len(a)
-        self._moved += int(np.count_nonzero(moved))
-        self._clipped += int(np.count_nonzero(clipped))
-        self._correction += float(np.sqrt((d * d).sum(axis=1)).sum())
-        self._kept += int(res.num_kept.sum())
-        first = self.net.horizons[0] == 1  # predicted c_step(s_{t+1}) = g_1 . a_exec + b_1 + c_step(s_t), eq. 7
-        pred = np.einsum("bm,bm->b", g[:, 0], out) + b[:, 0] + c_step if first else np.full(len(a), np.nan)
-        self._trace.append((res.num_kept, clipped, a_star, pred))
+        # the statistics are computed from this record, for the whole epoch at once (pop_stats, trace)
+        self._trace.append((a, a_star, out, res.num_kept, moved, g[:, 0], b[:, 0], c_step))
         return out
 
     def _nearest_in_box(self, a, G, h, kept, out, clipped):
@@ -137,27 +127,44 @@ class LookaheadSafeguard:
             moved[stuck] |= (slope != 0).any(axis=1)
         return out, moved
 
+    def _stacked(self, start: int = 0) -> tuple:
+        return tuple(np.stack(v) for v in zip(*self._trace[start:]))
+
+    def _count(self) -> None:
+        """Add the calls not yet counted to the running sums of the statistics (vectorised over the calls)."""
+        if len(self._trace) > self._stats_from:
+            a, a_star, out, kept, moved, *_ = self._stacked(self._stats_from)
+            clip = np.clip(a_star, self.low, self.high)
+            norm = lambda x: np.sqrt((x * x).sum(axis=-1)).sum()  # noqa: E731
+            self._sums += (kept.size, moved.sum(), (clip != a_star).any(axis=-1).sum(), norm(out - a),
+                           norm(a_star - clip), kept.sum())
+            self._stats_from = len(self._trace)
+
     def pop_stats(self) -> dict[str, float]:
-        """Intervention rate (a kept row moved a), share of steps where the clip changed a*, mean ||a_exec - a||,
-        mean ||a* - clip(a*)||, mean kept rows; then reset."""
-        n = max(self._n, 1)
-        out = {"sg_intervention": self._moved / n, "sg_clipped": self._clipped / n,
-               "sg_correction": self._correction / n, "sg_outside_box": self._outside / n,
-               "sg_kept_rows": self._kept / n}
-        self._reset_stats()
-        return out
+        """Over the calls since the last ``pop_stats``: the intervention rate (a kept row moved a), the share of
+        steps where the clip changed a*, mean ||a_exec - a||, mean ||a* - clip(a*)||, mean kept rows; then reset."""
+        self._count()
+        n, *sums = self._sums
+        self._sums = np.zeros(6)
+        keys = ("sg_intervention", "sg_clipped", "sg_correction", "sg_outside_box", "sg_kept_rows")
+        return {k: float(v / max(n, 1)) for k, v in zip(keys, sums)}
 
     def trace(self) -> dict[str, np.ndarray]:
-        """The calls since the last ``pop_trace``, stacked: ``kept`` (T, N), ``clipped`` (T, N), ``a_star``
-        (T, N, m), ``pred`` (T, N)."""
+        """The calls since the last ``pop_trace``, stacked: ``kept`` (T, N), ``clipped`` (T, N: the clip changed
+        a*), ``a_star`` (T, N, m), ``pred`` (T, N: the predicted c_step(s_{t+1}) = g_1 . a_exec + b_1 + c_step(s_t),
+        eq. 7, NaN when M does not start at 1)."""
         if not self._trace:
             return {}
-        kept, clipped, a_star, pred = (np.stack(v) for v in zip(*self._trace))
+        a, a_star, out, kept, moved, g1, b1, c = self._stacked()
+        pred = np.einsum("...m,...m->...", g1, out) + b1 + c if self.net.horizons[0] == 1 else np.full(kept.shape, np.nan)
+        clipped = (np.clip(a_star, self.low, self.high) != a_star).any(axis=-1)
         return {"kept": kept, "clipped": clipped, "a_star": a_star, "pred": pred}
 
     def pop_trace(self) -> dict[str, np.ndarray]:
+        """The trace (see ``trace``), then forget it; the statistics of its calls stay for ``pop_stats``."""
+        self._count()
         out = self.trace()
-        self._trace = []
+        self._trace, self._stats_from = [], 0
         return out
 
     def project_differentiable(self, obs: torch.Tensor, a: torch.Tensor, c_step: torch.Tensor,
