@@ -247,6 +247,13 @@ def _unit_rows(G: np.ndarray, h: np.ndarray):
     return G / safe[..., None], h / safe, norms
 
 
+def _row_norms_torch(A: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`_unit_rows`' row norms in torch (overflow-safe, differentiable): ``(norms, norms with 0 -> 1)``."""
+    big = A.detach().abs().amax(dim=-1, keepdim=True).clamp_min(torch.finfo(A.dtype).tiny)
+    norms = torch.linalg.vector_norm(A / big, dim=-1) * big[..., 0]
+    return norms, torch.where(norms > 0, norms, torch.ones_like(norms))
+
+
 def _instance_scale(a, hn, norms, low, high) -> np.ndarray:
     """A power of two per instance near max(|a|, |h_k| of the non-zero rows, |box|); 1 where all are zero.
 
@@ -604,9 +611,7 @@ def _project_exact_torch(a, G, h, low, high, tol) -> ProjectionResult:
     f64 = lambda t: None if t is None else t.to(torch.float64)  # noqa: E731
     a64 = f64(a)
     A, b = _constraints(f64(G), f64(h), f64(low), f64(high))  # (B, n, m), (B, n) with autograd
-    big = A.detach().abs().amax(dim=-1, keepdim=True).clamp_min(torch.finfo(torch.float64).tiny)
-    norms = torch.linalg.vector_norm(A / big, dim=-1) * big[..., 0]  # overflow-safe row norms
-    scale = torch.where(norms > 0, norms, torch.ones_like(norms))
+    _, scale = _row_norms_torch(A)
     n = sets.n  # a zero row n stands in for the padded slots (and for every slot when there is no constraint)
     An = torch.cat([A / scale[..., None], A.new_zeros(B, 1, m)], dim=1)
     bn = torch.cat([b / scale, b.new_zeros(B, 1)], dim=1)
@@ -724,9 +729,7 @@ def _project_cvxpylayers(a, G, h, low, high, solver_args) -> ProjectionResult:
     has_low, has_high = low is not None, high is not None
     to64 = lambda t: None if t is None else t.to(torch.float64)  # noqa: E731
     a64, G64, h64, low64, high64 = map(to64, (a, G, h, low, high))
-    big = G64.detach().abs().amax(dim=-1, keepdim=True).clamp_min(torch.finfo(torch.float64).tiny)
-    norms = torch.linalg.vector_norm(G64 / big, dim=-1) * big[..., 0]
-    safe = torch.where(norms > 0, norms, torch.ones_like(norms))
+    norms, safe = _row_norms_torch(G64)
     Gn, hn = G64 / safe[..., None], h64 / safe
     host = lambda t: None if t is None else t.detach().cpu().numpy()  # noqa: E731
     s_np = _instance_scale(host(a64), host(hn), host(norms), host(low64), host(high64))
