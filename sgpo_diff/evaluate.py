@@ -90,6 +90,10 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
         raise ConfigError(f"unknown lookahead {lookahead!r}; choose one of {', '.join(LOOKAHEADS)}")
     run_dir = Path(run_dir)
     cfg, policy, norm, algo_state = load_policy(run_dir)
+    if (lookahead != "learned" or feasibility is not None) and not (safeguard and cfg.algo in ("sgpo", "sl")):
+        raise ConfigError(f"--lookahead and --feasibility choose how the safeguard acts; {run_dir} is a "
+                          f"{cfg.algo} run{'' if cfg.algo in ('sgpo', 'sl') else ' without one'}"
+                          f"{' and --no-safeguard turns it off' if not safeguard else ''}")
     env = gym.make(env_id or cfg.env, render_mode="rgb_array" if video else None, **cfg.env_kwargs)
     guard = oracle = None
     if safeguard and cfg.algo in ("sgpo", "sl"):

@@ -67,3 +67,9 @@ def test_several_runs_append_csv_rows(run_dir, tmp_path, capsys):
     ref = evaluate(run_dir, episodes=2, deterministic=True)
     assert float(rows[2]["return_mean"]) == pytest.approx(ref["return_mean"])
     assert capsys.readouterr().out.count("episodes (deterministic)") == 3
+
+
+def test_safeguard_options_on_a_run_without_safeguard_are_an_error(run_dir, capsys):
+    assert main([str(run_dir), "--episodes", "1", "--lookahead", "oracle"]) == 2
+    assert "ppo run without one" in capsys.readouterr().err
+    assert main([str(run_dir), "--episodes", "1", "--feasibility", "box"]) == 2
