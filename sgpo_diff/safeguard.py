@@ -500,25 +500,40 @@ def _dual_active_set_solve(x, active, u, A, b, considered, slack, max_iter) -> b
     raise RuntimeError("the dual active-set method did not converge; use the batched exact path")
 
 
-def _project_small(a, G, h, low, high, tol):
-    """Scaled unit-row instances one by one with the dual active-set method, in plain Python lists.
-
-    Returns ``(actions, kept, support, nu)``: the support padded like :class:`_ActiveSets` and the multipliers
-    ``nu`` (B, n) of 1/2 ||x - a||^2.
+def _solve_few(a, G, h, low, high, tol):
+    """Instances one by one with the dual active-set method, all in plain Python (a rollout step's few
+    corrections): each is scaled as :func:`_unit_rows` and :func:`_instance_scale` do, with the same floating-point
+    operations, solved, and mapped back. Returns ``(actions, kept, support, nu)`` in the original units: the support
+    padded like :class:`_ActiveSets` and the multipliers ``nu`` (B, n) of 1/2 ||x - a||^2.
     """
     B, K, m = G.shape
     n = K + m * ((low is not None) + (high is not None))
     eye = [[float(j == c) for c in range(m)] for j in range(m)]
     box_rows = (eye if high is not None else []) + ([[-v for v in e] for e in eye] if low is not None else [])
     high_l = high.tolist() if high is not None else [[]] * B
-    neg_low_l = (-low).tolist() if low is not None else [[]] * B
+    low_l = low.tolist() if low is not None else [[]] * B
     actions, kept, support, nu = [], [], [], []
-    for a_i, G_i, h_i, hi_i, nlo_i in zip(a.tolist(), G.tolist(), h.tolist(), high_l, neg_low_l):
-        x, active, u, k = _dual_active_set(a_i, G_i + box_rows, h_i + hi_i + nlo_i, K, tol)
+    for a_i, G_i, h_i, hi_i, lo_i in zip(a.tolist(), G.tolist(), h.tolist(), high_l, low_l):
+        rows, rhs, norms = [], [], []
+        for g, hk in zip(G_i, h_i):  # unit rows (zero rows stay zero), overflow-safe
+            big = max(map(abs, g))
+            big = big if big > 0 else 1.0
+            nk = math.sqrt(sum(v * v for v in (u / big for u in g))) * big
+            safe = nk if nk > 0 else 1.0
+            rows.append([u / safe for u in g])
+            rhs.append(hk / safe)
+            norms.append(safe)
+        v = max(map(abs, a_i), default=0.0)
+        v = max(v, max((abs(r) for r, row in zip(rhs, G_i) if any(row)), default=0.0))
+        v = max(v, max(map(abs, hi_i), default=0.0), max(map(abs, lo_i), default=0.0))
+        sc = math.ldexp(1.0, math.frexp(v)[1]) if v > 0 else 1.0  # the power of two of _instance_scale
+        x, active, u, k = _dual_active_set([c / sc for c in a_i], rows + box_rows,
+                                           [r / sc for r in rhs] + [c / sc for c in hi_i] + [-(c / sc) for c in lo_i],
+                                           K, tol)
         lam = [0.0] * n
         for q, uq in zip(active, u):
-            lam[q] = uq
-        actions.append(x)
+            lam[q] = uq * sc / (norms[q] if q < K else 1.0)
+        actions.append([c * sc for c in x])
         kept.append(k)
         support.append(active + list(range(n + len(active), n + m)))
         nu.append(lam)
@@ -554,35 +569,35 @@ def _solve(a, G, h, low, high, tol, sets: _ActiveSets, need_support: bool = Fals
         nu[:, K : K + m] = np.maximum(a - high, 0)  # stationarity of the clip: x - a = -nu n
     if low is not None:
         nu[:, K + m * has_high : n] = np.maximum(low - a, 0)
-    Gn, hn, norms = _unit_rows(G[todo], h[todo])
-    lo_t, hi_t = (None if v is None else v[todo] for v in (low, high))
-    s = _instance_scale(a[todo], hn, norms, lo_t, hi_t)
-    sc = lambda v: None if v is None else v / s[:, None]  # noqa: E731
-    a_s, h_s, lo_s, hi_s = sc(a[todo]), hn / s[:, None], sc(lo_t), sc(hi_t)
-    if todo.size <= _SMALL_BATCH:  # the dual active-set method covers the shortcuts' cases at no extra cost
-        hard = np.arange(todo.size)
-    else:
+    few = todo  # the instances for the plain-Python dual active-set method
+    if todo.size > _SMALL_BATCH:
+        Gn, hn, norms = _unit_rows(G[todo], h[todo])
+        lo_t, hi_t = (None if v is None else v[todo] for v in (low, high))
+        s = _instance_scale(a[todo], hn, norms, lo_t, hi_t)
+        sc = lambda v: None if v is None else v / s[:, None]  # noqa: E731
+        a_s, h_s, lo_s, hi_s = sc(a[todo]), hn / s[:, None], sc(lo_t), sc(hi_t)
         easy, k_easy = _fast_path(action[todo] / s[:, None], a_s, Gn, h_s, lo_s, hi_s, tol)
         kstar[todo] = k_easy
         hard = np.flatnonzero(~easy)
-    if hard.size:
-        idx = todo[hard]
-        pick = lambda v: None if v is None else v[hard]  # noqa: E731
-        if hard.size <= _SMALL_BATCH:  # few corrections (a rollout over envs): plain Python on those only
-            x, k, sup, nu_h = _project_small(a_s[hard], Gn[hard], h_s[hard], pick(lo_s), pick(hi_s), tol)
-        else:
+        few = todo[hard] if hard.size <= _SMALL_BATCH else few[:0]
+        if hard.size > _SMALL_BATCH:  # many corrections: the enumeration, vectorised
+            idx = todo[hard]
+            pick = lambda v: None if v is None else v[hard]  # noqa: E731
             A, b = _constraints(Gn[hard], h_s[hard], pick(lo_s), pick(hi_s))
             best, k, x, nu_s = _select_batch(a_s[hard], A, b, K, sets, tol)
-            sup = sets.support[best]
             nu_h = np.zeros((hard.size, n + m))
-            np.put_along_axis(nu_h, sup, nu_s, axis=1)  # padding lands in columns n..
-            nu_h = nu_h[:, :n]
-        sh = s[hard][:, None]
-        action[idx], kstar[idx] = x * sh, k
+            np.put_along_axis(nu_h, sets.support[best], nu_s, axis=1)  # padding lands in columns n..
+            sh = s[hard][:, None]
+            action[idx], kstar[idx] = x * sh, k
+            if need_support:
+                support[idx] = sets.support[best]
+            scale = np.concatenate([np.where(norms[hard] > 0, norms[hard], 1.0), np.ones((hard.size, n - K))], axis=1)
+            nu[idx] = nu_h[:, :n] * sh / scale
+    if few.size:  # few corrections (a rollout over envs); the dual active-set method covers the shortcuts' cases
+        pick = lambda v: None if v is None else v[few]  # noqa: E731
+        action[few], kstar[few], sup, nu[few] = _solve_few(a[few], G[few], h[few], pick(low), pick(high), tol)
         if need_support:
-            support[idx] = sup
-        scale = np.concatenate([np.where(norms[hard] > 0, norms[hard], 1.0), np.ones((hard.size, n - K))], axis=1)
-        nu[idx] = nu_h * sh / scale
+            support[few] = sup
     if has_low or has_high:  # the box holds exactly (a*'s bound coordinates equal the bound)
         np.clip(action, low, high, out=action)
     lam_rows, lam_box = _split_multipliers(2 * nu, K, m, has_low, has_high)
