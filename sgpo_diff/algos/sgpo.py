@@ -69,6 +69,7 @@ class LookaheadSafeguard:
         self.low, self.high = np.asarray(low, np.float64), np.asarray(high, np.float64)
         self._trace: list[tuple] = []  # per call: a, a*, executed, kept, moved, g_1, b_1, c_step
         self._stats_from = 0  # the first call of the trace not yet counted in _sums
+        self._stack: tuple = (0, ())  # (number of calls, their stacked arrays), see _stacked
         self._sums = np.zeros(6)  # steps, moved, clipped, ||a_exec - a||, ||a* - clip(a*)||, kept rows
 
     def rows(self, obs: torch.Tensor, c_step) -> tuple[torch.Tensor, torch.Tensor]:
@@ -128,7 +129,14 @@ class LookaheadSafeguard:
         return out, moved
 
     def _stacked(self, start: int = 0) -> tuple:
-        return tuple(np.stack(v) for v in zip(*self._trace[start:]))
+        """The trace's calls from ``start`` on, stacked; the stack of the whole trace is kept until it grows (the
+        epoch's statistics and its trace read the same arrays)."""
+        if start == 0 and self._stack[0] == len(self._trace):
+            return self._stack[1]
+        out = tuple(np.stack(v) for v in zip(*self._trace[start:]))
+        if start == 0:
+            self._stack = (len(self._trace), out)
+        return out
 
     def _count(self) -> None:
         """Add the calls not yet counted to the running sums of the statistics (vectorised over the calls)."""
@@ -164,7 +172,7 @@ class LookaheadSafeguard:
         """The trace (see ``trace``), then forget it; the statistics of its calls stay for ``pop_stats``."""
         self._count()
         out = self.trace()
-        self._trace, self._stats_from = [], 0
+        self._trace, self._stats_from, self._stack = [], 0, (0, ())
         return out
 
     def project_differentiable(self, obs: torch.Tensor, a: torch.Tensor, c_step: torch.Tensor,
