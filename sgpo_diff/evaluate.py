@@ -97,7 +97,7 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
     env = gym.make(env_id or cfg.env, render_mode="rgb_array" if video else None, **cfg.env_kwargs)
     guard = oracle = None
     if safeguard and cfg.algo in ("sgpo", "sl"):
-        from sgpo_diff.algos.sgpo import FEASIBILITY, LookaheadSafeguard, resolve_d_step, safeguard_from_state
+        from sgpo_diff.algos.sgpo import FEASIBILITY, safeguard_from_state
 
         if feasibility is not None and feasibility not in FEASIBILITY:
             raise ConfigError(f"unknown feasibility {feasibility!r}; choose one of {', '.join(FEASIBILITY)}")
@@ -110,9 +110,7 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
                 with torch.no_grad():
                     return policy(norm.normalize(np.asarray(raw_obs)[None]))[0][0].numpy()
 
-            oracle = OracleLookahead(env, mean_action, cfg.horizons)
-            guard = LookaheadSafeguard(oracle, resolve_d_step(cfg), env.action_space.low, env.action_space.high,
-                                       cfg.sg_fallback, guard.feasibility)
+            guard.net = oracle = OracleLookahead(env, mean_action, cfg.horizons)  # the run's safeguard, measured rows
     gen = torch.Generator().manual_seed(seed)
     low, high = env.action_space.low, env.action_space.high
     rets, cvs, scores, frames, step_cv, step_next_c = [], [], [], [], [], []
