@@ -557,13 +557,6 @@ def _solve(a, G, h, low, high, tol, sets: _ActiveSets, need_support: bool = Fals
     Gx = np.matmul(G, action[..., None])[..., 0]
     todo = np.flatnonzero(~(Gx <= h).all(axis=1))  # the rollout's usual case: clip(a) meets every row exactly
     support = _clip_support(a, low, high, K) if need_support else None
-    if todo.size == 0:
-        lam_box = np.zeros((B, m, 2))
-        if has_low:
-            lam_box[..., 0] = 2 * np.maximum(low - a, 0)  # stationarity of the clip: 2 (a* - a) = mu_low
-        if has_high:
-            lam_box[..., 1] = 2 * np.maximum(a - high, 0)
-        return action, kstar, support, np.zeros((B, K)), lam_box
     nu = np.zeros((B, n))
     if high is not None:
         nu[:, K : K + m] = np.maximum(a - high, 0)  # stationarity of the clip: x - a = -nu n
