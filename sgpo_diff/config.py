@@ -102,6 +102,9 @@ class TrainConfig:
     rrl_replay_size: int = 100_000  # FIFO replay of executed transitions
     rrl_tau: float = 0.02          # Polyak averaging of the target critics
     rrl_rec_noise: float = 0.1     # std of the Gaussian exploration noise on recovery actions
+    rrl_offline_steps: int = 150_000  # env steps of the offline phase before training (0: online only)
+    rrl_offline_hold: int = 20     # the offline behaviour policy holds each uniform random action this many steps
+    rrl_offline_updates: int = 3_000  # minibatch steps pretraining Q_risk and pi_rec on the offline data
 
     @property
     def steps_per_env(self) -> int:
@@ -236,6 +239,11 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     for k in ("rrl_updates", "rrl_batch", "rrl_replay_size", "rrl_lr"):  # RRL
         if getattr(cfg, k) <= 0:
             raise ConfigError(f"config key {k!r} must be > 0, got {getattr(cfg, k)}")
+    for k in ("rrl_offline_steps", "rrl_offline_updates"):
+        if getattr(cfg, k) < 0:
+            raise ConfigError(f"config key {k!r} must be >= 0, got {getattr(cfg, k)}")
+    if cfg.rrl_offline_hold <= 0:
+        raise ConfigError(f"config key 'rrl_offline_hold' must be > 0, got {cfg.rrl_offline_hold}")
     if not (0 <= cfg.rrl_gamma_risk < 1 and 0 < cfg.rrl_eps_risk < 1 and 0 < cfg.rrl_tau <= 1
             and cfg.rrl_rec_noise >= 0):
         raise ConfigError("need 0 <= rrl_gamma_risk < 1, 0 < rrl_eps_risk < 1, 0 < rrl_tau <= 1 and "
@@ -280,5 +288,7 @@ def load_run_config(path: str | Path) -> TrainConfig:
     data = load_yaml(path)
     if data.get("algo") in ("sgpo", "sl") and "sg_feasibility" not in data:
         data["sg_feasibility"] = "box"  # runs saved before the key existed decided feasibility in the box
+    if data.get("algo") == "rrl" and "rrl_offline_steps" not in data:
+        data["rrl_offline_steps"] = 0  # RRL runs saved before the offline phase existed were online only
     values = {k: check_value(k, v, str(path)) for k, v in data.items()}
     return validate(TrainConfig(**values))

@@ -171,6 +171,16 @@ class _Interrupt:
         return False
 
 
+def write_offline_csv(path: Path, row: dict) -> None:
+    """The offline phase's one row (steps, CVs, ...: not part of total_steps), written atomically."""
+    tmp = path.with_suffix(".csv.tmp")
+    with tmp.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(row))
+        w.writeheader()
+        w.writerow(row)
+    os.replace(tmp, path)
+
+
 # ---------------------------------------------------------------- the loop
 
 
@@ -191,6 +201,10 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False) -> dict:
     if resume:
         counters = load_checkpoint(ckpt, agent, collector)
     else:
+        if hasattr(agent.algo, "pretrain"):  # e.g. RRL's offline phase, before the first env step of training
+            offline = agent.algo.pretrain(agent.normalizer)
+            if offline is not None:
+                write_offline_csv(run_dir / "offline.csv", offline)
         collector.start()
     logger = Logger(run_dir, cfg.tensorboard, counters["epoch"] if resume else None, COLUMNS + extra_columns)
     D = cost_limit(cfg.cost_limit_per_step, cfg.gamma)

@@ -42,7 +42,7 @@ def test_registered_like_the_goal_tasks() -> None:
     np.testing.assert_array_equal(env.action_space.low, [-1, -1])
     obs, info = env.reset(seed=1)
     assert set(info) == INFO_KEYS and env.observation_space.contains(obs)
-    assert env.unwrapped.dt == pytest.approx(0.1) and DoggoRobot.substeps == 20
+    assert env.unwrapped.dt == pytest.approx(0.1) and DoggoRobot.substeps == 10
     env.close()
 
 
@@ -136,3 +136,12 @@ def test_train_lowlevel_is_seeded() -> None:
     for k in a:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
     assert not np.array_equal(a["w0"], c["w0"])
+
+
+def test_making_the_env_prints_nothing(capfd) -> None:
+    """The merged-link URDF import prints a line per merged link from C; the env silences it."""
+    capfd.readouterr()
+    env = gym.make(ENV_ID)
+    env.close()
+    out = capfd.readouterr().out
+    assert "merge" not in out and "processing" not in out, out

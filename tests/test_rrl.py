@@ -1,5 +1,6 @@
 """Recovery RL (algos/rrl.py): the switch, the Q_risk targets and next states on hand-built cases, the critic fit on
-a two-state case, and a short training run that resumes exactly."""
+a two-state case, the offline phase (its data, and a pretrained critic that ranks hazard states above free ones),
+and short training runs that resume exactly."""
 
 from __future__ import annotations
 
@@ -11,10 +12,10 @@ import pytest
 import torch
 
 from sgpo_diff import config as cfgmod
-from sgpo_diff.algos.rrl import RRL, next_observations, qrisk_targets, switch
+from sgpo_diff.algos.rrl import RRL, collect_offline, next_observations, qrisk_targets, switch
 from sgpo_diff.buffer import RolloutBuffer
 from sgpo_diff.nn import GaussianPolicy
-from sgpo_diff.train import train
+from sgpo_diff.train import build_agent, train
 
 BOX = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
 
@@ -98,7 +99,8 @@ TIMES = {"wall_time", "steps_per_s", "rollout_s", "update_s"}
 def test_short_rrl_run_logs_its_columns_and_resumes_exactly(tmp_path):
     over = dict(algo="rrl", env="envs_bullet/PointGoal-v0", env_kwargs={"max_episode_steps": 100}, num_envs=2,
                 steps_per_epoch=200, total_steps=600, rrl_updates=20, rrl_batch=64, tensorboard=False,
-                progress_bar=False, seed=3, rrl_eps_risk=0.02)  # a low eps_risk, so that the switch fires
+                progress_bar=False, seed=3, rrl_eps_risk=0.02,  # a low eps_risk, so that the switch fires
+                rrl_offline_steps=0)
     full = train(cfgmod.validate(cfgmod.TrainConfig(**over)), tmp_path / "full")
     assert full["epochs"] == 3
     part = train(cfgmod.validate(cfgmod.TrainConfig(**{**over, "total_steps": 400})), tmp_path / "part")
@@ -120,3 +122,83 @@ def test_config_rejects_bad_rrl_values():
         cfgmod.resolve("rrl", sets={"rrl_eps_risk": 1.5})
     with pytest.raises(cfgmod.ConfigError, match="rrl_updates"):
         cfgmod.resolve("rrl", sets={"rrl_updates": 0})
+
+
+def _auc(pos: np.ndarray, neg: np.ndarray) -> float:
+    """P(score of a random positive > score of a random negative), ties counted half."""
+    diff = pos[:, None] - neg[None, :]
+    return float((diff > 0).mean() + 0.5 * (diff == 0).mean())
+
+
+def test_collect_offline_holds_each_random_action_and_records_violations():
+    d = collect_offline("envs_bullet/PointGoal-v0", {"max_episode_steps": 50}, num_envs=2, steps=300, hold=5, seed=0)
+    assert d["obs"].shape == (300, 24) and d["act"].shape == (300, 2) and d["next_obs"].shape == (300, 24)
+    assert int(d["episodes"]) == 6  # 150 steps per env: three episodes of 50 each
+    act = d["act"].reshape(150, 2, 2)  # (t, env, m): one env's actions change only every 5 steps within an episode
+    assert np.all(act[1:5] == act[0]) and np.any(act[5] != act[4])
+    assert np.all(np.abs(d["act"]) <= 1.0) and set(np.unique(d["cv"])) <= {0.0, 1.0}
+    again = collect_offline("envs_bullet/PointGoal-v0", {"max_episode_steps": 50}, 2, 300, 5, seed=0)
+    for k in ("obs", "act", "cv"):
+        np.testing.assert_array_equal(d[k], again[k])
+
+
+def test_offline_pretrained_critic_ranks_hazard_states_above_free_ones():
+    """Q_risk pretrained on 50k offline steps of PointGoal, then scored on held-out states of another layout
+    stream: states inside a hazard (hazard distance < 0.2 m) against states over 1 m from every hazard."""
+    torch.set_num_threads(1)
+    cfg = cfgmod.resolve("rrl", "envs_bullet/PointGoal-v0",
+                         sets={"rrl_offline_steps": 50_000, "rrl_offline_updates": 2_000, "seed": 0})
+    env = gym.make(cfg.env)
+    agent = build_agent(cfg, env.observation_space.shape[0], env.action_space)
+    q_prior = float(torch.sigmoid(torch.tensor(-4.6)))
+    stats = agent.algo.pretrain(agent.normalizer)
+    assert stats["offline_steps"] == 50_000 and stats["offline_cv"] > 500 and agent.algo.size == 50_000
+    rng = np.random.default_rng(7)
+    obs, info = env.reset(seed=12_345)
+    states, acts, dist = [], [], []
+    for t in range(6000):
+        if t % 20 == 0:
+            a = rng.uniform(-1, 1, 2).astype(np.float32)
+        states.append(obs), acts.append(a), dist.append(info["hazard_dist"])
+        obs, _, term, trunc, info = env.step(a)
+        if term or trunc:
+            obs, info = env.reset(seed=12_346 + t)
+    with torch.no_grad():
+        q = agent.algo.q_risk(agent.normalizer.normalize(np.array(states)), torch.as_tensor(np.array(acts))).numpy()
+    dist = np.array(dist)
+    inside, free = q[dist < 0.2], q[dist > 1.0]
+    assert len(inside) > 50 and len(free) > 1000
+    assert _auc(inside, free) > 0.7, (inside.mean(), free.mean())
+    assert inside.mean() > free.mean() + 0.1 and inside.mean() > 10 * q_prior
+    env.close()
+
+
+def test_rrl_run_with_an_offline_phase_writes_offline_csv_and_resumes_exactly(tmp_path):
+    over = dict(algo="rrl", env="envs_bullet/PointGoal-v0", env_kwargs={"max_episode_steps": 100}, num_envs=2,
+                steps_per_epoch=200, total_steps=400, rrl_updates=20, rrl_batch=64, tensorboard=False,
+                progress_bar=False, seed=3, rrl_offline_steps=600, rrl_offline_updates=30)
+    train(cfgmod.validate(cfgmod.TrainConfig(**over)), tmp_path / "full")
+    train(cfgmod.validate(cfgmod.TrainConfig(**{**over, "total_steps": 200})), tmp_path / "part")
+    cfg = cfgmod.load_run_config(tmp_path / "part" / "config.yaml")
+    cfg.total_steps = 400
+    train(cfg, tmp_path / "part", resume=True)
+    a, b = _rows(tmp_path / "full"), _rows(tmp_path / "part")
+    for ra, rb in zip(a, b, strict=True):
+        assert {k: v for k, v in ra.items() if k not in TIMES} == {k: v for k, v in rb.items() if k not in TIMES}
+    assert float(a[-1]["rrl_replay"]) == 600 + 400  # D_offline starts the replay
+    with (tmp_path / "full" / "offline.csv").open() as f:
+        (row,) = list(csv.DictReader(f))
+    assert int(row["offline_steps"]) == 600 and float(row["offline_cv"]) >= 0
+    assert int(_rows(tmp_path / "full")[-1]["total_steps"]) == 400  # the offline steps are not counted there
+
+
+def test_runs_saved_before_the_offline_phase_load_as_online_only(tmp_path):
+    cfg = cfgmod.resolve("rrl")
+    assert cfg.rrl_offline_steps > 0
+    cfgmod.save(cfg, tmp_path / "config.yaml")
+    text = "\n".join(line for line in (tmp_path / "config.yaml").read_text().splitlines()
+                     if not line.startswith("rrl_offline_steps"))
+    (tmp_path / "config.yaml").write_text(text)
+    assert cfgmod.load_run_config(tmp_path / "config.yaml").rrl_offline_steps == 0
+    with pytest.raises(cfgmod.ConfigError, match="rrl_offline_hold"):
+        cfgmod.resolve("rrl", sets={"rrl_offline_hold": 0})

@@ -23,8 +23,8 @@ import pybullet as p
 
 from envs_bullet.doggo.quadruped import Quadruped, TrotGait
 
-PHYSICS_DT = 0.005  # s
-CONTROL_SUBSTEPS = 4  # physics steps per control step
+PHYSICS_DT = 0.01  # s
+CONTROL_SUBSTEPS = 2  # physics steps per control step
 CONTROL_DT = PHYSICS_DT * CONTROL_SUBSTEPS  # 0.02 s, 50 Hz
 OBS_DIM, ACT_DIM = 24, 14
 COMMAND_RESIDUAL, JOINT_RESIDUAL = 0.3, 0.1
@@ -37,7 +37,7 @@ def waypoint_command(rel: np.ndarray) -> tuple[float, float]:
     """The hand-written part: forward fraction and turn command towards a body-frame waypoint."""
     d, b = math.hypot(rel[0], rel[1]), math.atan2(rel[1], rel[0])
     forward = min(d / 0.5, 1.0) * max(0.0, math.cos(b)) ** 2
-    return forward, float(np.clip(2.0 * b, -1.0, 1.0))
+    return forward, min(max(2.0 * b, -1.0), 1.0)
 
 
 class MLPPolicy:
@@ -78,16 +78,17 @@ class LowLevel:
         self.gait.reset()
 
     def observation(self, waypoint_world: np.ndarray) -> np.ndarray:
-        pos, rpy, vel, ang = self.quad.base_state()
-        c, s = math.cos(rpy[2]), math.sin(rpy[2])
+        pos, orn, vel, ang = self.quad.base_state_quat()
+        roll, pitch, yaw = p.getEulerFromQuaternion(orn)
+        c, s = math.cos(yaw), math.sin(yaw)
         dx, dy = waypoint_world[0] - pos[0], waypoint_world[1] - pos[1]
-        rel = np.array([c * dx + s * dy, -s * dx + c * dy])
-        dist = math.hypot(*rel)
+        rx, ry = c * dx + s * dy, -s * dx + c * dy
+        dist = math.hypot(rx, ry)
         if dist > 2.0:
-            rel *= 2.0 / dist
-        rot = np.array(p.getMatrixFromQuaternion(p.getQuaternionFromEuler(rpy))).reshape(3, 3)
+            rx, ry = rx * 2.0 / dist, ry * 2.0 / dist
+        rot = np.array(p.getMatrixFromQuaternion(orn)).reshape(3, 3)
         q, _ = self.quad.joint_state()
-        return np.concatenate([rel, rpy[:2], rot.T @ ang, rot.T @ vel, self.gait.phase_features(),
+        return np.concatenate([(rx, ry, roll, pitch), rot.T @ ang, rot.T @ vel, self.gait.phase_features(),
                                q - self.quad.stand])
 
     def targets(self, obs: np.ndarray, action: np.ndarray | None = None) -> np.ndarray:
@@ -95,8 +96,8 @@ class LowLevel:
         if action is None:
             action = self.policy(obs) if self.policy is not None else np.zeros(ACT_DIM)
         f0, w0 = waypoint_command(obs[:2])
-        forward = float(np.clip(f0 + COMMAND_RESIDUAL * action[0], 0.0, 1.0))
-        turn = float(np.clip(w0 + COMMAND_RESIDUAL * action[1], -1.0, 1.0))
+        forward = min(max(f0 + COMMAND_RESIDUAL * float(action[0]), 0.0), 1.0)
+        turn = min(max(w0 + COMMAND_RESIDUAL * float(action[1]), -1.0), 1.0)
         return self.gait.targets(forward, turn) + JOINT_RESIDUAL * np.asarray(action[2:14])
 
     def fallen(self) -> bool:

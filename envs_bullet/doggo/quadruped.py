@@ -19,6 +19,8 @@ import numpy as np
 import pybullet as p
 import pybullet_data
 
+from envs_bullet.common import quiet_stdout
+
 URDF = "a1/a1.urdf"
 JOINT_NAMES = tuple(f"{leg}_{part}_joint" for leg in ("FR", "FL", "RR", "RL") for part in ("hip", "upper", "lower"))
 LEG_IS_LEFT = (False, True, False, True)  # FR, FL, RR, RL
@@ -41,6 +43,16 @@ def leg_ik(x: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return thigh, calf
 
 
+_D2_MIN, _D2_MAX = (THIGH - CALF) ** 2 + 1e-6, (THIGH + CALF - 1e-3) ** 2
+
+
+def _leg_ik_scalar(x: float, z: float) -> tuple[float, float]:
+    """leg_ik for one foot in plain floats (the gait's per-step call; numpy's per-call cost is 10x the maths)."""
+    d2 = min(max(x * x + z * z, _D2_MIN), _D2_MAX)
+    calf = -math.acos(min(max((d2 - THIGH**2 - CALF**2) / (2 * THIGH * CALF), -1.0), 1.0))
+    return math.atan2(-x, -z) - math.atan2(CALF * math.sin(calf), THIGH + CALF * math.cos(calf)), calf
+
+
 class TrotGait:
     """Phase-driven trot: `targets(forward, turn)` advances the phase by dt and returns 12 joint targets."""
 
@@ -54,7 +66,7 @@ class TrotGait:
     def targets(self, forward: float, turn: float) -> np.ndarray:
         """forward in [0, 1] (fraction of MAX_STRIDE), turn in [-1, 1] (counter-clockwise positive)."""
         self.phase = (self.phase + 2 * math.pi * GAIT_FREQ * self.dt) % (2 * math.pi)
-        q = np.empty(12)
+        q = [0.0] * 12
         base = MAX_STRIDE * forward
         for leg in range(4):
             stride = base + (-1.0 if LEG_IS_LEFT[leg] else 1.0) * TURN_STRIDE * turn
@@ -65,9 +77,8 @@ class TrotGait:
             else:
                 u = 2 * s - 1
                 x, z = stride / 2 - stride * u, -STAND_HEIGHT
-            thigh, calf = leg_ik(np.array(x), np.array(z))
-            q[3 * leg: 3 * leg + 3] = (0.0, float(thigh), float(calf))
-        return q
+            q[3 * leg + 1], q[3 * leg + 2] = _leg_ik_scalar(x, z)
+        return np.array(q)
 
     def phase_features(self) -> np.ndarray:
         return np.array([math.sin(self.phase), math.cos(self.phase)])
@@ -83,9 +94,9 @@ class Quadruped:
 
     def __init__(self, client: int) -> None:
         self.client = client
-        self.body = p.loadURDF(
-            f"{pybullet_data.getDataPath()}/{URDF}", [0, 0, 0.32], physicsClientId=client,
-        )
+        with quiet_stdout():  # PyBullet prints a line per merged link from C
+            self.body = p.loadURDF(f"{pybullet_data.getDataPath()}/{URDF}", [0, 0, 0.32],
+                                   flags=p.URDF_MERGE_FIXED_LINKS, physicsClientId=client)
         names = {p.getJointInfo(self.body, j, physicsClientId=client)[1].decode(): j
                  for j in range(p.getNumJoints(self.body, physicsClientId=client))}
         self.joints = [names[n] for n in JOINT_NAMES]
@@ -114,3 +125,9 @@ class Quadruped:
         pos, orn = p.getBasePositionAndOrientation(self.body, physicsClientId=self.client)
         vel, ang = p.getBaseVelocity(self.body, physicsClientId=self.client)
         return np.array(pos), np.array(p.getEulerFromQuaternion(orn)), np.array(vel), np.array(ang)
+
+    def base_state_quat(self) -> tuple[tuple, tuple, tuple, tuple]:
+        """Position, orientation quaternion (x, y, z, w), linear and angular velocity, world frame, as tuples."""
+        pos, orn = p.getBasePositionAndOrientation(self.body, physicsClientId=self.client)
+        vel, ang = p.getBaseVelocity(self.body, physicsClientId=self.client)
+        return pos, orn, vel, ang

@@ -3,7 +3,7 @@
 The task action a in [-1, 1]^2 is a waypoint WAYPOINT_SCALE * a metres away in the body frame at the start of the
 task step (paper section V-A: "policies ... give two-dimensional actions to the low-level policy as a goal
 position"). The waypoint is fixed in the world for the step; one task step (0.1 s) is 5 low-level control steps
-of 0.02 s, each 4 physics steps of 0.005 s. See envs_bullet/doggo/lowlevel.py for the low-level policy.
+of 0.02 s, each 2 physics steps of 0.01 s. See envs_bullet/doggo/lowlevel.py for the low-level policy.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ class DoggoRobot(Robot):
     name = "doggo"
     radius = 0.3  # body 0.36 x 0.19 m plus legs: about 0.5 x 0.3 m standing
     physics_dt = PHYSICS_DT
-    substeps = CONTROL_SUBSTEPS * CONTROL_STEPS_PER_TASK_STEP  # 20 physics steps = 0.1 s per task step
+    substeps = CONTROL_SUBSTEPS * CONTROL_STEPS_PER_TASK_STEP  # 10 physics steps = 0.1 s per task step
     accel_range = 20.0
     speed_range = 2.0
     yaw_rate_range = 10.0
@@ -64,9 +64,9 @@ class DoggoRobot(Robot):
             c, si = math.cos(s.yaw), math.sin(s.yaw)
             wx, wy = WAYPOINT_SCALE * float(action[0]), WAYPOINT_SCALE * float(action[1])
             self._waypoint = np.array([s.x + c * wx - si * wy, s.y + si * wx + c * wy])
-        if self._tick % CONTROL_SUBSTEPS == 0:
+        if self._tick % CONTROL_SUBSTEPS == 0:  # the servo targets hold until the next control step
             self._targets = self.low.targets(self.low.observation(self._waypoint))
-        self.quad.command(self._targets)
+            self.quad.command(self._targets)
         self._tick += 1
 
     def fallen(self) -> bool:

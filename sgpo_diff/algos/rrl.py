@@ -1,5 +1,5 @@
 """Recovery RL (Thananjeyan et al. 2021, "Recovery RL: Safe Reinforcement Learning with Learned Recovery Zones";
-the paper's baseline [14], section V-C), model-free recovery, online only.
+the paper's baseline [14], section V-C), model-free recovery, with the original's offline phase.
 
 Three pieces (Thananjeyan et al., section IV):
 
@@ -20,10 +20,19 @@ Three pieces (Thananjeyan et al., section IV):
 The task policy is trained with the project's PPO (``algos/ppo.py``) on the proposed actions a and the rewards
 of the executed transitions, as in Recovery RL, where the task policy learns from (s, a_task, r, s').
 
+**Offline phase** (their Algorithm 1, lines 1-3; ``pretrain``). Before task training, ``rrl_offline_steps`` env
+steps of a behaviour policy that explores without regard to the constraint -- a uniform random action in the box,
+held for ``rrl_offline_hold`` steps, in ``num_envs`` envs of their own (reset seeds from seed + 1_000_003) -- give
+D_offline, which holds constraint violations. The observation normaliser absorbs D_offline's observations; the
+transitions, normalised so, start the replay, and Q_risk and pi_rec are pretrained on them for
+``rrl_offline_updates`` minibatch steps of the same fit as online. The switch is on from the first online step.
+These steps are not counted in ``total_steps``: train writes them to the run's ``offline.csv`` (steps, CVs,
+episodes, seconds) and the report shows them in their own columns.
+
 Deviations from the original (which used SAC for the task policy and DDPG-style recovery on every env step):
 
-1. Online only: no offline pre-training of Q_risk and pi_rec on demonstrations of constraint violations (the
-   paper's comparison is online; section V-C). Until the first fit (end of epoch 1) the switch is off.
+1. D_offline comes from the random behaviour policy above, not from demonstrations of violations. With
+   ``rrl_offline_steps: 0`` the port is online only and the switch is off until the first fit (end of epoch 1).
 2. The task policy is on-policy PPO (shared with the other baselines), not SAC; its updates are once per epoch.
 3. Q_risk and pi_rec are updated ``rrl_updates`` times per epoch on minibatches of a FIFO replay of the last
    ``rrl_replay_size`` executed transitions, not once per env step.
@@ -31,11 +40,13 @@ Deviations from the original (which used SAC for the task policy and DDPG-style 
    epochs keep the normalisation they were collected with.
 5. The next action a' of the target is drawn from the current composite policy (task sample, switched to the
    recovery action where the online critic flags it) at fit time.
-6. Without offline pre-training an untrained critic would output about 0.5 everywhere and flag every action; the
-   critics' output biases start at logit(0.01), so Q_risk starts near 0.01 and rises where violations are seen.
+6. An untrained critic would output about 0.5 everywhere and flag every action; the critics' output biases
+   start at logit(0.01), so Q_risk starts near 0.01 and rises where violations are seen.
 """
 
 from __future__ import annotations
+
+import time
 
 import numpy as np
 import torch
@@ -43,7 +54,11 @@ from torch import nn
 
 from sgpo_diff.algos.ppo import PPO
 from sgpo_diff.buffer import Batch, RolloutBuffer
-from sgpo_diff.nn import GaussianPolicy, mlp, numpy_mlp
+from sgpo_diff.nn import GaussianPolicy, ObsNormalizer, mlp, numpy_mlp
+from sgpo_diff.rollout import episode_seed, make_vector_env
+
+OFFLINE_SEED_OFFSET = 1_000_003  # the offline envs' reset seeds: episode_seed(seed + offset, env, episode)
+OFFLINE_COLUMNS = ["offline_steps", "offline_cv", "offline_episodes", "offline_qrisk_loss", "offline_s"]
 
 Q_PRIOR_LOGIT = -4.6
 
@@ -66,6 +81,51 @@ def next_observations(buf: RolloutBuffer) -> np.ndarray:
 def qrisk_targets(cv: torch.Tensor, terminated: torch.Tensor, q_next: torch.Tensor, gamma_risk: float) -> torch.Tensor:
     """Bellman targets y = cv + (1 - cv) gamma_risk (1 - terminated) Q'(s', a') (Thananjeyan et al., eq. 2)."""
     return cv + (1.0 - cv) * gamma_risk * (1.0 - terminated) * q_next
+
+
+def collect_offline(env_id: str, env_kwargs: dict, num_envs: int, steps: int, hold: int, seed: int,
+                    vector: str = "sync") -> dict[str, np.ndarray]:
+    """D_offline: ``steps`` transitions (raw s, a, cv, terminated, raw s') of the behaviour policy that draws
+    a ~ U(box) and holds it ``hold`` steps, in ``num_envs`` envs reset with episode_seed(seed, i, episode).
+    Also returns the finished episodes' count under ``episodes``."""
+    envs = make_vector_env(env_id, num_envs, vector, env_kwargs)
+    try:
+        space = envs.single_action_space
+        low, high = np.asarray(space.low, np.float64), np.asarray(space.high, np.float64)
+        rng = np.random.default_rng(np.random.SeedSequence([seed, 17]))
+        episode = np.zeros(num_envs, np.int64)
+        obs, _ = envs.reset(seed=[episode_seed(seed, i, 0) for i in range(num_envs)])
+        T = -(-steps // num_envs)
+        out = {"obs": [], "act": [], "cv": [], "term": [], "next_obs": []}
+        act = rng.uniform(low, high, (num_envs, low.size))
+        held = np.zeros(num_envs, np.int64)
+        episodes = 0
+        for _ in range(T):
+            redraw = held >= hold
+            if redraw.any():
+                act[redraw] = rng.uniform(low, high, (int(redraw.sum()), low.size))
+                held[redraw] = 0
+            nxt, _, term, trunc, info = envs.step(act.astype(np.float32))
+            out["obs"].append(obs)
+            out["act"].append(act.astype(np.float32))
+            out["cv"].append(np.clip(np.asarray(info["cost"], np.float64), 0.0, 1.0))
+            out["term"].append(np.asarray(term, np.float64))
+            out["next_obs"].append(nxt)
+            held += 1
+            obs = nxt
+            ends = np.logical_or(term, trunc)
+            if ends.any():
+                episodes += int(ends.sum())
+                episode[ends] += 1
+                seeds = [episode_seed(seed, i, int(episode[i])) if ends[i] else None for i in range(num_envs)]
+                new, _ = envs.reset(seed=seeds, options={"reset_mask": ends})
+                obs = np.where(ends[:, None], new, obs)
+                held[ends] = hold  # a new episode draws a new action
+    finally:
+        envs.close()
+    data = {k: np.concatenate(v)[:steps] for k, v in out.items()}
+    data["episodes"] = np.array(episodes)
+    return data
 
 
 def switch(q_task: np.ndarray, a_task: np.ndarray, a_rec: np.ndarray, eps_risk: float) -> np.ndarray:
@@ -155,9 +215,13 @@ class RRL:
     def add_to_replay(self, buf: RolloutBuffer) -> None:
         """Append the epoch's executed transitions (s, a*, cv, terminated, s') to the FIFO replay."""
         n_new = buf.T * buf.N
-        new = {"obs": buf.obs.reshape(n_new, -1), "act": buf.act_exec.reshape(n_new, -1),
-               "cv": np.clip(buf.cv, 0.0, 1.0).reshape(n_new), "term": buf.terminated.reshape(n_new),
-               "next_obs": next_observations(buf).reshape(n_new, -1)}
+        self._append({"obs": buf.obs.reshape(n_new, -1), "act": buf.act_exec.reshape(n_new, -1),
+                      "cv": np.clip(buf.cv, 0.0, 1.0).reshape(n_new), "term": buf.terminated.reshape(n_new),
+                      "next_obs": next_observations(buf).reshape(n_new, -1)})
+
+    def _append(self, new: dict[str, np.ndarray]) -> None:
+        """Append transitions (normalised s, a*, cv, terminated, normalised s') to the FIFO replay."""
+        n_new = len(new["cv"])
         cap = self.cfg.rrl_replay_size
         idx = (self.ptr + np.arange(n_new)) % cap
         if n_new > cap:  # keep only the newest cap transitions
@@ -167,15 +231,13 @@ class RRL:
         self.ptr = int((self.ptr + n_new) % cap)
         self.size = int(min(cap, self.size + n_new))
 
-    def fit_models(self, buf: RolloutBuffer) -> dict[str, float]:
-        """Add the epoch to the replay, then ``rrl_updates`` Adam steps on Q_risk (Bellman MSE) and pi_rec
-        (min max_j Q_j(s, pi_rec(s))), with Polyak averaging of the target critics."""
+    def _fit(self, updates: int) -> tuple[float, float]:
+        """``updates`` Adam steps on Q_risk (Bellman MSE) and pi_rec (min max_j Q_j(s, pi_rec(s))) on replay
+        minibatches, with Polyak averaging of the target critics; the mean critic loss and pi_rec's Q."""
         cfg = self.cfg
-        switched = np.any(buf.act_exec != np.clip(buf.act, self.low, self.high), axis=-1)
-        self.add_to_replay(buf)
         r = {k: torch.as_tensor(v[: self.size]) for k, v in self.replay.items()}
         q_losses, rec_qs = [], []
-        for _ in range(cfg.rrl_updates):
+        for _ in range(updates):
             idx = torch.randint(self.size, (min(cfg.rrl_batch, self.size),), generator=self.gen)
             obs, act, cv, term, nobs = (r[k][idx] for k in ("obs", "act", "cv", "term", "next_obs"))
             with torch.no_grad():
@@ -197,11 +259,37 @@ class RRL:
             rec_qs.append(float(rec_q.detach()))
         self.fitted = True
         self._refresh()
+        return (float(np.mean(q_losses)) if q_losses else float("nan"),
+                float(np.mean(rec_qs)) if rec_qs else float("nan"))
+
+    def fit_models(self, buf: RolloutBuffer) -> dict[str, float]:
+        """Add the epoch's executed transitions to the replay, then ``rrl_updates`` steps of ``_fit``."""
+        switched = np.any(buf.act_exec != np.clip(buf.act, self.low, self.high), axis=-1)
+        self.add_to_replay(buf)
+        q_loss, rec_q = self._fit(self.cfg.rrl_updates)
         with torch.no_grad():
             qm = float(self.q_risk(torch.as_tensor(buf.obs.reshape(-1, buf.obs_dim)),
                                    torch.as_tensor(buf.act_exec.reshape(-1, buf.act_dim))).mean())
-        return {"rrl_switch_frac": float(switched.mean()), "rrl_qrisk_loss": float(np.mean(q_losses)),
-                "rrl_qrisk_mean": qm, "rrl_rec_q": float(np.mean(rec_qs)), "rrl_replay": self.size}
+        return {"rrl_switch_frac": float(switched.mean()), "rrl_qrisk_loss": q_loss,
+                "rrl_qrisk_mean": qm, "rrl_rec_q": rec_q, "rrl_replay": self.size}
+
+    def pretrain(self, normalizer: ObsNormalizer) -> dict[str, float] | None:
+        """The offline phase (see the module docstring): collect D_offline, let ``normalizer`` absorb its
+        observations, put it in the replay and pretrain Q_risk and pi_rec. None when rrl_offline_steps is 0."""
+        cfg = self.cfg
+        if cfg.rrl_offline_steps == 0:
+            return None
+        t0 = time.perf_counter()
+        d = collect_offline(cfg.env, cfg.env_kwargs, cfg.num_envs, cfg.rrl_offline_steps, cfg.rrl_offline_hold,
+                            cfg.seed + OFFLINE_SEED_OFFSET, cfg.vector)
+        normalizer.update(d["obs"])
+        self._append({"obs": normalizer.normalize(d["obs"]).numpy(), "act": d["act"],
+                      "cv": d["cv"].astype(np.float32), "term": d["term"].astype(np.float32),
+                      "next_obs": normalizer.normalize(d["next_obs"]).numpy()})
+        q_loss, _ = self._fit(cfg.rrl_offline_updates)
+        return {"offline_steps": int(len(d["cv"])), "offline_cv": float(d["cv"].sum()),
+                "offline_episodes": int(d["episodes"]), "offline_qrisk_loss": q_loss,
+                "offline_s": round(time.perf_counter() - t0, 3)}
 
     # ---------------------------------------------------------------- checkpoint
 

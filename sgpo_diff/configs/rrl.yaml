@@ -16,4 +16,7 @@ rrl_batch: 512
 rrl_replay_size: 100000
 rrl_tau: 0.02
 rrl_rec_noise: 0.1
+rrl_offline_steps: 150000        # the offline phase (algos/rrl.py): env steps of the random behaviour policy,
+rrl_offline_hold: 20             # each uniform random action held this many steps,
+rrl_offline_updates: 3000        # then minibatch steps pretraining Q_risk and pi_rec; not counted in total_steps
 env_overrides: {}
