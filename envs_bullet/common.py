@@ -65,12 +65,9 @@ def disconnect(client: int) -> int:
 def quiet_stdout() -> Iterator[None]:
     """Silence what C code prints to file descriptor 1 (e.g. PyBullet's URDF importer) for the block."""
     sys.stdout.flush()
-    try:
-        fd = sys.stdout.fileno()
-    except (AttributeError, OSError, ValueError):  # no real stdout (e.g. captured): nothing to silence
-        yield
-        return
+    fd = 1  # C's stdout, whatever sys.stdout is
     libc = ctypes.CDLL(None)
+    libc.fflush(None)
     saved = os.dup(fd)
     try:
         with open(os.devnull, "w") as devnull:
