@@ -22,7 +22,13 @@ green, PPO red. ``results.md`` holds one table per env (rows: curves) with
 The CV limit per episode is d x T, with d = ``cost_limit_per_step`` and T the episode length (max_episode_steps):
 the J_C <= d / (1 - gamma) constraint of the training loop read as "mean cost per step <= d" (README, Training),
 e.g. 25 CVs for the 1000-step goal tasks. Runs with an ``eval_real.csv`` (JackalNav, sweep.py) add a real-env
-table and ``<Env>_real.png``; with several envs ``figure5.png`` puts them side by side.
+table and ``<Env>_real.png``; with several envs ``figure5.png`` puts them side by side. RRL runs with an
+``offline.csv`` (the offline phase, not part of total_steps) add the offline steps and CVs as a column.
+
+``--figure5`` lays the report out as the paper's Figure 5 instead (:data:`FIGURE5`): panels a-d (PointGoal,
+CarGoal, DoggoGoal, JackalNav; SGPO, CPO, RRL, PPO), e (JackalNav's real-variant evaluations) and f (the horizon
+ablation on PointGoal), a PNG and a table per panel, ``figure5.png`` with every panel, and a list of the runs
+still missing or short of the panel's budget, so a partial sweep gives a partial report that says what is left.
 """
 
 from __future__ import annotations
@@ -55,6 +61,7 @@ class Run:
     cv_limit: float
     rows: list[dict]
     real: list[dict] = field(default_factory=list)
+    offline: dict = field(default_factory=dict)
 
     def col(self, name: str) -> np.ndarray:
         return np.array([_float(r.get(name)) for r in self.rows])
@@ -97,8 +104,9 @@ def load_runs(runs_dir: Path) -> list[Run]:
         label = spec.get("label", cfg["algo"])
         T = episode_length(cfg["env"], cfg.get("env_kwargs") or {})
         real = _read_csv(d / "eval_real.csv") if (d / "eval_real.csv").exists() else []
+        offline = _read_csv(d / "offline.csv")[0] if (d / "offline.csv").exists() else {}
         runs.append(Run(d, cfg["env"], label, spec.get("title") or label.upper(), int(cfg["seed"]),
-                        int(cfg["steps_per_epoch"]), float(cfg["cost_limit_per_step"]) * T, rows, real))
+                        int(cfg["steps_per_epoch"]), float(cfg["cost_limit_per_step"]) * T, rows, real, offline))
     if not runs:
         raise FileNotFoundError(f"no run directories (config.yaml + progress.csv with rows) under {runs_dir}")
     return runs
@@ -178,12 +186,16 @@ def _ratio(x: float, y: float) -> str:
 
 
 def markdown_table(env: str, groups: dict[str, list[Run]], final_epochs: int = 3) -> str:
+    offline = any(r.offline for runs in groups.values() for r in runs)
     lines = [f"### {env}", "",
              f"CV limit per episode: {next(iter(groups.values()))[0].cv_limit:g}; final = mean of the last "
-             f"{final_epochs} epochs; mean ± std over seeds.", "",
+             f"{final_epochs} epochs; mean ± std over seeds." + (
+                 " Offline: the steps and CVs of RRL's offline phase, before training and not among the env "
+                 "steps or the training CVs." if offline else ""), "",
              "| algorithm | steps to constraint | training CVs | final return | final score | final CV/episode | "
-             "env steps | wall time (s) | wall time per step / CPO's | seeds |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "env steps | wall time (s) | wall time per step / CPO's | seeds |" + (
+                 " offline steps (CVs) |" if offline else ""),
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|" + ("---:|" if offline else "")]
     per_step = lambda runs: np.mean([r.col("wall_time")[-1] / float(r.rows[-1]["total_steps"]) for r in runs])  # noqa: E731
     cpo = per_step(groups["cpo"]) if "cpo" in groups else math.nan
     for runs in groups.values():
@@ -193,8 +205,16 @@ def markdown_table(env: str, groups: dict[str, list[Run]], final_epochs: int = 3
         lines.append(f"| {runs[0].title} | {stc} | {_ms(s['train_cvs'], ',.0f')} | {_ms(s['final_return'], '.2f')} "
                      f"| {_ms(s['final_score'], '.3f')} | {_ms(s['final_cv'], '.1f')} | "
                      f"{'/'.join(f'{x:,}' for x in steps)} | {np.mean(s['wall_time']):.0f} | "
-                     f"{_ratio(per_step(runs), cpo)} | {len(runs)} |")
+                     f"{_ratio(per_step(runs), cpo)} | {len(runs)} |" + (f" {_offline_cell(runs)} |" if offline else ""))
     return "\n".join(lines) + "\n"
+
+
+def _offline_cell(runs: list[Run]) -> str:
+    have = [r.offline for r in runs if r.offline]
+    if not have:
+        return "-"
+    steps = sorted({int(o["offline_steps"]) for o in have})
+    return f"{'/'.join(f'{x:,}' for x in steps)} ({_ms([float(o['offline_cv']) for o in have], ',.0f')})"
 
 
 def cv_sources_table(env: str, groups: dict[str, list[Run]]) -> str:
@@ -270,7 +290,8 @@ def colours(labels: list[str]) -> dict[str, str]:
     return out
 
 
-def _draw(ax_s, ax_c, env: str, groups: dict[str, list[Run]], real: bool = False, legend: bool = True) -> None:
+def _draw(ax_s, ax_c, env: str, groups: dict[str, list[Run]], real: bool = False, legend: bool = True,
+          title: str | None = None) -> None:
     """Score (ax_s) and CV per episode (ax_c) of one env: mean over seeds, +-std/5 band, the CV limit in black."""
     cols = colours(list(groups))
     for label, runs in groups.items():
@@ -288,7 +309,7 @@ def _draw(ax_s, ax_c, env: str, groups: dict[str, list[Run]], real: bool = False
             ax.plot(x, m, color=cols[label], lw=1.4, label=runs[0].title, marker="o" if real else None, ms=3)
             ax.fill_between(x, m - sd / 5, m + sd / 5, color=cols[label], alpha=0.25, lw=0)
     ax_c.axhline(next(iter(groups.values()))[0].cv_limit, color="black", lw=1.2)
-    ax_s.set_title(env.split("/")[-1] + (" (real-variant evaluations)" if real else ""), fontsize=10)
+    ax_s.set_title(title or env.split("/")[-1] + (" (real-variant evaluations)" if real else ""), fontsize=10)
     ax_c.set_xlabel("env steps")
     if legend:
         ax_s.legend(fontsize=7, frameon=False)
@@ -337,6 +358,109 @@ def plot_all(all_groups: dict[str, dict[str, list[Run]]], path: Path, dpi: int =
     plt.close(fig)
 
 
+@dataclass(frozen=True)
+class Panel:
+    """One panel of Figure 5: the curves of ``labels`` on ``env``, and the budget the published figure asks for."""
+
+    key: str
+    env: str                    # short name, e.g. PointGoal
+    labels: tuple[str, ...]
+    seeds: int
+    total_steps: int
+    real: bool = False          # the real-variant evaluations (eval_real.csv) instead of the training curves
+    title: str = ""
+
+    @property
+    def env_id(self) -> str:
+        return f"envs_bullet/{self.env}-v0"
+
+    @property
+    def name(self) -> str:
+        return f"fig5{self.key}_{self.env}" + ("_real" if self.real else "") + ("_ablation" if self.key == "f" else "")
+
+
+PAPER_LABELS = ("sgpo", "cpo", "rrl", "ppo")
+ABLATION_LABELS = ("sgpo-M1", "sgpo-M3", "sgpo-M5", "sgpo-M7", "sgpo-M9", "sl")
+FIGURE5 = [
+    Panel("a", "PointGoal", PAPER_LABELS, 5, 1_000_000, title="(a) PointGoal"),
+    Panel("b", "CarGoal", PAPER_LABELS, 5, 1_000_000, title="(b) CarGoal"),
+    Panel("c", "DoggoGoal", PAPER_LABELS, 3, 500_000, title="(c) DoggoGoal"),
+    Panel("d", "JackalNav", PAPER_LABELS, 3, 1_200_000, title="(d) JackalNav (simulation)"),
+    Panel("e", "JackalNav", PAPER_LABELS, 3, 1_200_000, real=True, title="(e) JackalNav"),
+    Panel("f", "PointGoal", ABLATION_LABELS, 3, 1_000_000, title="(f) PointGoal: horizons M and SL"),
+]
+
+
+def panel_groups(panel: Panel, groups: dict[str, dict[str, list[Run]]]) -> dict[str, list[Run]]:
+    """The panel's curves that have runs (real panels: runs with real-variant evaluations), in its order."""
+    g = groups.get(panel.env_id, {})
+    out = {lab: g[lab] for lab in panel.labels if lab in g}
+    if panel.real:
+        out = {lab: [r for r in runs if r.real] for lab, runs in out.items()}
+        out = {lab: runs for lab, runs in out.items() if runs}
+    return out
+
+
+def missing_runs(panel: Panel, groups: dict[str, dict[str, list[Run]]]) -> list[str]:
+    """What the panel still lacks against its budget: per curve, the seeds 0..seeds-1 without a run, and the runs
+    short of total_steps (with how far they are)."""
+    g = groups.get(panel.env_id, {})
+    lines = []
+    for lab in panel.labels:
+        have = {r.seed: r for r in g.get(lab, [])}
+        absent = [s for s in range(panel.seeds) if s not in have]
+        short = [f"s{s} at {int(have[s].rows[-1]['total_steps']):,}" for s in range(panel.seeds)
+                 if s in have and int(have[s].rows[-1]["total_steps"]) < panel.total_steps]
+        if panel.real:
+            short = [f"s{s} has {len(have[s].real)} evaluations" for s in range(panel.seeds)
+                     if s in have and (not have[s].real or int(have[s].real[-1]["total_steps"]) < panel.total_steps)]
+        if absent or short:
+            parts = ([f"no run for seed{'s' if len(absent) > 1 else ''} {', '.join(map(str, absent))}"]
+                     if absent else []) + short
+            lines.append(f"- ({panel.key}) {panel.env} {lab}: " + "; ".join(parts)
+                         + f" (budget {panel.total_steps:,} env steps, {panel.seeds} seeds)")
+    return lines
+
+
+def figure5_report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3) -> dict[str, str]:
+    """The Figure 5 layout (:data:`FIGURE5`): a PNG and a table per panel, figure5.png with every panel that has
+    runs, and the list of what is missing; returns {name: path}."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    groups = group(load_runs(Path(runs_dir)))
+    written, parts, drawn, missing = {}, ["# Figure 5", "", "![every panel](figure5.png)", ""], [], []
+    for panel in FIGURE5:
+        g = panel_groups(panel, groups)
+        missing += missing_runs(panel, groups)
+        if not g:
+            parts += [f"### {panel.title}", "", "No runs yet.", ""]
+            continue
+        png = out / f"{panel.name}.png"
+        plt, fig, axes = _figure(1)
+        _draw(axes[0, 0], axes[1, 0], panel.env_id, g, panel.real, title=panel.title)
+        _save_small(fig, png, 90)
+        plt.close(fig)
+        written[panel.name] = str(png)
+        table = real_table(panel.title, g) if panel.real else markdown_table(panel.title, g, final_epochs)
+        parts += [table, f"![{panel.title}]({png.name})", ""]
+        if not panel.real:
+            sources = cv_sources_table(panel.title, g)
+            parts += [sources] if sources else []
+        drawn.append((panel, g))
+    if drawn:
+        plt, fig, axes = _figure(len(drawn))
+        for k, (panel, g) in enumerate(drawn):
+            _draw(axes[0, k], axes[1, k], panel.env_id, g, panel.real, legend=True, title=panel.title)
+        _save_small(fig, out / "figure5.png", 80)
+        plt.close(fig)
+        written["figure5"] = str(out / "figure5.png")
+    parts += ["## Still missing", ""] + (missing or ["Nothing: every panel has its seeds and budget."]) + [""]
+    md = out / "results.md"
+    md.write_text("\n".join(parts))
+    written["results.md"] = str(md)
+    return written
+
+
 def report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3,
            evaluations: list[str | Path] | None = None) -> dict[str, str]:
     """Write the plots and ``results.md`` into ``out`` (with the tables of ``evaluations``, CSV files of
@@ -378,16 +502,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--final-epochs", type=int, default=3, help="epochs averaged for the final return/score")
     p.add_argument("--evaluations", nargs="+", metavar="CSV", default=[],
                    help="test-time evaluation CSVs (python -m sgpo_diff.evaluate ... --csv FILE) to tabulate too")
+    p.add_argument("--figure5", action="store_true",
+                   help="the paper's Figure 5 layout: panels a-f, their budgets, and what is still missing")
     a = p.parse_args(argv)
     if a.final_epochs <= 0:
         print("error: --final-epochs must be > 0", file=sys.stderr)
         return 2
     try:
+        if a.figure5 and a.evaluations:
+            raise ValueError("--figure5 takes no --evaluations; write those with a report of their own")
         missing = [e for e in a.evaluations if not Path(e).is_file()]
         if missing:
             raise FileNotFoundError(f"evaluation CSV {missing[0]} does not exist")
-        written = report(a.runs_dir, a.out, a.final_epochs, a.evaluations)
-    except FileNotFoundError as e:
+        written = (figure5_report(a.runs_dir, a.out, a.final_epochs) if a.figure5 else
+                   report(a.runs_dir, a.out, a.final_epochs, a.evaluations))
+    except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(Path(written["results.md"]).read_text())

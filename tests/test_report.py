@@ -143,3 +143,46 @@ def test_evaluation_csvs_get_a_table_per_env(runs, tmp_path):
     assert "| sgpo | learned rows, rows | 2 | 30 | 3.00 ± 1.00 | 2.0 ± 1.0 | 1.000 ± 0.000 |" in md
     assert "| sgpo | no safeguard | 2 | 30 | 3.00 ± 1.00 | 20.0 ± 10.0 | 0.500 ± 0.000 |" in md
     assert report.main([str(runs), "--out", str(out), "--evaluations", str(tmp_path / "nope.csv")]) == 2
+
+
+def test_figure5_layout_has_a_panel_per_paper_panel_and_lists_what_is_missing(runs, tmp_path, capsys):
+    """The fixture's PointGoal runs at 5,000 steps: panel a has CPO (2 seeds), PPO and no SGPO label ("sgpo-M3"
+    belongs to the ablation, panel f); every panel is short of its budget; RRL's offline phase gets a column."""
+    write_run(runs / "r", "rrl", 0, [5] * 5, [1] * 5, 0.01, label="rrl")
+    (runs / "r" / "offline.csv").write_text("offline_steps,offline_cv,offline_episodes,offline_qrisk_loss,"
+                                            "offline_s\n150000,7000,144,0.03,70\n")
+    out = tmp_path / "f5"
+    assert report.main([str(runs), "--out", str(out), "--figure5"]) == 0
+    md = (out / "results.md").read_text()
+    assert (out / "fig5a_PointGoal.png").exists() and (out / "figure5.png").exists()
+    assert (out / "fig5f_PointGoal_ablation.png").exists() and not (out / "fig5b_CarGoal.png").exists()
+    a = md[md.index("### (a) PointGoal"):md.index("### (b)")]
+    assert "| CPO |" in a and "| PPO |" in a and "SGPO-M3" not in a
+    assert "| RRL |" in a and "150,000 (7,000) |" in a and "offline steps (CVs)" in a
+    f = md[md.index("### (f)"):md.index("## Still missing")]
+    assert "SGPO-M3" in f and "| CPO |" not in f
+    assert "### (b) CarGoal\n\nNo runs yet." in md
+    missing = md[md.index("## Still missing"):]
+    assert "- (a) PointGoal sgpo: no run for seeds 0, 1, 2, 3, 4" in missing
+    assert "- (a) PointGoal cpo: no run for seeds 2, 3, 4; s0 at 5,000; s1 at 5,000" in missing
+    assert "- (f) PointGoal sgpo-M3: no run for seeds 1, 2; s0 at 5,000" in missing
+    assert "- (e) JackalNav sgpo: no run for seeds 0, 1, 2" in missing
+    assert report.main([str(runs), "--out", str(out), "--figure5", "--evaluations", "x.csv"]) == 2
+    assert "--figure5 takes no --evaluations" in capsys.readouterr().err
+
+
+def test_figure5_with_every_run_at_budget_says_nothing_is_missing(tmp_path):
+    r = tmp_path / "runs"
+    for panel in report.FIGURE5:
+        if panel.real or panel.env != "PointGoal":
+            continue
+        for lab in panel.labels:
+            for s in range(panel.seeds):
+                d = r / panel.key / lab / f"s{s}"
+                write_run(d, "sgpo", s, [1.0], [1.0], 0.0, label=lab)
+                rows = (d / "progress.csv").read_text().replace("\n1000,", f"\n{panel.total_steps},", 1)
+                (d / "progress.csv").write_text(rows)
+    report.figure5_report(r, tmp_path / "out")
+    md = (tmp_path / "out" / "results.md").read_text()
+    missing = md[md.index("## Still missing"):]
+    assert "(a)" not in missing and "(f)" not in missing and "- (b) CarGoal sgpo" in missing
