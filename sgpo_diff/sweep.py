@@ -368,6 +368,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--real-eval-every", type=int, default=400_000, help="JackalNav: env steps between evaluations")
     p.add_argument("--real-eval-episodes", type=int, default=10)
     p.add_argument("--dry-run", action="store_true", help="list the runs and their status, run nothing")
+    p.add_argument("--report", metavar="DIR", help="afterwards (also after a failure, a Ctrl-C or --dry-run), write "
+                   "python -m sgpo_diff.report OUT --figure5 into DIR: the panels so far and what is still missing")
     p.add_argument("--evaluate-real", metavar="RUN_DIR", help=argparse.SUPPRESS)  # used by the sweep itself
     p.add_argument("--real-env", default="envs_bullet/JackalNavReal-v0", help=argparse.SUPPRESS)
     return p.parse_args(argv)
@@ -438,6 +440,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.dry_run:
         for s in specs:
             print(f"  {status[s.run_dir]:>8}  {s.run_dir}")
+        _write_report(a)
         return 0
     todo = [s for s in specs if status[s.run_dir] != "done"]
     t0 = time.perf_counter()
@@ -447,12 +450,27 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
+        _write_report(a)
         return 130
     failed = [r for r in results if r["was"] == "failed"]
     print(f"sweep finished in {time.perf_counter() - t0:.0f} s: {len(results) - len(failed)} ok, {len(failed)} "
           f"failed; report: python -m sgpo_diff.report {a.out} --out {a.out}/report")
+    _write_report(a)
     return 1 if failed else 0
 
+
+def _write_report(a: argparse.Namespace) -> None:
+    """--report DIR: the Figure 5 report of everything under --out so far (nothing if no run has a row yet)."""
+    if not a.report:
+        return
+    from sgpo_diff.report import figure5_report
+
+    try:
+        written = figure5_report(a.out, a.report)
+    except FileNotFoundError as e:
+        print(f"no report yet: {e}")
+        return
+    print(f"report of the runs so far, with what is still missing: {written['results.md']}")
 
 if __name__ == "__main__":
     sys.exit(main())

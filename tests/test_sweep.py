@@ -70,6 +70,12 @@ def test_local_sweep_runs_skips_finished_and_resumes_partial(tmp_path, capsys):
         assert [x["total_steps"] for x in r] == ["200", "400", "600"] and r[:2] == first[d]
     # a different config in the same directories is refused
     assert sweep.main(args + ["--total-steps", "600", "--set", "pi_lr=0.001"]) == 2
+    # the report of the partial sweep: panel a so far, and what it still lacks against Figure 5's budget
+    assert sweep.main(args + ["--total-steps", "600", "--dry-run", "--report", str(tmp_path / "rep")]) == 0
+    md = (tmp_path / "rep" / "results.md").read_text()
+    assert "| PPO |" in md and "| CPO |" in md and (tmp_path / "rep" / "fig5a_PointGoal.png").exists()
+    assert "- (a) PointGoal ppo: no run for seeds 1, 2, 3, 4; s0 at 600" in md
+    assert "- (a) PointGoal sgpo: no run for seeds 0, 1, 2, 3, 4" in md
 
 
 def test_a_run_that_died_before_its_first_checkpoint_is_started_again(tmp_path):
