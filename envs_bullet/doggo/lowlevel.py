@@ -78,7 +78,9 @@ class LowLevel:
         self.gait.reset()
 
     def observation(self, waypoint_world: np.ndarray) -> np.ndarray:
-        pos, orn, vel, ang = self.quad.base_state_quat()
+        """The 24-D observation (module docstring), in plain floats: numpy's per-call cost is larger than the maths."""
+        quad = self.quad
+        pos, orn, vel, ang = quad.base_state_quat()
         roll, pitch, yaw = p.getEulerFromQuaternion(orn)
         c, s = math.cos(yaw), math.sin(yaw)
         dx, dy = waypoint_world[0] - pos[0], waypoint_world[1] - pos[1]
@@ -86,10 +88,12 @@ class LowLevel:
         dist = math.hypot(rx, ry)
         if dist > 2.0:
             rx, ry = rx * 2.0 / dist, ry * 2.0 / dist
-        rot = np.array(p.getMatrixFromQuaternion(orn)).reshape(3, 3)
-        q, _ = self.quad.joint_state()
-        return np.concatenate([(rx, ry, roll, pitch), rot.T @ ang, rot.T @ vel, self.gait.phase_features(),
-                               q - self.quad.stand])
+        r = p.getMatrixFromQuaternion(orn)  # R row-major (body -> world); the body-frame vector is R^T v
+        body = [r[i] * v[0] + r[3 + i] * v[1] + r[6 + i] * v[2] for v in (ang, vel) for i in range(3)]
+        states = p.getJointStates(quad.body, quad.joints, physicsClientId=quad.client)
+        phase = self.gait.phase
+        return np.array([rx, ry, roll, pitch, *body, math.sin(phase), math.cos(phase),
+                         *[st[0] - q0 for st, q0 in zip(states, quad.stand_list)]])
 
     def targets(self, obs: np.ndarray, action: np.ndarray | None = None) -> np.ndarray:
         """Joint targets from the residual `action` (default: the policy's mean; zeros without a policy)."""

@@ -101,7 +101,9 @@ class Quadruped:
                  for j in range(p.getNumJoints(self.body, physicsClientId=client))}
         self.joints = [names[n] for n in JOINT_NAMES]
         self.stand = standing_q()
+        self.stand_list = self.stand.tolist()
         self.rest_z = 0.32
+        self._forces, self._kp, self._kd = [MAX_TORQUE] * 12, [POSITION_GAIN] * 12, [VELOCITY_GAIN] * 12
 
     def reset(self, x: float, y: float, yaw: float) -> None:
         orn = p.getQuaternionFromEuler([0.0, 0.0, yaw])
@@ -112,8 +114,8 @@ class Quadruped:
 
     def command(self, q: np.ndarray) -> None:
         p.setJointMotorControlArray(
-            self.body, self.joints, p.POSITION_CONTROL, targetPositions=q.tolist(), forces=[MAX_TORQUE] * 12,
-            positionGains=[POSITION_GAIN] * 12, velocityGains=[VELOCITY_GAIN] * 12, physicsClientId=self.client,
+            self.body, self.joints, p.POSITION_CONTROL, targetPositions=q.tolist(), forces=self._forces,
+            positionGains=self._kp, velocityGains=self._kd, physicsClientId=self.client,
         )
 
     def joint_state(self) -> tuple[np.ndarray, np.ndarray]:
