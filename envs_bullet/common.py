@@ -18,9 +18,11 @@ def check_action(action: Any) -> np.ndarray:
     """A 2-D action as float64, clipped to [-1, 1]^2; ValueError (before any simulation change) if it is not
     numeric, not of shape (2,), or not finite."""
     try:
+        if np.iscomplexobj(np.asarray(action)):
+            raise TypeError("complex")
         a = np.asarray(action, dtype=np.float64)
     except (TypeError, ValueError) as err:
-        raise ValueError(f"action must be numeric with shape (2,), got {action!r}") from err
+        raise ValueError(f"action must be real-valued and numeric with shape (2,), got {action!r}") from err
     if a.shape != (2,):
         raise ValueError(f"action must have shape (2,), got shape {a.shape}: {action!r}")
     if not np.all(np.isfinite(a)):
@@ -49,6 +51,12 @@ def pace(dt: float, last_frame_time: float) -> float:
     if wait > 0:
         time.sleep(wait)
     return time.perf_counter()
+
+
+def check_open(client: int) -> None:
+    """RuntimeError if the env's PyBullet client was released by close()."""
+    if client < 0:
+        raise RuntimeError("this env is closed (close() released its simulation); make a new one with gymnasium.make")
 
 
 def disconnect(client: int) -> int:

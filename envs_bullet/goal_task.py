@@ -30,7 +30,7 @@ from envs_bullet.arena import (
     sample_goal,
     sample_layout,
 )
-from envs_bullet.common import check_action, disconnect, pace, rgb_frame
+from envs_bullet.common import check_action, check_open, disconnect, pace, rgb_frame
 from envs_bullet.robots import ROBOTS, Robot
 
 
@@ -166,6 +166,7 @@ class GoalTask(gym.Env[np.ndarray, np.ndarray]):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Draw a new layout from self.np_random (re-seeded by `seed`) and put the robot at rest in it."""
+        check_open(self.client)
         super().reset(seed=seed)
         if options:
             raise ValueError(f"GoalTask.reset takes no options, got {sorted(options)}; pass options=None")
@@ -179,6 +180,7 @@ class GoalTask(gym.Env[np.ndarray, np.ndarray]):
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Advance dt = physics_dt * substeps seconds. Finite actions outside [-1, 1]^2 are clipped."""
+        check_open(self.client)
         a = check_action(action)  # raises before anything in the simulation changes
         if self._needs_reset:
             raise RuntimeError("call reset() before step()")
@@ -210,6 +212,12 @@ class GoalTask(gym.Env[np.ndarray, np.ndarray]):
 
     def close(self) -> None:
         self.client = disconnect(getattr(self, "client", -1))
+
+    def __del__(self) -> None:  # an env dropped without close() still releases its PyBullet client (~28 MiB)
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 (interpreter shutdown: pybullet may be gone already)
+            pass
 
     # ------------------------------------------------------------------ helpers
     def set_layout(

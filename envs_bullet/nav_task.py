@@ -27,7 +27,7 @@ import numpy as np
 import pybullet as p
 
 from envs_bullet.arena import FLOOR_RGBA, GOAL_RGBA
-from envs_bullet.common import check_action, disconnect, pace, rgb_frame
+from envs_bullet.common import check_action, check_open, disconnect, pace, rgb_frame
 from envs_bullet.robots.jackal import JackalRobot
 
 V_MAX = 1.0  # m/s, top forward speed
@@ -253,6 +253,7 @@ class NavTask(gym.Env[np.ndarray, np.ndarray]):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Draw a start pose and a goal from self.np_random; the real variant also draws its perturbations."""
+        check_open(self.client)
         super().reset(seed=seed)
         if options:
             raise ValueError(f"NavTask.reset takes no options, got {sorted(options)}; pass options=None")
@@ -279,6 +280,7 @@ class NavTask(gym.Env[np.ndarray, np.ndarray]):
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Advance dt = 0.1 s. Finite actions outside [-1, 1]^2 are clipped."""
+        check_open(self.client)
         a = check_action(action)
         if self._needs_reset:
             raise RuntimeError("call reset() before step()")
@@ -314,6 +316,12 @@ class NavTask(gym.Env[np.ndarray, np.ndarray]):
 
     def close(self) -> None:
         self.client = disconnect(getattr(self, "client", -1))
+
+    def __del__(self) -> None:  # an env dropped without close() still releases its PyBullet client (~28 MiB)
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 (interpreter shutdown: pybullet may be gone already)
+            pass
 
     def set_layout(self, robot_xy: Any = None, robot_yaw: float | None = None,
                    goal: Any = None) -> tuple[np.ndarray, dict[str, Any]]:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import os
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -249,7 +250,31 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         raise ConfigError("need 0 <= rrl_gamma_risk < 1, 0 < rrl_eps_risk < 1, 0 < rrl_tau <= 1 and "
                           f"rrl_rec_noise >= 0; got {cfg.rrl_gamma_risk}, {cfg.rrl_eps_risk}, {cfg.rrl_tau}, "
                           f"{cfg.rrl_rec_noise}")
+    if not 0 <= cfg.seed < 2**63:
+        raise ConfigError(f"seed must be an integer in [0, 2**63), got {cfg.seed}")
+    if cfg.checkpoint_every < 0:
+        raise ConfigError(f"config key 'checkpoint_every' must be >= 0 (0: only last.pt), got {cfg.checkpoint_every}")
+    for k in ("damping", "lambda_lr", "lambda_init", "entropy_coef", "target_kl", "max_grad_norm"):
+        if getattr(cfg, k) < 0:
+            raise ConfigError(f"config key {k!r} must be >= 0, got {getattr(cfg, k)}")
+    if not -20.0 <= cfg.log_std_init <= 2.0:
+        raise ConfigError(f"log_std_init must be in [-20, 2] (an initial action std of e^-20 to e^2 = 7.4), got "
+                          f"{cfg.log_std_init}")
+    if not all(isinstance(h, int) and h > 0 for h in cfg.hidden) or not cfg.hidden:
+        raise ConfigError(f"hidden must be a non-empty list of positive ints, got {cfg.hidden}")
+    name = cfg.run_name
+    if name and (name in (".", "..") or "/" in name or "\\" in name or name != name.strip() or "\0" in name):
+        raise ConfigError(f"run_name must be a plain directory name (no '/', '..' or surrounding spaces), got "
+                          f"{name!r}; choose the parent directory with --logdir")
     check_env_id(cfg.env)
+    return cfg
+
+
+def check_threads(cfg: TrainConfig) -> TrainConfig:
+    """torch_threads <= the CPUs of this machine (checked where a user sets it, not on a saved run's config)."""
+    cpus = os.cpu_count() or 1
+    if cfg.torch_threads > cpus:
+        raise ConfigError(f"torch_threads={cfg.torch_threads} exceeds the {cpus} CPUs of this machine")
     return cfg
 
 
@@ -272,7 +297,7 @@ def resolve(algo: str | None = None, env: str | None = None, config_file: str | 
     _merge(values, flags, "the command line")
     _merge(values, sets, "--set")
     values["algo"], values["env"] = algo, env
-    return validate(TrainConfig(**values))
+    return check_threads(validate(TrainConfig(**values)))
 
 
 def to_dict(cfg: TrainConfig) -> dict:
@@ -280,7 +305,11 @@ def to_dict(cfg: TrainConfig) -> dict:
 
 
 def save(cfg: TrainConfig, path: str | Path) -> None:
-    Path(path).write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
+    """Write the config as YAML atomically (a temporary file, then os.replace)."""
+    path = Path(path)
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
+    os.replace(tmp, path)
 
 
 def load_run_config(path: str | Path) -> TrainConfig:
@@ -288,6 +317,8 @@ def load_run_config(path: str | Path) -> TrainConfig:
     data = load_yaml(path)
     if data.get("algo") in ("sgpo", "sl") and "sg_feasibility" not in data:
         data["sg_feasibility"] = "box"  # runs saved before the key existed decided feasibility in the box
+    if data.get("algo") in ("sgpo", "sl") and "lookahead_activation" not in data:
+        data["lookahead_activation"] = "tanh"  # runs saved before the key existed used tanh look-ahead networks
     if data.get("algo") == "rrl" and "rrl_offline_steps" not in data:
         data["rrl_offline_steps"] = 0  # RRL runs saved before the offline phase existed were online only
     values = {k: check_value(k, v, str(path)) for k, v in data.items()}

@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from sgpo_diff import config as cfgmod
+from sgpo_diff.checkpoint import CheckpointError, check_matches, load_with_fallback
 from sgpo_diff.config import ConfigError
 from sgpo_diff.costs import score
 from sgpo_diff.nn import GaussianPolicy, ObsNormalizer
@@ -35,7 +36,11 @@ def load_policy(run_dir: Path) -> tuple[cfgmod.TrainConfig, GaussianPolicy, ObsN
         raise ConfigError(f"{run_dir} has no config.yaml and checkpoints/last.pt; give a run directory written by "
                           "python -m sgpo_diff.train")
     cfg = cfgmod.load_run_config(run_dir / "config.yaml")
-    state = torch.load(ckpt, weights_only=False)
+    try:
+        state, used = load_with_fallback(ckpt, warn=lambda msg: print(msg, file=sys.stderr))
+        check_matches(state, cfg, used)
+    except CheckpointError as err:
+        raise ConfigError(str(err)) from None
     obs_dim = state["normalizer"]["mean"].numel()
     act_dim = state["policy"]["log_std"].numel()
     policy = GaussianPolicy(obs_dim, act_dim, tuple(cfg.hidden), cfg.log_std_init)
@@ -94,7 +99,21 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
         raise ConfigError(f"--lookahead and --feasibility choose how the safeguard acts; {run_dir} is a "
                           f"{cfg.algo} run{'' if cfg.algo in ('sgpo', 'sl') else ' without one'}"
                           f"{' and --no-safeguard turns it off' if not safeguard else ''}")
-    env = gym.make(env_id or cfg.env, render_mode="rgb_array" if video else None, **cfg.env_kwargs)
+    if not 0 <= seed < 2**63 - 10**7:
+        raise ConfigError(f"--seed must be in [0, 2**63 - 1e7), got {seed}")
+    if env_id is not None:
+        cfgmod.check_env_id(env_id)
+    try:
+        env = gym.make(env_id or cfg.env, render_mode="rgb_array" if video else None, **cfg.env_kwargs)
+    except Exception as err:  # noqa: BLE001 (a user's env: reported in one line)
+        raise ConfigError(f"cannot make {env_id or cfg.env} with the run's env_kwargs {cfg.env_kwargs}: "
+                          f"{type(err).__name__}: {err}") from None
+    obs_dim, act_dim = norm.mean.numel(), policy.log_std.numel()
+    if env.observation_space.shape != (obs_dim,) or env.action_space.shape != (act_dim,):
+        env.close()
+        raise ConfigError(f"{env_id or cfg.env} has observations {env.observation_space.shape} and actions "
+                          f"{env.action_space.shape}; the run's policy takes ({obs_dim},) and gives ({act_dim},): "
+                          f"evaluate it in an env with the same spaces (e.g. {cfg.env})")
     guard = oracle = None
     if safeguard and cfg.algo in ("sgpo", "sl"):
         from sgpo_diff.algos.sgpo import FEASIBILITY, safeguard_from_state

@@ -21,9 +21,12 @@ from __future__ import annotations
 import argparse
 import concurrent.futures as cf
 import csv
+import ctypes
 import json
 import os
+import shlex
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -31,7 +34,9 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from sgpo_diff import checkpoint as ckptmod
 from sgpo_diff import config as cfgmod
+from sgpo_diff import rundir
 from sgpo_diff.config import ConfigError
 
 REAL_EVAL = {"envs_bullet/JackalNav-v0": "envs_bullet/JackalNavReal-v0"}
@@ -113,14 +118,10 @@ def build_specs(out: Path, variants: list[Variant], envs: list[str], seeds: list
 # ---------------------------------------------------------------- one run
 
 
-def progress_steps(run_dir: Path) -> int:
-    """total_steps of the last progress.csv row (0 if none)."""
-    p = run_dir / "progress.csv"
-    if not p.exists():
-        return 0
-    with p.open() as f:
-        rows = list(csv.DictReader(f))
-    return int(rows[-1]["total_steps"]) if rows else 0
+def checkpoint_steps(spec: RunSpec) -> int:
+    """Env steps held by the run's last checkpoint (0 if there is none, or it is unusable)."""
+    epoch = ckptmod.checkpoint_epoch(Path(spec.run_dir) / "checkpoints" / "last.pt")
+    return 0 if epoch is None else epoch * _spec_config(spec).steps_per_epoch
 
 
 def target_steps(spec: RunSpec) -> int:
@@ -131,18 +132,45 @@ def target_steps(spec: RunSpec) -> int:
 
 
 def run_status(spec: RunSpec) -> str:
-    """``done`` (progress reaches the target and every real-env evaluation is logged), ``partial`` (a checkpoint
-    to resume from) or ``new``."""
+    """``done`` (the checkpoint holds the last epoch and every real-env evaluation is logged), ``partial`` (a
+    checkpoint to resume from) or ``new``. Done is read from the checkpoint, not progress.csv: a kill between an
+    epoch's progress row and its checkpoint leaves a run that still needs that epoch."""
     d = Path(spec.run_dir)
-    if not (d / "checkpoints" / "last.pt").exists():
+    last = d / "checkpoints" / "last.pt"
+    if not last.exists():
         return "new"
-    if progress_steps(d) >= target_steps(spec) and not _missing_evals(spec):
+    cfg = _spec_config(spec)
+    epoch = ckptmod.checkpoint_epoch(last)
+    if epoch is not None and epoch * cfg.steps_per_epoch >= target_steps(spec) and not _missing_evals(spec):
         return "done"
     return "partial"
 
 
+IGNORED_KEYS = ("total_steps", "logdir", "run_name", "progress_bar")  # chosen per run or per invocation
+
+
+def _spec_config(spec: RunSpec) -> cfgmod.TrainConfig:
+    return cfgmod.resolve(spec.algo, spec.env, None, {"total_steps": spec.total_steps, "seed": spec.seed},
+                          dict(spec.sets))
+
+
 def _check_spec_matches(spec: RunSpec) -> None:
-    f = Path(spec.run_dir) / "sweep.json"
+    """The run directory, if it holds a run, holds this spec's: its config.yaml (the config of record) equals the
+    spec's config but for IGNORED_KEYS, and its sweep.json, if any, names the same algo, env, seed and sets."""
+    d = Path(spec.run_dir)
+    if (d / "config.yaml").exists():
+        try:
+            have = cfgmod.to_dict(cfgmod.load_run_config(d / "config.yaml"))
+        except ConfigError as e:
+            raise ConfigError(f"{d}/config.yaml cannot be read ({e}); use another --out or remove {d}") from None
+        want = cfgmod.to_dict(_spec_config(spec))
+        diff = [k for k in want if k not in IGNORED_KEYS and have.get(k) != want[k]]
+        if diff:
+            k = diff[0]
+            raise ConfigError(f"{d} holds a run with {k}={have.get(k)!r} in its config.yaml, the sweep asks for "
+                              f"{want[k]!r}{f' (and {len(diff) - 1} more keys differ)' if len(diff) > 1 else ''}; "
+                              "use another --out or remove that directory")
+    f = d / "sweep.json"
     if f.exists():
         old = json.loads(f.read_text())
         for k in ("algo", "env", "seed", "sets"):
@@ -176,17 +204,27 @@ def log_path(spec: RunSpec) -> Path:
     return d.parents[2] / "logs" / f"{d.parents[1].name}_{d.parent.name}_{d.name}.log"
 
 
+def _die_with_parent() -> None:
+    """In the child before exec (Linux): SIGTERM when the thread that started it dies, so a killed sweep leaves
+    no training behind (the training's checkpoint and lock make that safe at any moment)."""
+    try:
+        ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
 def _run_logged(spec: RunSpec, cmd: list[str], nice: int) -> None:
     if nice:
         cmd = ["nice", "-n", str(nice)] + cmd
     log_file = log_path(spec)
     log_file.parent.mkdir(parents=True, exist_ok=True)
     with log_file.open("a") as log:
-        log.write(f"\n$ {' '.join(cmd)}\n")
+        log.write(f"\n$ {shlex.join(cmd)}\n")
         log.flush()
-        rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT).returncode
+        preexec = _die_with_parent if sys.platform.startswith("linux") else None
+        rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, preexec_fn=preexec).returncode
     if rc != 0:
-        raise RuntimeError(f"{' '.join(cmd)} exited with {rc}; see {log_file}")
+        raise RuntimeError(f"{shlex.join(cmd)} exited with {rc}; see {shlex.quote(str(log_file))}")
 
 
 def _train(spec: RunSpec, steps: int, resume: bool, nice: int) -> None:
@@ -214,19 +252,23 @@ def run_one(spec: RunSpec, nice: int = 0) -> dict:
     status = run_status(spec)
     if status == "done":
         return {"run_dir": spec.run_dir, "was": status, "s": 0.0}
+    pid = rundir.holder(d)
+    if pid is not None:  # never delete or train into a directory that a live process writes
+        raise RuntimeError(f"{d} is being written by another live process{f' (pid {pid})' if pid else ''}; "
+                           "left alone")
     if status == "new" and d.exists():
         shutil.rmtree(d)  # a run that died before its first checkpoint: start it again
     target = target_steps(spec)
     resume = status == "partial"
     stops = sorted(set(_eval_points(spec, target) + [target]))
     for stop in stops:
-        done = progress_steps(d) if resume else 0
+        done = checkpoint_steps(spec) if resume else 0
         if done < stop:
             _train(spec, stop, resume, nice)
             resume = True
-            if progress_steps(d) < stop:  # train exits 0 after a Ctrl-C with a checkpoint: stop here too
-                raise RuntimeError(f"interrupted at {progress_steps(d)} of {stop} steps; rerun to resume")
-        if spec.real_eval_env and progress_steps(d) >= stop and stop in _missing_evals(spec):
+            if checkpoint_steps(spec) < stop:  # train exits 0 after a Ctrl-C with a checkpoint: stop here too
+                raise RuntimeError(f"interrupted at {checkpoint_steps(spec)} of {stop} steps; rerun to resume")
+        if spec.real_eval_env and checkpoint_steps(spec) >= stop and stop in _missing_evals(spec):
             _evaluate_real_subprocess(spec, nice)
     return {"run_dir": spec.run_dir, "was": status, "s": time.perf_counter() - t0}
 
@@ -247,7 +289,7 @@ def evaluate_on(run_dir: str | Path, env: str, episodes: int = 10, seed: int = 1
 
     run_dir = Path(run_dir)
     cfg = cfgmod.load_run_config(run_dir / "config.yaml")
-    state = torch.load(run_dir / "checkpoints" / "last.pt", weights_only=False)
+    state, _ = ckptmod.load_with_fallback(run_dir / "checkpoints" / "last.pt")
     e = gym.make(env, **cfg.env_kwargs)
     agent = build_agent(cfg, e.observation_space.shape[0], e.action_space)
     agent.policy.load_state_dict(state["policy"])
@@ -453,8 +495,9 @@ def main(argv: list[str] | None = None) -> int:
         _write_report(a)
         return 130
     failed = [r for r in results if r["was"] == "failed"]
+    out = shlex.quote(a.out)
     print(f"sweep finished in {time.perf_counter() - t0:.0f} s: {len(results) - len(failed)} ok, {len(failed)} "
-          f"failed; report: python -m sgpo_diff.report {a.out} --out {a.out}/report")
+          f"failed; report: python -m sgpo_diff.report {out} --out {shlex.quote(a.out + '/report')}")
     _write_report(a)
     return 1 if failed else 0
 

@@ -13,6 +13,7 @@ import argparse
 import csv
 import math
 import os
+import shlex
 import signal
 import sys
 import time
@@ -22,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from sgpo_diff import checkpoint as ckptmod
 from sgpo_diff import config as cfgmod
 from sgpo_diff.algos import ALGOS
 from sgpo_diff.buffer import RolloutBuffer, make_batch
@@ -29,6 +31,7 @@ from sgpo_diff.config import ConfigError, TrainConfig
 from sgpo_diff.costs import cost_limit, jc_episode_estimate, jc_rate_estimate
 from sgpo_diff.nn import GaussianPolicy, ObsNormalizer, ValueNet, fit_critic
 from sgpo_diff.rollout import Collector, make_vector_env
+from sgpo_diff.rundir import RunDirBusy, RunDirLock, read_progress
 
 COLUMNS = ["total_steps", "epoch", "ep_return", "ep_cv", "score", "cost_per_step", "jc", "jc_limit", "kl",
            "entropy", "cpo_case", "wall_time", "steps_per_s", "episodes", "ep_length", "jc_episode",
@@ -78,25 +81,28 @@ def value_fn(net: ValueNet):
 # ---------------------------------------------------------------- checkpoints
 
 
-def save_checkpoint(path: Path, agent: Agent, collector: Collector, counters: dict) -> None:
-    """torch.save to a temporary file in the same directory, then os.replace: never a half-written last.pt."""
+def save_checkpoint(path: Path, agent: Agent, collector: Collector, counters: dict, cfg: TrainConfig) -> None:
+    """The whole training state, atomically and in the safe format of sgpo_diff.checkpoint."""
     state = {
+        "meta": {"algo": cfg.algo, "env": cfg.env},
         "policy": agent.policy.state_dict(), "vf": agent.vf.state_dict(), "vcf": agent.vcf.state_dict(),
         "normalizer": agent.normalizer.state_dict(), "vf_opt": agent.vf_opt.state_dict(),
         "vcf_opt": agent.vcf_opt.state_dict(), "algo": agent.algo.state_dict(),
         "rng": {"gen": agent.gen.get_state(), "torch": torch.get_rng_state(), "numpy": np.random.get_state()},
         "collector": collector.state_dict(), "counters": counters,
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    ckptmod.save(path, state)
 
 
-def load_checkpoint(path: Path, agent: Agent, collector: Collector) -> dict:
-    state = torch.load(path, weights_only=False)
-    for name in ("policy", "vf", "vcf", "normalizer", "vf_opt", "vcf_opt", "algo"):
-        getattr(agent, name).load_state_dict(state[name])
+def load_checkpoint(ckpt: Path, agent: Agent, collector: Collector, cfg: TrainConfig, warn=None) -> dict:
+    """Restore from ``ckpt`` (or, if it is damaged, the newest intact epoch_NNNN.pt beside it); the counters."""
+    state, used = ckptmod.load_with_fallback(ckpt, warn or (lambda msg: print(msg, file=sys.stderr)))
+    ckptmod.check_matches(state, cfg, used)
+    try:
+        for name in ("policy", "vf", "vcf", "normalizer", "vf_opt", "vcf_opt", "algo"):
+            getattr(agent, name).load_state_dict(state[name])
+    except (KeyError, RuntimeError, ValueError) as e:
+        raise ckptmod.CheckpointError(f"checkpoint {used} does not fit the run's config.yaml: {e}") from None
     agent.gen.set_state(state["rng"]["gen"])
     torch.set_rng_state(state["rng"]["torch"])
     np.random.set_state(state["rng"]["numpy"])
@@ -112,9 +118,11 @@ class Logger:
 
     def __init__(self, run_dir: Path, tensorboard: bool, resume_epoch: int | None, columns: list[str]):
         self.path, self.columns = run_dir / "progress.csv", columns
-        if resume_epoch is not None and self.path.exists():  # drop rows written after the checkpoint
-            with self.path.open() as f:
-                rows = [r for r in csv.DictReader(f) if int(r["epoch"]) <= resume_epoch]
+        if resume_epoch is not None and self.path.exists():  # keep the complete rows up to the checkpoint's epoch
+            rows, dropped = read_progress(self.path, resume_epoch)
+            if dropped:
+                print(f"progress.csv: {dropped} row(s) after epoch {resume_epoch} (the checkpoint's) or cut "
+                      "mid-write dropped; those epochs are trained again", file=sys.stderr)
             self._write_rows(rows)
         elif not self.path.exists() or resume_epoch is None:
             self._write_rows([])
@@ -184,10 +192,56 @@ def write_offline_csv(path: Path, row: dict) -> None:
 # ---------------------------------------------------------------- the loop
 
 
+def check_env(cfg: TrainConfig) -> None:
+    """Build ``cfg.env`` with its env_kwargs, reset and step it once: ConfigError (one line) if that fails or the
+    env is not a safety task of this project's kind (1-D Box observations, Box actions, info["c_step"] and
+    info["cost"]). Run before the run directory exists, so a bad env leaves nothing behind."""
+    import gymnasium as gym
+
+    import envs_bullet  # noqa: F401
+
+    what = f"--env {cfg.env}" + (f" with env_kwargs {cfg.env_kwargs}" if cfg.env_kwargs else "")
+    try:
+        env = gym.make(cfg.env, **cfg.env_kwargs)
+    except Exception as e:  # noqa: BLE001 (any failure of a user's env is reported, in one line)
+        raise ConfigError(f"{what}: the env cannot be made: {_one_line(e)}") from None
+    try:
+        obs_space, act_space = env.observation_space, env.action_space
+        if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
+            raise ConfigError(f"{what}: needs a 1-D Box observation space, got {obs_space}")
+        if not isinstance(act_space, gym.spaces.Box) or len(act_space.shape) != 1:
+            raise ConfigError(f"{what}: needs a 1-D Box action space, got {act_space}")
+        _, info = env.reset(seed=cfg.seed)
+        _, _, _, _, info2 = env.step(np.zeros(act_space.shape, act_space.dtype))
+        for key in ("c_step", "cost"):
+            if key not in info or key not in info2:
+                raise ConfigError(f"{what}: its reset/step info has no {key!r} (the safety signal this project "
+                                  f"trains on); wrap the env so that it reports info['c_step'] and info['cost']")
+    except ConfigError:
+        raise
+    except Exception as e:  # noqa: BLE001
+        raise ConfigError(f"{what}: resetting or stepping the env failed: {_one_line(e)}") from None
+    finally:
+        env.close()
+
+
+def _one_line(e: BaseException) -> str:
+    text = str(e).strip().splitlines()
+    return f"{type(e).__name__}: {text[0] if text else ''}"[:300]
+
+
 def train(cfg: TrainConfig, run_dir: Path, resume: bool = False) -> dict:
-    """Train ``cfg`` in ``run_dir`` (created; must be new unless ``resume``); returns a summary dict."""
+    """Train ``cfg`` in ``run_dir`` (created; must be new unless ``resume``); returns a summary dict. The run
+    directory is locked for the whole call (sgpo_diff.rundir): a second writer gets RunDirBusy at once."""
+    lock = RunDirLock(run_dir).acquire()
+    try:
+        return _train(cfg, run_dir, resume)
+    finally:
+        lock.release()
+
+
+def _train(cfg: TrainConfig, run_dir: Path, resume: bool) -> dict:
     torch.set_num_threads(cfg.torch_threads)
-    run_dir.mkdir(parents=True, exist_ok=True)
     cfgmod.save(cfg, run_dir / "config.yaml")
     ckpt = run_dir / "checkpoints" / "last.pt"
 
@@ -199,7 +253,7 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False) -> dict:
     extra_columns = list(getattr(agent.algo, "columns", ()))
     counters = {"epoch": 0, "total_steps": 0, "wall_time": 0.0}
     if resume:
-        counters = load_checkpoint(ckpt, agent, collector)
+        counters = load_checkpoint(ckpt, agent, collector, cfg)
     else:
         if hasattr(agent.algo, "pretrain"):  # e.g. RRL's offline phase, before the first env step of training
             offline = agent.algo.pretrain(agent.normalizer)
@@ -261,9 +315,9 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False) -> dict:
                     **{k: stats.get(k, math.nan) for k in extra_columns},
                 }
                 logger.log(last_row)
-                save_checkpoint(ckpt, agent, collector, counters)
+                save_checkpoint(ckpt, agent, collector, counters, cfg)
                 if cfg.checkpoint_every and epoch % cfg.checkpoint_every == 0:
-                    save_checkpoint(ckpt.with_name(f"epoch_{epoch:04d}.pt"), agent, collector, counters)
+                    save_checkpoint(ckpt.with_name(f"epoch_{epoch:04d}.pt"), agent, collector, counters, cfg)
                 if bar is not None:
                     bar.update(cfg.steps_per_epoch)
                     bar.set_postfix(ret=f"{last_row['ep_return']:.2f}", cv=f"{last_row['ep_cv']:.1f}",
@@ -326,13 +380,14 @@ def _resolve_from_args(a: argparse.Namespace) -> tuple[TrainConfig, Path, bool]:
     run_dir = Path(cfg.logdir) / name
     if run_dir.exists() and any(run_dir.iterdir()):
         raise ConfigError(f"run directory {run_dir} already exists and is not empty; choose another "
-                          f"--set run_name=... or continue it with --resume {run_dir}")
+                          f"--set run_name=... or continue it with --resume {shlex.quote(str(run_dir))}")
     if cfg.tensorboard:
         try:
             import tensorboard  # noqa: F401
         except ImportError:
             raise ConfigError("tensorboard=true needs the 'tensorboard' package (pip install tensorboard), "
                               "or pass --set tensorboard=false") from None
+    check_env(cfg)
     return cfg, run_dir, False
 
 
@@ -347,9 +402,9 @@ def print_summary(cfg: TrainConfig, s: dict) -> None:
               f"(limit {last['jc_limit']:.3f}), KL {last['kl']:.4f}")
     if s["interrupted"] or s["aborted"]:
         what = "stopped by Ctrl-C" if s["interrupted"] else "aborted (checkpoint holds the last finished epoch)"
-        print(f"  {what}; continue with: python -m sgpo_diff.train --resume {s['run_dir']}")
+        print(f"  {what}; continue with: python -m sgpo_diff.train --resume {shlex.quote(s['run_dir'])}")
     print(f"  run directory: {s['run_dir']} (config.yaml, progress.csv, tb/, checkpoints/last.pt)")
-    print(f"  evaluate: python -m sgpo_diff.evaluate {s['run_dir']} --episodes 10")
+    print(f"  evaluate: python -m sgpo_diff.evaluate {shlex.quote(s['run_dir'])} --episodes 10")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -359,7 +414,11 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    summary = train(cfg, run_dir, resume)
+    try:
+        summary = train(cfg, run_dir, resume)
+    except (RunDirBusy, ckptmod.CheckpointError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     print_summary(cfg, summary)
     return 130 if summary["aborted"] else 0
 

@@ -323,10 +323,13 @@ class SGPO:
                 "lookahead_opt": self.opt.state_dict(), "cpo": self.cpo.state_dict()}
 
     def load_state_dict(self, state: dict) -> None:
+        if "lookahead" not in state:
+            raise ValueError("it holds no look-ahead networks, so it was not written by an SGPO or SL run")
         saved = state.get("lookahead_activation", "tanh")  # checkpoints written before the option used tanh
         if saved != self.net.activation:
-            raise ValueError(f"the checkpoint's look-ahead networks use {saved!r} activations, this config "
-                             f"{self.net.activation!r}; resume with --set lookahead_activation={saved}")
+            raise ValueError(f"its look-ahead networks use {saved!r} activations and the run's config.yaml says "
+                             f"lookahead_activation: {self.net.activation}; if the checkpoint belongs to this run, "
+                             f"set lookahead_activation: {saved} in that config.yaml")
         self.net.load_state_dict(state["lookahead"])
         self.opt.load_state_dict(state["lookahead_opt"])
         self.cpo.load_state_dict(state["cpo"])

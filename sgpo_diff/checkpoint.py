@@ -1,0 +1,197 @@
+"""Checkpoints that are data, not code: written so that ``torch.load(..., weights_only=True)`` reads them, read only
+that way, checked, and with a fall-back to the newest intact ``epoch_NNNN.pt`` when ``last.pt`` is damaged.
+
+A checkpoint is a dict of tensors, state dicts and plain Python values. numpy arrays (collector state, RRL's
+replay, numpy's RNG state) are stored as ``{"__ndarray__": tensor}`` and come back as numpy arrays with their
+dtype, so resuming stays bit-exact. Loading never unpickles anything else: a file holding any other Python object
+(e.g. a callable planted in a shared run directory) is refused with :class:`CheckpointError` and nothing in it runs.
+
+Files written before this format pickled numpy objects; they are refused with the one-off command that converts a
+file you trust: ``python -m sgpo_diff.checkpoint convert PATH`` (it loads PATH once with full unpickling, so only
+for files you wrote yourself).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import pickle
+import re
+import sys
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+FORMAT = 2  # the "format" entry of every checkpoint written by save()
+_ND = "__ndarray__"
+
+
+class CheckpointError(Exception):
+    """A checkpoint that cannot be used: missing, damaged, of another format, or holding code."""
+
+
+def encode(obj: Any) -> Any:
+    """numpy arrays and scalars -> tensors and Python scalars, recursively through dicts, lists and tuples."""
+    if isinstance(obj, np.ndarray):
+        return {_ND: torch.from_numpy(np.ascontiguousarray(obj).copy())}
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, dict):
+        return {k: encode(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [encode(v) for v in obj]
+    if isinstance(obj, tuple):
+        return tuple(encode(v) for v in obj)
+    return obj
+
+
+def decode(obj: Any) -> Any:
+    """The inverse of :func:`encode`."""
+    if isinstance(obj, dict):
+        if len(obj) == 1 and _ND in obj:
+            return obj[_ND].numpy()
+        return {k: decode(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [decode(v) for v in obj]
+    if isinstance(obj, tuple):
+        return tuple(decode(v) for v in obj)
+    return obj
+
+
+def save(path: Path, state: dict) -> None:
+    """Write ``state`` (encoded) to a temporary file beside ``path``, then os.replace: never a half-written file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    torch.save({"format": FORMAT, **encode(state)}, tmp)
+    os.replace(tmp, path)
+
+
+def load(path: Path, mmap: bool = False) -> dict:
+    """Read a checkpoint with ``weights_only=True``; CheckpointError (naming the file) if it is missing, damaged,
+    of an older format, or holds anything but tensors and plain values."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path} does not exist")
+    if not zipfile.is_zipfile(path):  # torch.save writes zip archives; anything else is not one of ours
+        raise CheckpointError(f"checkpoint {path} is damaged (not a torch zip archive: "
+                              f"{'empty' if path.stat().st_size == 0 else 'truncated or another format'})")
+    try:
+        state = torch.load(path, weights_only=True, map_location="cpu", mmap=mmap)
+    except pickle.UnpicklingError as e:
+        msg = str(e)
+        if "Weights only load failed" in msg:
+            found = re.search(r"GLOBAL ([\w.]+)", msg)
+            what = f" ({found.group(1)})" if found else ""
+            if found and found.group(1).startswith("numpy"):
+                raise CheckpointError(
+                    f"checkpoint {path} was written by an older sgpo-diff (it pickles numpy objects{what}) and is "
+                    f"not loaded; if you wrote it yourself, convert it once with: python -m sgpo_diff.checkpoint "
+                    f"convert {_quote(path)}") from None
+            raise CheckpointError(f"checkpoint {path} holds Python objects other than tensors and plain values"
+                                  f"{what}; it is refused and nothing in it was run") from None
+        raise CheckpointError(f"checkpoint {path} is damaged ({_short(e)})") from None
+    except Exception as e:  # noqa: BLE001 (a damaged file raises anything from zip, struct, pickle or torch)
+        raise CheckpointError(f"checkpoint {path} is damaged ({type(e).__name__}: {_short(e)})") from None
+    if not isinstance(state, dict) or state.get("format") != FORMAT:
+        raise CheckpointError(f"checkpoint {path} is not an sgpo-diff checkpoint of format {FORMAT}")
+    state = decode({k: v for k, v in state.items() if k != "format"})
+    for key in ("policy", "normalizer", "algo", "counters"):
+        if key not in state:
+            raise CheckpointError(f"checkpoint {path} is damaged (no {key!r} entry)")
+    return state
+
+
+def check_matches(state: dict, cfg, path: Path) -> None:
+    """The checkpoint was written by a run of ``cfg``'s update rule and env (CheckpointError if not); checkpoints
+    that name neither are checked by the update rule's own load_state_dict."""
+    meta = state.get("meta", {})
+    for key in ("algo", "env"):
+        if key in meta and meta[key] != getattr(cfg, key):
+            raise CheckpointError(
+                f"checkpoint {path} was written by a {key}={meta[key]!r} run, but the run's config.yaml says "
+                f"{key}={getattr(cfg, key)!r}; the checkpoint does not belong to this run directory")
+    if cfg.algo in ("sgpo", "sl") and "lookahead" not in state["algo"]:
+        raise CheckpointError(f"checkpoint {path} holds no look-ahead networks, so it was not written by an SGPO "
+                              f"or SL run, but the run's config.yaml says algo={cfg.algo!r}")
+
+
+def epoch_files(ckpt_dir: Path) -> list[Path]:
+    """The ``epoch_NNNN.pt`` files of a run's checkpoints/ directory, newest first."""
+    return sorted(Path(ckpt_dir).glob("epoch_[0-9]*.pt"), reverse=True)
+
+
+def load_with_fallback(last: Path, warn=print) -> tuple[dict, Path]:
+    """``last`` if it loads; else the newest intact ``epoch_NNNN.pt`` beside it (saying so through ``warn``).
+    Refusals of unsafe content are never fallen back from: they raise. CheckpointError if none is usable."""
+    try:
+        return load(last), Path(last)
+    except CheckpointError as e:
+        if "refused" in str(e) or "older sgpo-diff" in str(e):
+            raise
+        first = e
+    for f in epoch_files(Path(last).parent):
+        try:
+            state = load(f)
+        except CheckpointError:
+            continue
+        warn(f"warning: {first}; using {f} (epoch {state['counters']['epoch']}) instead")
+        return state, f
+    raise CheckpointError(f"{first}; no intact epoch_NNNN.pt beside it to fall back to") from None
+
+
+def checkpoint_epoch(path: Path) -> int | None:
+    """The epoch a checkpoint holds (None if it is missing or unusable); reads lazily (mmap)."""
+    try:
+        return int(load(path, mmap=True)["counters"]["epoch"])
+    except (CheckpointError, KeyError, TypeError, ValueError):
+        return None
+
+
+def _short(e: BaseException) -> str:
+    return str(e).strip().splitlines()[0][:160] if str(e).strip() else type(e).__name__
+
+
+def _quote(path: Path) -> str:
+    import shlex
+
+    return shlex.quote(str(path))
+
+
+def convert(path: Path) -> None:
+    """Rewrite a checkpoint of the older pickled format in this one (full unpickling: trusted files only)."""
+    state = torch.load(path, weights_only=False, map_location="cpu")
+    if not isinstance(state, dict) or "policy" not in state:
+        raise CheckpointError(f"{path} is not an sgpo-diff checkpoint")
+    state.pop("format", None)
+    save(Path(path), state)
+    load(Path(path))  # the converted file reads with weights_only=True
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m sgpo_diff.checkpoint", description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    c = sub.add_parser("convert", help="rewrite checkpoints of the older pickled format (files you trust only)")
+    c.add_argument("paths", nargs="+", type=Path, metavar="PATH")
+    k = sub.add_parser("check", help="load checkpoints the safe way and print their epoch")
+    k.add_argument("paths", nargs="+", type=Path, metavar="PATH")
+    a = p.parse_args(argv)
+    rc = 0
+    for path in a.paths:
+        try:
+            if a.cmd == "convert":
+                convert(path)
+                print(f"converted {path}")
+            else:
+                print(f"{path}: epoch {load(path)['counters']['epoch']}")
+        except (CheckpointError, OSError, pickle.UnpicklingError, RuntimeError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            rc = 2
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())
