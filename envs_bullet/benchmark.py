@@ -2,6 +2,7 @@
 and the physics steps per second they amount to (task steps/s x PyBullet steps per task step).
 
     python -m envs_bullet.benchmark [--seconds 2.0]
+    python -m envs_bullet.benchmark --split envs_bullet/DoggoGoal-v0   # a task step against its physics alone
 
 `run()` returns the Markdown table (used by `python -m sgpo_diff.bench envs`). Actions are drawn up front so the
 timing is the environment's (gymnasium.make wrappers and episode resets included), not the sampler's.
@@ -74,6 +75,35 @@ def async_vector(env_id: str, seconds: float, num_envs: int = 2) -> float:
     return calls * num_envs / elapsed
 
 
+def split(env_id: str, blocks: int = 8, steps: int = 200) -> dict[str, float]:
+    """Seconds per task step of ``env_id`` in one process (random actions) and of its PyBullet stepSimulation
+    calls alone (the robot's substeps, run on the same client right after): the fastest of ``blocks`` blocks of
+    ``steps`` steps each, so a busy machine disturbs the numbers less."""
+    import pybullet as p
+
+    env = gym.make(env_id)
+    env.reset(seed=0)
+    u = env.unwrapped
+    actions = _actions((2,))
+    full, physics = [], []
+    try:
+        for _ in range(blocks):
+            t = time.perf_counter()
+            for i in range(steps):
+                _, _, terminated, truncated, _ = env.step(actions[i % len(actions)])
+                if terminated or truncated:
+                    env.reset()
+            full.append((time.perf_counter() - t) / steps)
+            t = time.perf_counter()
+            for _ in range(steps):
+                for _ in range(u.robot.substeps):
+                    p.stepSimulation(physicsClientId=u.client)
+            physics.append((time.perf_counter() - t) / steps)
+    finally:
+        env.close()
+    return {"step_s": min(full), "physics_s": min(physics)}
+
+
 def run(seconds: float = 2.0) -> str:
     """Measure every registered ID for `seconds` per setting; return a printable Markdown table."""
     lines = [
@@ -97,7 +127,15 @@ def run(seconds: float = 2.0) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=2.0, help="measuring time per cell (default 2)")
-    print(run(parser.parse_args().seconds))
+    parser.add_argument("--split", metavar="ENV_ID", help="instead: one env's task step against its physics alone")
+    args = parser.parse_args()
+    if args.split:
+        r = split(args.split)
+        print(f"{args.split}: task step {r['step_s'] * 1e3:.3f} ms, of which stepSimulation {r['physics_s'] * 1e3:.3f} "
+              f"ms ({r['physics_s'] / r['step_s']:.0%}); {1 / r['step_s']:,.0f} steps/s, physics-only bound "
+              f"{1 / r['physics_s']:,.0f} steps/s")
+        return
+    print(run(args.seconds))
 
 
 if __name__ == "__main__":
