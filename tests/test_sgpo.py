@@ -394,7 +394,7 @@ def test_checkpoint_records_the_lookahead_activation():
     state = algo.state_dict()
     assert state["lookahead_activation"] == "tanh"
     relu = SGPO(policy, resolve("sgpo", "envs_bullet/PointGoal-v0"), torch.Generator().manual_seed(0), space)
-    with pytest.raises(ValueError, match="lookahead_activation=tanh"):
+    with pytest.raises(ValueError, match="set lookahead_activation: tanh in that config.yaml"):
         relu.load_state_dict(state)
     old = {k: v for k, v in state.items() if k != "lookahead_activation"}
     algo.load_state_dict(old)
