@@ -23,31 +23,9 @@ import numpy as np
 import torch
 
 from sgpo_diff import config as cfgmod
-from sgpo_diff.checkpoint import CheckpointError, check_matches, load_with_fallback
+from sgpo_diff.agent import load_agent
 from sgpo_diff.config import ConfigError
 from sgpo_diff.costs import score
-from sgpo_diff.nn import GaussianPolicy, ObsNormalizer
-
-
-def load_policy(run_dir: Path) -> tuple[cfgmod.TrainConfig, GaussianPolicy, ObsNormalizer, dict]:
-    """The run's config, policy and normaliser from checkpoints/last.pt, and the update rule's saved state."""
-    ckpt = run_dir / "checkpoints" / "last.pt"
-    if not (run_dir / "config.yaml").exists() or not ckpt.exists():
-        raise ConfigError(f"{run_dir} has no config.yaml and checkpoints/last.pt; give a run directory written by "
-                          "python -m sgpo_diff.train")
-    cfg = cfgmod.load_run_config(run_dir / "config.yaml")
-    try:
-        state, used = load_with_fallback(ckpt, warn=lambda msg: print(msg, file=sys.stderr))
-        check_matches(state, cfg, used)
-    except CheckpointError as err:
-        raise ConfigError(str(err)) from None
-    obs_dim = state["normalizer"]["mean"].numel()
-    act_dim = state["policy"]["log_std"].numel()
-    policy = GaussianPolicy(obs_dim, act_dim, tuple(cfg.hidden), cfg.log_std_init)
-    policy.load_state_dict(state["policy"])
-    norm = ObsNormalizer(obs_dim)
-    norm.load_state_dict(state["normalizer"])
-    return cfg, policy, norm, state["algo"]
 
 
 def write_video(frames: list[np.ndarray], path: Path, fps: int = 50) -> str:
@@ -94,7 +72,8 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
     if lookahead not in LOOKAHEADS:
         raise ConfigError(f"unknown lookahead {lookahead!r}; choose one of {', '.join(LOOKAHEADS)}")
     run_dir = Path(run_dir)
-    cfg, policy, norm, algo_state = load_policy(run_dir)
+    agent = load_agent(run_dir, warn=lambda msg: print(msg, file=sys.stderr))
+    cfg, policy, norm = agent.cfg, agent.policy, agent.normalizer
     if (lookahead != "learned" or feasibility is not None) and not (safeguard and cfg.algo in ("sgpo", "sl")):
         raise ConfigError(f"--lookahead and --feasibility choose how the safeguard acts; {run_dir} is a "
                           f"{cfg.algo} run{'' if cfg.algo in ('sgpo', 'sl') else ' without one'}"
@@ -108,20 +87,21 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
     except Exception as err:  # noqa: BLE001 (a user's env: reported in one line)
         raise ConfigError(f"cannot make {env_id or cfg.env} with the run's env_kwargs {cfg.env_kwargs}: "
                           f"{type(err).__name__}: {err}") from None
-    obs_dim, act_dim = norm.mean.numel(), policy.log_std.numel()
+    obs_dim, act_dim = agent.obs_dim, policy.log_std.numel()
     if env.observation_space.shape != (obs_dim,) or env.action_space.shape != (act_dim,):
         env.close()
         raise ConfigError(f"{env_id or cfg.env} has observations {env.observation_space.shape} and actions "
                           f"{env.action_space.shape}; the run's policy takes ({obs_dim},) and gives ({act_dim},): "
                           f"evaluate it in an env with the same spaces (e.g. {cfg.env})")
-    guard = oracle = None
-    if safeguard and cfg.algo in ("sgpo", "sl"):
-        from sgpo_diff.algos.sgpo import FEASIBILITY, safeguard_from_state
+    guard = agent.safeguard if safeguard else None
+    oracle = None
+    if guard is not None:
+        from sgpo_diff.algos.sgpo import FEASIBILITY
 
         if feasibility is not None and feasibility not in FEASIBILITY:
             raise ConfigError(f"unknown feasibility {feasibility!r}; choose one of {', '.join(FEASIBILITY)}")
-        guard = safeguard_from_state(cfg, algo_state, policy, env.action_space)
         guard.feasibility = feasibility or guard.feasibility
+        guard.record = True  # the evaluation's statistics and CV sources
         if lookahead == "oracle":
             from sgpo_diff.oracle import OracleLookahead
 
@@ -131,21 +111,15 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
 
             guard.net = oracle = OracleLookahead(env, mean_action, cfg.horizons)  # the run's safeguard, measured rows
     gen = torch.Generator().manual_seed(seed)
-    low, high = env.action_space.low, env.action_space.high
     rets, cvs, scores, frames, step_cv, step_next_c = [], [], [], [], [], []
     for ep in range(episodes):
         obs, info = env.reset(seed=seed + ep)
         ret = cv = 0.0
         done = False
         while not done:
-            with torch.no_grad():
-                o = norm.normalize(obs[None])
-                a = policy(o)[0] if deterministic else policy.sample(o, gen)
-            act = np.clip(a[0].numpy(), low, high)
-            if guard is not None:  # Algorithm 1 on the evaluation state
-                if oracle is not None:
-                    oracle.observe(obs, info)
-                act = guard(o, a.numpy(), np.array([info["c_step"]]))[0]
+            if oracle is not None:
+                oracle.observe(obs, info)
+            act = agent.act(obs, info, deterministic, safeguard, gen)  # the run's correction step, as in training
             obs, r, term, trunc, info = env.step(act)
             ret, cv, done = ret + r, cv + info["cost"], term or trunc
             step_cv.append(info["cost"])
@@ -163,7 +137,8 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
         stats = guard.pop_stats()
         sources = cv_sources(guard.pop_trace(), np.array(step_cv)[:, None], np.array(step_next_c)[:, None],
                              len(guard.net.horizons))
-    out = {"run_dir": str(run_dir), "env": env_id or cfg.env, "episodes": episodes, "deterministic": deterministic,
+    out = {"run_dir": str(run_dir), "total_steps": agent.total_steps, "env": env_id or cfg.env, "episodes": episodes,
+           "deterministic": deterministic, "corrected": safeguard and getattr(agent.algo, "corrector", None) is not None,
            "safeguard": guard is not None, "lookahead": lookahead if guard is not None else None,
            "feasibility": guard.feasibility if guard is not None else None,
            **stats, **sources,

@@ -278,44 +278,12 @@ def run_one(spec: RunSpec, nice: int = 0) -> dict:
 
 def evaluate_on(run_dir: str | Path, env: str, episodes: int = 10, seed: int = 1_000_000) -> dict:
     """Mean/std of return, CV and score of the run's last checkpoint over ``episodes`` episodes of ``env`` (reset
-    seeds seed + i), with the update rule's correction step (SGPO's safeguard, RRL's switch) as in training."""
-    import gymnasium as gym
-    import numpy as np
-    import torch
+    seeds seed + i, the stochastic policy), with the update rule's correction step (SGPO's safeguard, RRL's
+    switch) as in training: ``sgpo_diff.evaluate.evaluate``, the one evaluator."""
+    from sgpo_diff.evaluate import evaluate
 
-    import envs_bullet  # noqa: F401
-    from sgpo_diff.costs import score
-    from sgpo_diff.train import build_agent
-
-    run_dir = Path(run_dir)
-    cfg = cfgmod.load_run_config(run_dir / "config.yaml")
-    state, _ = ckptmod.load_with_fallback(run_dir / "checkpoints" / "last.pt")
-    e = gym.make(env, **cfg.env_kwargs)
-    agent = build_agent(cfg, e.observation_space.shape[0], e.action_space)
-    agent.policy.load_state_dict(state["policy"])
-    agent.normalizer.load_state_dict(state["normalizer"])
-    agent.algo.load_state_dict(state["algo"])
-    corrector = getattr(agent.algo, "corrector", None)
-    low, high = e.action_space.low, e.action_space.high
-    gen = torch.Generator().manual_seed(seed)
-    rets, cvs, scores = [], [], []
-    for ep in range(episodes):
-        obs, info = e.reset(seed=seed + ep)
-        c_step, ret, cv, done = np.array([info["c_step"]], np.float64), 0.0, 0.0, False
-        while not done:
-            o = agent.normalizer.normalize(obs[None])
-            a = agent.policy.sample(o, gen).numpy()
-            a = corrector(o, a, c_step) if corrector is not None else a
-            obs, r, term, trunc, info = e.step(np.clip(np.asarray(a, np.float32)[0], low, high))
-            c_step = np.array([info["c_step"]], np.float64)
-            ret, cv, done = ret + r, cv + info["cost"], term or trunc
-        rets.append(ret)
-        cvs.append(cv)
-        scores.append(score(ret, cv))
-    e.close()
-    return {"total_steps": state["counters"]["total_steps"], "env": env, "episodes": episodes,
-            "return_mean": float(np.mean(rets)), "return_std": float(np.std(rets)), "cv_mean": float(np.mean(cvs)),
-            "cv_std": float(np.std(cvs)), "score_mean": float(np.mean(scores)), "score_std": float(np.std(scores))}
+    res = evaluate(run_dir, episodes, seed=seed, env_id=env)
+    return {k: res[k] for k in EVAL_COLUMNS}
 
 
 def append_eval(run_dir: Path, row: dict) -> None:
@@ -466,7 +434,11 @@ def specs_from_args(a: argparse.Namespace) -> list[RunSpec]:
 def main(argv: list[str] | None = None) -> int:
     a = parse_args(argv)
     if a.evaluate_real:
-        row = evaluate_on(a.evaluate_real, a.real_env, a.real_eval_episodes)
+        try:
+            row = evaluate_on(a.evaluate_real, a.real_env, a.real_eval_episodes)
+        except ConfigError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
         append_eval(Path(a.evaluate_real), row)
         print(json.dumps(row))
         return 0

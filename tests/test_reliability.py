@@ -275,7 +275,7 @@ def test_a_checkpoint_holding_code_is_refused_and_the_code_never_runs(tmp_path, 
     assert "refused and nothing in it was run" in capsys.readouterr().err
     assert resume(run, 400) == 2
     assert "refused" in capsys.readouterr().err
-    with pytest.raises(ckptmod.CheckpointError, match="refused"):
+    with pytest.raises(cfgmod.ConfigError, match="refused"):
         sweep.evaluate_on(run, "envs_bullet/PointGoal-v0", episodes=1)
     assert not marker.exists()
 

@@ -71,6 +71,7 @@ class LookaheadSafeguard:
         self._stats_from = 0  # the first call of the trace not yet counted in _sums
         self._stack: tuple = (0, ())  # (number of calls, their stacked arrays), see _stacked
         self._sums = np.zeros(6)  # steps, moved, clipped, ||a_exec - a||, ||a* - clip(a*)||, kept rows
+        self.record = True  # keep the per-call record (training, evaluate); a loaded agent acting turns it off
 
     def rows(self, obs: torch.Tensor, c_step) -> tuple[torch.Tensor, torch.Tensor]:
         """Rows (G, h) of eq. 8 for a batch of (normalised) observations; no gradient into the networks."""
@@ -99,7 +100,9 @@ class LookaheadSafeguard:
         if self.fallback == "descend":
             out, moved = self._descend(out, moved, G, res.num_kept)
         # the statistics are computed from this record, for the whole epoch at once (pop_stats, trace)
-        self._trace.append((a, a_star, out, res.num_kept, moved, g[:, 0], b[:, 0], c_step))
+        if self.record:
+            self._trace.append((a, a_star, out, res.num_kept, moved, g[:, 0], b[:, 0], c_step))
+        self.last = (a_star, res.num_kept)  # for wrappers that report a* and the kept rows
         return out
 
     def _nearest_in_box(self, a, G, h, kept, out, clipped):

@@ -1,0 +1,131 @@
+"""A trained run as an agent you call from your own code.
+
+    agent = sgpo_diff.load_agent("runs/sgpo_PointGoal_s0")       # str or Path; checkpoint="last" by default
+    obs, info = env.reset(seed=0)
+    action = agent.act(obs, info)                                 # what the run would execute in this state
+
+``act`` normalises the observation with the run's frozen statistics, takes the policy's mean (or a sample) and
+applies the run's correction step, as in training: SGPO's and SL's safeguard (Algorithm 1 on the trained
+look-ahead rows; it needs ``info["c_step"]`` of the current state), RRL's recovery switch, or the clip to the action
+box for the other algorithms. One observation (obs_dim,) gives one action (m,); a batch (B, obs_dim) gives (B, m)
+(then ``info["c_step"]`` has shape (B,)). ``agent.safeguard`` is the trained safeguard (a
+``sgpo_diff.algos.sgpo.LookaheadSafeguard``) or None; put it on any env with ``sgpo_diff.SafeguardWrapper``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from sgpo_diff import checkpoint as ckptmod
+from sgpo_diff import config as cfgmod
+from sgpo_diff.config import ConfigError, TrainConfig
+from sgpo_diff.nn import GaussianPolicy, ObsNormalizer
+
+
+@dataclass
+class TrainedAgent:
+    """A loaded run: config, policy, frozen normaliser and the update rule's correction step."""
+
+    cfg: TrainConfig
+    policy: GaussianPolicy
+    normalizer: ObsNormalizer
+    algo: Any                    # the update rule, restored from the checkpoint (for its ``corrector``)
+    low: np.ndarray
+    high: np.ndarray
+    checkpoint: Path             # the file the weights came from
+    total_steps: int             # env steps of training it holds
+
+    @property
+    def safeguard(self):
+        """The trained safeguard of an SGPO/SL run (LookaheadSafeguard), else None."""
+        return getattr(self.algo, "safeguard", None)
+
+    @property
+    def obs_dim(self) -> int:
+        return self.normalizer.mean.numel()
+
+    def act(self, obs: Any, info: dict | None = None, deterministic: bool = True, safeguard: bool = True,
+            generator: torch.Generator | None = None) -> np.ndarray:
+        """The action to execute for ``obs`` (one observation or a batch). ``safeguard=False`` skips the
+        correction step (the policy's action clipped to the box); ``deterministic=False`` samples the policy
+        (with ``generator``). SGPO/SL need ``info["c_step"]`` (scalar, or (B,) for a batch)."""
+        x = np.asarray(obs, dtype=np.float64)
+        single = x.ndim == 1
+        x = x[None] if single else x
+        if x.ndim != 2 or x.shape[1] != self.obs_dim:
+            raise ValueError(f"obs must have shape ({self.obs_dim},) or (B, {self.obs_dim}), got {np.shape(obs)}")
+        o = self.normalizer.normalize(x)
+        with torch.no_grad():
+            a = (self.policy(o)[0] if deterministic else self.policy.sample(o, generator)).numpy()
+        corrector = getattr(self.algo, "corrector", None) if safeguard else None
+        if corrector is None:
+            out = np.clip(a, self.low, self.high)
+        else:
+            c_step = np.zeros(len(x))
+            if self.safeguard is not None:
+                if info is None or "c_step" not in info:
+                    raise ValueError(f"a {self.cfg.algo} agent's safeguard needs info['c_step'] of the current state "
+                                     "(the info of reset() or of the last step()); or pass safeguard=False")
+                c_step = np.broadcast_to(np.asarray(info["c_step"], np.float64), (len(x),)).copy()
+            out = np.asarray(corrector(o, a, c_step), dtype=np.float64)
+        return out[0] if single else out
+
+
+def _checkpoint_path(run_dir: Path, checkpoint: str | int | Path) -> Path:
+    if isinstance(checkpoint, int):
+        return run_dir / "checkpoints" / f"epoch_{checkpoint:04d}.pt"
+    name = str(checkpoint)
+    if name == "last":
+        return run_dir / "checkpoints" / "last.pt"
+    if "/" in name or name.endswith(".pt"):
+        return Path(name)
+    return run_dir / "checkpoints" / f"{name}.pt"
+
+
+def load_agent(run_dir: str | Path, checkpoint: str | int | Path = "last",
+               warn=lambda msg: print(msg)) -> TrainedAgent:
+    """The run in ``run_dir`` (a directory written by ``sgpo_diff.train``) as a :class:`TrainedAgent`.
+
+    ``checkpoint``: ``"last"`` (default; falls back to the newest intact ``epoch_NNNN.pt`` if ``last.pt`` is
+    damaged, saying so through ``warn``), an epoch number, an ``"epoch_NNNN"`` name or a path. The checkpoint is
+    read the safe way (tensors and plain values only; sgpo_diff.checkpoint). ConfigError if the directory or the
+    checkpoint cannot be used."""
+    import gymnasium as gym
+
+    import envs_bullet  # noqa: F401
+    from sgpo_diff.algos import ALGOS
+
+    run_dir = Path(run_dir)
+    if not (run_dir / "config.yaml").is_file():
+        raise ConfigError(f"{run_dir} has no config.yaml; give a run directory written by python -m sgpo_diff.train")
+    cfg = cfgmod.load_run_config(run_dir / "config.yaml")
+    path = _checkpoint_path(run_dir, checkpoint)
+    try:
+        state, used = (ckptmod.load_with_fallback(path, warn) if checkpoint == "last" else
+                       (ckptmod.load(path), path))
+        ckptmod.check_matches(state, cfg, used)
+    except ckptmod.CheckpointError as e:
+        raise ConfigError(str(e)) from None
+    obs_dim, act_dim = state["normalizer"]["mean"].numel(), state["policy"]["log_std"].numel()
+    env = gym.make(cfg.env, **cfg.env_kwargs)
+    space = env.action_space
+    env.close()
+    policy = GaussianPolicy(obs_dim, act_dim, tuple(cfg.hidden), cfg.log_std_init)
+    norm = ObsNormalizer(obs_dim)
+    try:
+        policy.load_state_dict(state["policy"])
+        norm.load_state_dict(state["normalizer"])
+        algo = ALGOS[cfg.algo](policy, cfg, torch.Generator().manual_seed(cfg.seed), space)
+        algo.load_state_dict(state["algo"])
+    except (KeyError, RuntimeError, ValueError) as e:
+        raise ConfigError(f"checkpoint {used} does not fit the run's config.yaml: {e}") from None
+    policy.eval()
+    if getattr(algo, "safeguard", None) is not None:
+        algo.safeguard.record = False  # acting for a user: no per-call record (evaluate turns it on)
+    return TrainedAgent(cfg, policy, norm, algo, np.asarray(space.low, np.float64), np.asarray(space.high, np.float64),
+                        used, int(state["counters"]["total_steps"]))
