@@ -201,11 +201,38 @@ def parse_set(items: list[str]) -> dict:
     return out
 
 
+def expand_env_id(env_id: str) -> str:
+    """A short name of this project's envs (``PointGoal`` or ``PointGoal-v0``) -> ``envs_bullet/PointGoal-v0``;
+    anything else (a registered ID, ``module:EnvId``) passes through."""
+    if "/" in env_id or ":" in env_id:
+        return env_id
+    import gymnasium as gym
+
+    import envs_bullet  # noqa: F401
+
+    full = f"envs_bullet/{env_id if env_id.endswith(('-v0', '-v1')) else env_id + '-v0'}"
+    return full if env_id not in gym.registry and full in gym.registry else env_id
+
+
 def check_env_id(env_id: str) -> None:
+    """ConfigError unless ``env_id`` is registered; ``module:EnvId`` imports ``module`` first (as gymnasium.make
+    does), so an env registered by your own module works."""
+    import importlib
+
     import gymnasium as gym
 
     import envs_bullet  # noqa: F401  (registers the envs_bullet IDs)
 
+    if ":" in env_id:
+        module, _, name = env_id.partition(":")
+        try:
+            importlib.import_module(module)
+        except ImportError as e:
+            raise ConfigError(f"--env {env_id}: cannot import module {module!r} ({e}); is it on PYTHONPATH?") from None
+        if name not in gym.registry:
+            raise ConfigError(f"--env {env_id}: importing {module!r} registered no env {name!r}; register it with "
+                              f"gymnasium.register(id={name!r}, entry_point=...) in that module")
+        return
     if env_id not in gym.registry:
         close = difflib.get_close_matches(env_id, list(gym.registry), n=3)
         hint = f" Did you mean {', '.join(close)}?" if close else ""
@@ -289,6 +316,7 @@ def resolve(algo: str | None = None, env: str | None = None, config_file: str | 
     defaults, default_env = _split_overrides(algo_defaults(algo), f"configs/{algo}.yaml")
     env = sets.get("env") or env or user.get("env") or defaults.get("env") or TrainConfig.env
     check_value("env", env, "--env")
+    env = expand_env_id(env)
     values: dict = {}
     _merge(values, defaults, f"configs/{algo}.yaml")
     _merge(values, default_env.get(env, {}), f"configs/{algo}.yaml env_overrides[{env}]")

@@ -76,8 +76,8 @@ PRESETS: dict[str, dict] = {
 
 
 def env_id(name: str) -> str:
-    """``PointGoal`` -> ``envs_bullet/PointGoal-v0``; full IDs pass through."""
-    return name if "/" in name else f"envs_bullet/{name if name.endswith(('-v0', '-v1')) else name + '-v0'}"
+    """``PointGoal`` -> ``envs_bullet/PointGoal-v0``; full IDs and ``module:EnvId`` pass through."""
+    return cfgmod.expand_env_id(name)
 
 
 def env_short(eid: str) -> str:

@@ -216,7 +216,8 @@ def check_env(cfg: TrainConfig) -> None:
         for key in ("c_step", "cost"):
             if key not in info or key not in info2:
                 raise ConfigError(f"{what}: its reset/step info has no {key!r} (the safety signal this project "
-                                  f"trains on); wrap the env so that it reports info['c_step'] and info['cost']")
+                                  "trains on); register it wrapped in sgpo_diff.wrappers.CostFromInfo(env, key=...), "
+                                  "which provides info['cost'] and info['c_step']")
     except ConfigError:
         raise
     except Exception as e:  # noqa: BLE001
