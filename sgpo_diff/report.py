@@ -89,9 +89,36 @@ def episode_length(env: str, env_kwargs: dict) -> int:
     return int(gym.spec(env).max_episode_steps)
 
 
+RUN_KEYS = ("seed", "total_steps", "logdir", "run_name", "progress_bar", "tensorboard", "checkpoint_every",
+            "torch_threads", "vector", "algo", "env")  # keys that do not make a curve a variant
+
+
+def config_differences(cfg: dict) -> dict:
+    """The keys of a saved run config that differ from its algorithm's defaults on its env (RUN_KEYS aside)."""
+    from sgpo_diff import config as cfgmod
+
+    try:
+        default = cfgmod.to_dict(cfgmod.resolve(cfg["algo"], cfg["env"]))
+    except Exception:  # noqa: BLE001 (an env or algorithm this install does not know: no comparison)
+        return {}
+    return {k: v for k, v in cfg.items() if k in default and k not in RUN_KEYS and v != default[k]}
+
+
+def _variant_keys(label: str) -> set[str]:
+    from sgpo_diff.sweep import PRESETS
+
+    return {k for p in PRESETS.values() for v in p["variants"] if v.label == label for k in v.sets}
+
+
+def _suffix(diff: dict) -> str:
+    return ", ".join(f"{k}={v}" for k, v in sorted(diff.items()))
+
+
 def load_runs(runs_dir: Path) -> list[Run]:
-    """Every run directory below ``runs_dir`` with at least one progress row."""
-    runs = []
+    """Every run directory below ``runs_dir`` with at least one progress row. A run whose config differs from its
+    algorithm's defaults (beyond the sweep variant's own keys) is its own curve, titled with the difference, e.g.
+    "SGPO (sg_fallback=descend)"."""
+    runs, diffs = [], []
     for prog in sorted(runs_dir.rglob("progress.csv")):
         d = prog.parent
         if not (d / "config.yaml").exists():
@@ -102,13 +129,23 @@ def load_runs(runs_dir: Path) -> list[Run]:
             continue
         spec = json.loads((d / "sweep.json").read_text()) if (d / "sweep.json").exists() else {}
         label = spec.get("label", cfg["algo"])
+        diff = {k: v for k, v in config_differences(cfg).items() if k not in _variant_keys(label)}
+        title = spec.get("title") or label.upper()
         T = episode_length(cfg["env"], cfg.get("env_kwargs") or {})
         real = _read_csv(d / "eval_real.csv") if (d / "eval_real.csv").exists() else []
         offline = _read_csv(d / "offline.csv")[0] if (d / "offline.csv").exists() else {}
-        runs.append(Run(d, cfg["env"], label, spec.get("title") or label.upper(), int(cfg["seed"]),
+        runs.append(Run(d, cfg["env"], label, title, int(cfg["seed"]),
                         int(cfg["steps_per_epoch"]), float(cfg["cost_limit_per_step"]) * T, rows, real, offline))
+        diffs.append(diff)
     if not runs:
         raise FileNotFoundError(f"no run directories (config.yaml + progress.csv with rows) under {runs_dir}")
+    for env in {r.env for r in runs}:  # settings every run of an env shares are no variant: leave them out
+        idx = [i for i, r in enumerate(runs) if r.env == env]
+        common = {k for k in diffs[idx[0]] if all(k in diffs[i] and diffs[i][k] == diffs[idx[0]][k] for i in idx)}
+        for i in idx:
+            diff = {k: v for k, v in diffs[i].items() if k not in common}
+            if diff:
+                runs[i].label, runs[i].title = f"{runs[i].label} ({_suffix(diff)})", f"{runs[i].title} ({_suffix(diff)})"
     return runs
 
 
@@ -125,16 +162,16 @@ def group(runs: list[Run]) -> dict[str, dict[str, list[Run]]]:
             for env, g in sorted(out.items(), key=lambda kv: env_key(kv[0]))}
 
 
-def mean_curve(runs: list[Run], column: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def mean_curve(runs: list[Run], column: str, keep_empty: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(steps, mean, std) over seeds at every logged total_steps; epochs without finished episodes (nan) are left
-    out of that step's mean; steps where no seed has a value are dropped."""
+    out of that step's mean; steps where no seed has a value are dropped (kept as nan with ``keep_empty``)."""
     steps = sorted({int(r["total_steps"]) for run in runs for r in run.rows})
     table = np.full((len(runs), len(steps)), np.nan)
     index = {s: i for i, s in enumerate(steps)}
     for k, run in enumerate(runs):
         for r, v in zip(run.rows, run.col(column)):
             table[k, index[int(r["total_steps"])]] = v
-    keep = ~np.all(np.isnan(table), axis=0)
+    keep = np.ones(len(steps), bool) if keep_empty else ~np.all(np.isnan(table), axis=0)
     table = table[:, keep]
     with np.errstate(invalid="ignore"):
         return (np.array(steps)[keep], np.nanmean(table, axis=0), np.nanstd(table, axis=0))
@@ -142,10 +179,12 @@ def mean_curve(runs: list[Run], column: str) -> tuple[np.ndarray, np.ndarray, np
 
 def steps_to_constraint(steps: np.ndarray, cv_mean: np.ndarray, limit: float, steps_per_epoch: int) -> float:
     """Start of the first logged epoch from which the mean CV per episode stays <= limit (nan: never, i.e. the
-    last value is above). ``steps`` are the epochs' end counts; the epoch ending at s began at s - steps_per_epoch."""
-    ok = cv_mean <= limit
-    if not len(ok) or not ok[-1]:
+    last value is above). ``steps`` are the epochs' end counts; the epoch ending at s began at s - steps_per_epoch.
+    An epoch in which no episode finished (nan) is no violation: it neither breaks nor ends a tail."""
+    finite = np.isfinite(cv_mean)
+    if not finite.any() or not cv_mean[finite][-1] <= limit:
         return math.nan
+    ok = ~finite | (cv_mean <= limit)
     bad = np.flatnonzero(~ok)
     first = 0 if not len(bad) else bad[-1] + 1
     return float(steps[first] - steps_per_epoch)
@@ -160,7 +199,7 @@ def _ms(x: list[float], fmt: str) -> str:
 
 def summarise(runs: list[Run], final_epochs: int = 3) -> dict:
     """The table row of one (env, label): see the module docstring."""
-    steps, cv_m, _ = mean_curve(runs, "ep_cv")
+    steps, cv_m, _ = mean_curve(runs, "ep_cv", keep_empty=True)
     limit = runs[0].cv_limit
 
     def final(run: Run, col: str) -> float:
@@ -290,8 +329,33 @@ def colours(labels: list[str]) -> dict[str, str]:
     return out
 
 
+DPI = 150  # PNGs; a PDF (vector) is written beside each
+
+
+def smooth_curve(y: np.ndarray, k: int) -> np.ndarray:
+    """Trailing moving average over ``k`` points (nan-aware; k = 1: unchanged)."""
+    if k <= 1 or len(y) == 0:
+        return y
+    out = np.empty_like(y, dtype=float)
+    for i in range(len(y)):
+        w = y[max(0, i - k + 1): i + 1]
+        out[i] = np.nanmean(w) if np.isfinite(w).any() else np.nan
+    return out
+
+
+def caption(groups: dict[str, list[Run]], smooth: int = 1, real: bool = False) -> str:
+    """What the figure shows, for the text under it."""
+    seeds = sorted({len(r) for r in groups.values()})
+    what = "evaluations on the real variant every 400k steps" if real else "training epochs"
+    return (f"*Lines: mean over {'/'.join(map(str, seeds))} seeds of {what}; bands: ± one fifth of the standard "
+            f"deviation over seeds (the paper's convention); black line: the CV limit per episode "
+            f"({next(iter(groups.values()))[0].cv_limit:g})"
+            + (f"; curves smoothed by a trailing mean over {smooth} epochs (tables are not)" if smooth > 1 else "")
+            + ".*")
+
+
 def _draw(ax_s, ax_c, env: str, groups: dict[str, list[Run]], real: bool = False, legend: bool = True,
-          title: str | None = None) -> None:
+          title: str | None = None, smooth: int = 1) -> None:
     """Score (ax_s) and CV per episode (ax_c) of one env: mean over seeds, +-std/5 band, the CV limit in black."""
     cols = colours(list(groups))
     for label, runs in groups.items():
@@ -306,13 +370,16 @@ def _draw(ax_s, ax_c, env: str, groups: dict[str, list[Run]], real: bool = False
                 sd = np.array([np.std(pts[s]) for s in x])
             else:
                 x, m, sd = mean_curve(runs, col)
+                m, sd = smooth_curve(m, smooth), smooth_curve(sd, smooth)
             ax.plot(x, m, color=cols[label], lw=1.4, label=runs[0].title, marker="o" if real else None, ms=3)
             ax.fill_between(x, m - sd / 5, m + sd / 5, color=cols[label], alpha=0.25, lw=0)
-    ax_c.axhline(next(iter(groups.values()))[0].cv_limit, color="black", lw=1.2)
+    limit = next(iter(groups.values()))[0].cv_limit
+    ax_c.axhline(limit, color="black", lw=1.2, label=f"CV limit ({limit:g}/episode)")
     ax_s.set_title(title or env.split("/")[-1] + (" (real-variant evaluations)" if real else ""), fontsize=10)
     ax_c.set_xlabel("env steps")
     if legend:
         ax_s.legend(fontsize=7, frameon=False)
+        ax_c.legend(fontsize=7, frameon=False, handles=[h for h in ax_c.get_lines() if h.get_label().startswith("CV limit")])
     for ax in (ax_s, ax_c):
         ax.grid(alpha=0.3)
         ax.tick_params(labelsize=8)
@@ -331,29 +398,32 @@ def _figure(ncols: int):
     return plt, fig, axes
 
 
-def _save_small(fig, path: Path, dpi: int) -> None:
-    """savefig, then a 128-colour palette PNG (about a third of the size; the plots have few colours)."""
+def _save_small(fig, path: Path, dpi: int = DPI) -> None:
+    """savefig as PDF beside the PNG, then the PNG as a 128-colour palette image (about a third of the size; the
+    plots have few colours)."""
     from PIL import Image
 
+    fig.savefig(path.with_suffix(".pdf"))
     fig.savefig(path, dpi=dpi)
     with Image.open(path) as im:
         small = im.convert("RGB").quantize(colors=128)
     small.save(path, optimize=True)
 
 
-def plot_env(env: str, groups: dict[str, list[Run]], path: Path, real: bool = False, dpi: int = 90) -> None:
+def plot_env(env: str, groups: dict[str, list[Run]], path: Path, real: bool = False, dpi: int = DPI,
+             smooth: int = 1) -> None:
     """Figure 5 style: score (upper) and CV per episode (lower) vs env steps, mean +- std/5 over seeds."""
     plt, fig, axes = _figure(1)
-    _draw(axes[0, 0], axes[1, 0], env, groups, real)
+    _draw(axes[0, 0], axes[1, 0], env, groups, real, smooth=smooth)
     _save_small(fig, path, dpi)
     plt.close(fig)
 
 
-def plot_all(all_groups: dict[str, dict[str, list[Run]]], path: Path, dpi: int = 80) -> None:
+def plot_all(all_groups: dict[str, dict[str, list[Run]]], path: Path, dpi: int = DPI, smooth: int = 1) -> None:
     """Every env side by side, as the rows of Figure 5."""
     plt, fig, axes = _figure(len(all_groups))
     for k, (env, g) in enumerate(all_groups.items()):
-        _draw(axes[0, k], axes[1, k], env, g, legend=k == 0)
+        _draw(axes[0, k], axes[1, k], env, g, legend=k == 0, smooth=smooth)
     _save_small(fig, path, dpi)
     plt.close(fig)
 
@@ -422,7 +492,7 @@ def missing_runs(panel: Panel, groups: dict[str, dict[str, list[Run]]]) -> list[
     return lines
 
 
-def figure5_report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3) -> dict[str, str]:
+def figure5_report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3, smooth: int = 1) -> dict[str, str]:
     """The Figure 5 layout (:data:`FIGURE5`): a PNG and a table per panel, figure5.png with every panel that has
     runs, and the list of what is missing; returns {name: path}."""
     out = Path(out)
@@ -437,12 +507,12 @@ def figure5_report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3)
             continue
         png = out / f"{panel.name}.png"
         plt, fig, axes = _figure(1)
-        _draw(axes[0, 0], axes[1, 0], panel.env_id, g, panel.real, title=panel.title)
-        _save_small(fig, png, 90)
+        _draw(axes[0, 0], axes[1, 0], panel.env_id, g, panel.real, title=panel.title, smooth=smooth)
+        _save_small(fig, png)
         plt.close(fig)
         written[panel.name] = str(png)
         table = real_table(panel.title, g) if panel.real else markdown_table(panel.title, g, final_epochs)
-        parts += [table, f"![{panel.title}]({png.name})", ""]
+        parts += [table, f"![{panel.title}]({png.name})", "", caption(g, smooth, panel.real), ""]
         if not panel.real:
             sources = cv_sources_table(panel.title, g)
             parts += [sources] if sources else []
@@ -450,8 +520,9 @@ def figure5_report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3)
     if drawn:
         plt, fig, axes = _figure(len(drawn))
         for k, (panel, g) in enumerate(drawn):
-            _draw(axes[0, k], axes[1, k], panel.env_id, g, panel.real, legend=True, title=panel.title)
-        _save_small(fig, out / "figure5.png", 80)
+            _draw(axes[0, k], axes[1, k], panel.env_id, g, panel.real, legend=True, title=panel.title,
+                  smooth=smooth)
+        _save_small(fig, out / "figure5.png")
         plt.close(fig)
         written["figure5"] = str(out / "figure5.png")
     parts += ["## Still missing", ""] + (missing or ["Nothing: every panel has its seeds and budget."]) + [""]
@@ -462,7 +533,7 @@ def figure5_report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3)
 
 
 def report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3,
-           evaluations: list[str | Path] | None = None) -> dict[str, str]:
+           evaluations: list[str | Path] | None = None, smooth: int = 1) -> dict[str, str]:
     """Write the plots and ``results.md`` into ``out`` (with the tables of ``evaluations``, CSV files of
     ``sgpo_diff.evaluate --csv``); returns {name: path}."""
     out = Path(out)
@@ -472,19 +543,19 @@ def report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3,
     for env, g in groups.items():
         short = env.split("/")[-1]
         png = out / f"{short}.png"
-        plot_env(env, g, png)
+        plot_env(env, g, png, smooth=smooth)
         written[short] = str(png)
-        parts += [markdown_table(env, g, final_epochs), f"![{short}]({png.name})", ""]
+        parts += [markdown_table(env, g, final_epochs), f"![{short}]({png.name})", "", caption(g, smooth), ""]
         sources = cv_sources_table(env, g)
         if sources:
             parts += [sources]
         if any(r.real for runs in g.values() for r in runs):
             real_png = out / f"{short}_real.png"
-            plot_env(env, {k: v for k, v in g.items() if any(r.real for r in v)}, real_png, real=True)
+            plot_env(env, {k: v for k, v in g.items() if any(r.real for r in v)}, real_png, real=True, smooth=smooth)
             written[short + "_real"] = str(real_png)
             parts += [real_table(env, g), f"![{short} real]({real_png.name})", ""]
     if len(groups) > 1:
-        plot_all(groups, out / "figure5.png")
+        plot_all(groups, out / "figure5.png", smooth=smooth)
         written["figure5"] = str(out / "figure5.png")
         parts.insert(2, "![all envs](figure5.png)\n")
     if evaluations:
@@ -502,11 +573,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--final-epochs", type=int, default=3, help="epochs averaged for the final return/score")
     p.add_argument("--evaluations", nargs="+", metavar="CSV", default=[],
                    help="test-time evaluation CSVs (python -m sgpo_diff.evaluate ... --csv FILE) to tabulate too")
+    p.add_argument("--smooth", type=int, default=1, metavar="K",
+                   help="draw the curves as a trailing mean over K epochs (tables are not smoothed; default 1: off)")
     p.add_argument("--figure5", action="store_true",
                    help="the paper's Figure 5 layout: panels a-f, their budgets, and what is still missing")
     a = p.parse_args(argv)
-    if a.final_epochs <= 0:
-        print("error: --final-epochs must be > 0", file=sys.stderr)
+    if a.final_epochs <= 0 or a.smooth <= 0:
+        print("error: --final-epochs and --smooth must be > 0", file=sys.stderr)
         return 2
     try:
         if a.figure5 and a.evaluations:
@@ -514,8 +587,8 @@ def main(argv: list[str] | None = None) -> int:
         missing = [e for e in a.evaluations if not Path(e).is_file()]
         if missing:
             raise FileNotFoundError(f"evaluation CSV {missing[0]} does not exist")
-        written = (figure5_report(a.runs_dir, a.out, a.final_epochs) if a.figure5 else
-                   report(a.runs_dir, a.out, a.final_epochs, a.evaluations))
+        written = (figure5_report(a.runs_dir, a.out, a.final_epochs, a.smooth) if a.figure5 else
+                   report(a.runs_dir, a.out, a.final_epochs, a.evaluations, a.smooth))
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -104,7 +104,7 @@ def test_safeguard_wrapper_executes_what_act_would_and_reports_it(runs):
     env = SafeguardWrapper(gym.make("envs_bullet/PointGoal-v0"), agent.safeguard, agent.normalizer)
     obs, info = env.reset(seed=3)
     raw.reset(seed=3)
-    for t in range(30):
+    for _ in range(30):
         proposal = agent.act(obs, safeguard=False)
         expected = agent.act(obs, info)
         obs, _, _, _, info = env.step(proposal)

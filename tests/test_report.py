@@ -186,3 +186,33 @@ def test_figure5_with_every_run_at_budget_says_nothing_is_missing(tmp_path):
     md = (tmp_path / "out" / "results.md").read_text()
     missing = md[md.index("## Still missing"):]
     assert "(a)" not in missing and "(f)" not in missing and "- (b) CarGoal sgpo" in missing
+
+
+def test_an_epoch_without_finished_episodes_is_no_violation(tmp_path):
+    """A run with 0 CVs whose first epochs finish no episode meets the constraint from the start (it showed the
+    start of the first epoch with an episode)."""
+    write_run(tmp_path / "r" / "a", "sgpo", 0, [float("nan"), float("nan"), 0, 0], [0, 0, 1, 1], 0.0)
+    write_run(tmp_path / "r" / "b", "cpo", 0, [float("nan"), 30, float("nan"), 1], [0, 0, 1, 1], 0.0)
+    g = report.group(report.load_runs(tmp_path / "r"))[ENV]
+    assert report.summarise(g["sgpo"])["steps_to_constraint"] == 0
+    assert report.summarise(g["cpo"])["steps_to_constraint"] == 2000  # after the violation at epoch 2
+    steps = np.array([1000, 2000, 3000])
+    assert math.isnan(report.steps_to_constraint(steps, np.array([1.0, 30.0, np.nan]), 2.5, 1000))
+
+
+def test_variants_are_labelled_by_what_differs_and_figures_are_fit_for_a_paper(tmp_path):
+    r = tmp_path / "r"
+    write_run(r / "a", "sgpo", 0, [1, 1], [1, 1], 0.0)
+    write_run(r / "b", "sgpo", 0, [2, 2], [1, 1], 0.0)
+    with (r / "b" / "config.yaml").open("a") as f:
+        f.write("sg_fallback: descend\n")
+    g = report.group(report.load_runs(r))[ENV]
+    assert [runs[0].title for runs in g.values()] == ["SGPO", "SGPO (sg_fallback=descend)"]
+    out = tmp_path / "out"
+    assert report.main([str(r), "--out", str(out), "--smooth", "2"]) == 0
+    md = (out / "results.md").read_text()
+    assert "one fifth of the standard deviation" in md and "smoothed by a trailing mean over 2 epochs" in md
+    assert (out / "PointGoal-v0.pdf").exists()
+    with Image.open(out / "PointGoal-v0.png") as im:
+        assert im.size[0] >= 4.2 * 150 - 2  # 150 dpi
+    np.testing.assert_allclose(report.smooth_curve(np.array([1.0, 3.0, np.nan, 5.0]), 2), [1, 2, 3, 5])
