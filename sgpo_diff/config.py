@@ -32,74 +32,74 @@ class ConfigError(ValueError):
 @dataclass
 class TrainConfig:
     # run
-    algo: str = "sgpo"
-    env: str = "envs_bullet/PointGoal-v0"
-    env_kwargs: dict = field(default_factory=dict)
-    seed: int = 0
-    total_steps: int = 300_000
-    num_envs: int = 8
-    vector: str = "sync"
-    steps_per_epoch: int = 8000
-    torch_threads: int = 1
+    algo: str = "sgpo"             # update rule: sgpo, sl, cpo, trpo, ppo, ppo-lag, rrl
+    env: str = "envs_bullet/PointGoal-v0"  # gymnasium ID, a short name (PointGoal) or module:EnvId
+    env_kwargs: dict = field(default_factory=dict)  # passed to gymnasium.make (e.g. {max_episode_steps: 250})
+    seed: int = 0                  # fixes every generator; in [0, 2**63)
+    total_steps: int = 300_000     # env steps to train for, rounded up to whole epochs
+    num_envs: int = 8              # vectorised envs; steps_per_epoch must be a multiple
+    vector: str = "sync"           # sync (SyncVectorEnv) or async (one process per env)
+    steps_per_epoch: int = 8000    # env steps per update (steps_per_epoch / num_envs per env)
+    torch_threads: int = 1         # torch.set_num_threads (small nets: 1 is fastest)
     # output
-    logdir: str = "runs"
-    run_name: str = ""
-    tensorboard: bool = True
-    progress_bar: bool = True
+    logdir: str = "runs"           # parent directory of the run directory
+    run_name: str = ""             # the run directory's name (default <algo>_<env>_s<seed>_<time>)
+    tensorboard: bool = True       # TensorBoard events under tb/
+    progress_bar: bool = True      # tqdm bar (steps, return, CV, cost)
     checkpoint_every: int = 0      # also keep checkpoints/epoch_XXXX.pt every k epochs (0: only last.pt)
     # costs and constraint (eq. 2, 3)
-    cost_K: float = 10.0
-    cost_limit_per_step: float = 0.025
-    jc_estimator: str = "rate"
+    cost_K: float = 10.0           # K of eq. 3
+    cost_limit_per_step: float = 0.025  # d; the constraint is J_C <= d / (1 - gamma)
+    jc_estimator: str = "rate"     # how J_C of the policy is estimated: rate or episode
     # advantages and critics
-    gamma: float = 0.99
-    lam: float = 0.95
-    cost_lam: float = 0.95
-    hidden: list = field(default_factory=lambda: [64, 64])
-    log_std_init: float = -0.5
-    critic_lr: float = 1e-3
-    critic_epochs: int = 5
-    critic_minibatches: int = 8
+    gamma: float = 0.99            # discount
+    lam: float = 0.95              # GAE lambda of the reward
+    cost_lam: float = 0.95         # GAE lambda of the cost
+    hidden: list = field(default_factory=lambda: [64, 64])  # tanh MLP sizes of the policy and the critics
+    log_std_init: float = -0.5     # initial log-std of the Gaussian policy, in [-20, 2]
+    critic_lr: float = 1e-3        # Adam learning rate of V and V_C
+    critic_epochs: int = 5         # epochs of the V and V_C fits on the GAE returns
+    critic_minibatches: int = 8    # minibatches per critic epoch
     # PPO, PPO-Lag
-    pi_lr: float = 3e-4
-    ppo_epochs: int = 10
-    ppo_minibatches: int = 8
-    clip_ratio: float = 0.2
-    target_kl: float = 0.02
-    entropy_coef: float = 0.0
-    max_grad_norm: float = 0.5
-    lambda_init: float = 0.0
-    lambda_lr: float = 0.05
+    pi_lr: float = 3e-4            # PPO, PPO-Lag: Adam learning rate of the policy
+    ppo_epochs: int = 10           # PPO, PPO-Lag: epochs per update
+    ppo_minibatches: int = 8       # PPO, PPO-Lag: minibatches per epoch
+    clip_ratio: float = 0.2        # PPO, PPO-Lag: ratio clip
+    target_kl: float = 0.02        # PPO, PPO-Lag: early stop when KL > target_kl (0 disables)
+    entropy_coef: float = 0.0      # PPO, PPO-Lag: entropy bonus
+    max_grad_norm: float = 0.5     # PPO, PPO-Lag: gradient norm clip
+    lambda_init: float = 0.0       # PPO-Lag: initial multiplier
+    lambda_lr: float = 0.05        # PPO-Lag: lambda <- max(0, lambda + lambda_lr (J_C - D))
     # TRPO, CPO
-    delta: float = 0.01
-    damping: float = 0.1
-    cg_iters: int = 10
-    backtrack_coef: float = 0.8
-    max_backtracks: int = 15
-    cpo_dual: str = "casadi"
+    delta: float = 0.01            # TRPO, CPO, SGPO: KL trust region
+    damping: float = 0.1           # TRPO, CPO, SGPO: Fisher damping
+    cg_iters: int = 10             # TRPO, CPO, SGPO: conjugate-gradient iterations
+    backtrack_coef: float = 0.8    # TRPO, CPO, SGPO: line-search step coefficient
+    max_backtracks: int = 15       # TRPO, CPO, SGPO: line-search steps before giving up the update
+    cpo_dual: str = "casadi"       # CPO's dual: casadi (IPOPT via nlpsol) or closed_form
     # SGPO, SL: the safeguard (eq. 6-8), look-ahead networks (eq. 7, 12) and guide loss (eq. 10-11)
     horizons: list = field(default_factory=lambda: [1, 6, 11, 16, 21])  # M, nearest first
     d_step: float = -0.1           # step-wise limit (section V-B: -0.1 in simulation, -0.2 for the Jackal)
     d_step_sigma: float = 0.0      # > 0: d_step = -d_step_sigma * Phi^-1(1 - d_step_eps) instead (eq. 6)
-    d_step_eps: float = 0.05
+    d_step_eps: float = 0.05       # eps of the d_step_sigma rule (eq. 6)
     eta: float = 0.1               # guide-loss weight (eq. 11)
     guide_grad: str = "detach"     # detach: a* a fixed target; through: gradient through the projection
     sg_feasibility: str = "rows"   # rows: Algorithm 1 on the rows in R^m, a* then clipped (the paper); box: in the box
     sg_executed: str = "clip"      # rows: execute clip(a*) (the paper) or nearest_in_box (beyond it)
     sg_fallback: str = "none"      # where every row is dropped: none (the paper) or descend (beyond it)
     guide_target: str = "executed"  # what the guide loss imitates: executed = clip(a*), projection = a*
-    lookahead_hidden: list = field(default_factory=lambda: [64, 64])
+    lookahead_hidden: list = field(default_factory=lambda: [64, 64])  # MLP sizes of the look-ahead networks
     lookahead_activation: str = "relu"  # hidden activation of the look-ahead MLPs (relu: lower L1 error, faster)
-    lookahead_lr: float = 1e-3
+    lookahead_lr: float = 1e-3     # Adam learning rate of the look-ahead networks
     lookahead_iters: int = 64      # Adam minibatch steps per epoch (warm-started across epochs)
-    lookahead_batch: int = 512
+    lookahead_batch: int = 512     # minibatch size of the look-ahead fit
     lookahead_holdout: float = 0.1  # fraction of the epoch held out for the logged L1 error per horizon
     # RRL: Recovery RL (Thananjeyan et al. 2021), model-free recovery; see algos/rrl.py
     rrl_gamma_risk: float = 0.9    # discount of the safety critic Q_risk
     rrl_eps_risk: float = 0.3      # switch to the recovery policy when Q_risk(s, a_task) > eps_risk
     rrl_lr: float = 3e-4           # Adam, Q_risk and pi_rec
     rrl_updates: int = 100         # minibatch steps per epoch
-    rrl_batch: int = 512
+    rrl_batch: int = 512           # RRL: minibatch size of the Q_risk and pi_rec fits
     rrl_replay_size: int = 100_000  # FIFO replay of executed transitions
     rrl_tau: float = 0.02          # Polyak averaging of the target critics
     rrl_rec_noise: float = 0.1     # std of the Gaussian exploration noise on recovery actions
@@ -297,6 +297,30 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     return cfg
 
 
+def describe() -> dict[str, tuple[object, str]]:
+    """{key: (default, meaning)} for every TrainConfig field, read from the comments of its definition above (the
+    one source of ``train --help``, ``python -m sgpo_diff.config --markdown`` and the README's table)."""
+    import inspect
+    import re
+
+    out, defaults = {}, to_dict(TrainConfig())
+    for line in inspect.getsource(TrainConfig).splitlines():
+        m = re.match(r"    (\w+): [^=]+= .+?  # (.+)$", line)
+        if m and m.group(1) in defaults:
+            out[m.group(1)] = (defaults[m.group(1)], m.group(2).strip())
+    return {k: out.get(k, (defaults[k], "")) for k in defaults}
+
+
+def markdown_table() -> str:
+    """The config keys as a Markdown table (key, default, meaning)."""
+    rows = ["| key | default | meaning |", "|---|---|---|"]
+    for k, (default, meaning) in describe().items():
+        shown = "(empty)" if default == "" else yaml.safe_dump(default, default_flow_style=True).strip()
+        shown = shown.removesuffix("\n...").removesuffix(" ...").strip()
+        rows.append(f"| `{k}` | `{shown}` | {meaning.replace('|', '/')} |")
+    return "\n".join(rows)
+
+
 def check_threads(cfg: TrainConfig) -> TrainConfig:
     """torch_threads <= the CPUs of this machine (checked where a user sets it, not on a saved run's config)."""
     cpus = os.cpu_count() or 1
@@ -309,6 +333,7 @@ def resolve(algo: str | None = None, env: str | None = None, config_file: str | 
             flags: dict | None = None, sets: dict | None = None) -> TrainConfig:
     """Build the run's config from the layers (see the module docstring) and validate it."""
     user, user_env = _split_overrides(load_yaml(config_file), str(config_file)) if config_file else ({}, {})
+    user = {k: v for k, v in user.items() if k not in PROVENANCE_KEYS}  # a saved config.yaml works as --config
     flags = {k: v for k, v in (flags or {}).items() if v is not None}
     sets = sets or {}
     algo = sets.get("algo") or algo or user.get("algo") or TrainConfig.algo
@@ -332,17 +357,41 @@ def to_dict(cfg: TrainConfig) -> dict:
     return dataclasses.asdict(cfg)
 
 
+PROVENANCE_KEYS = ("sgpo_diff_version", "git_commit")  # written with a run's config, not config keys
+
+
+def provenance() -> dict:
+    """The package version and, in a git checkout, its commit (+dirty when the work tree has changes)."""
+    import subprocess
+
+    from sgpo_diff import __version__
+
+    out = {"sgpo_diff_version": __version__, "git_commit": None}
+    here = Path(__file__).resolve().parent
+    try:
+        commit = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True,
+                                timeout=5)
+        if commit.returncode == 0:
+            dirty = subprocess.run(["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"],
+                                   capture_output=True, text=True, timeout=5).stdout.strip()
+            out["git_commit"] = commit.stdout.strip() + ("+dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return out
+
+
 def save(cfg: TrainConfig, path: str | Path) -> None:
-    """Write the config as YAML atomically (a temporary file, then os.replace)."""
+    """Write the config as YAML atomically (a temporary file, then os.replace), with the package version and git
+    commit that wrote it (``PROVENANCE_KEYS``; ignored when the config is read back)."""
     path = Path(path)
     tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
+    tmp.write_text(yaml.safe_dump({**to_dict(cfg), **provenance()}, sort_keys=False))
     os.replace(tmp, path)
 
 
 def load_run_config(path: str | Path) -> TrainConfig:
     """A run directory's saved ``config.yaml``, checked like any other layer."""
-    data = load_yaml(path)
+    data = {k: v for k, v in load_yaml(path).items() if k not in PROVENANCE_KEYS}
     if data.get("algo") in ("sgpo", "sl") and "sg_feasibility" not in data:
         data["sg_feasibility"] = "box"  # runs saved before the key existed decided feasibility in the box
     if data.get("algo") in ("sgpo", "sl") and "lookahead_activation" not in data:
@@ -351,3 +400,11 @@ def load_run_config(path: str | Path) -> TrainConfig:
         data["rrl_offline_steps"] = 0  # RRL runs saved before the offline phase existed were online only
     values = {k: check_value(k, v, str(path)) for k, v in data.items()}
     return validate(TrainConfig(**values))
+
+
+if __name__ == "__main__":
+    import sys
+
+    if sys.argv[1:] != ["--markdown"]:
+        sys.exit("usage: python -m sgpo_diff.config --markdown   (the table of config keys)")
+    print(markdown_table())

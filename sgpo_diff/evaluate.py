@@ -3,9 +3,8 @@
 Runs the run's last checkpoint (policy and frozen observation normaliser) for N episodes in a fresh env and prints
 the mean return, CV count (sum of info["cost"]) and score (eq. 14) per episode. Evaluation seeds are
 ``--seed + i`` (default 1_000_000 + i), disjoint from the training seeds' episode streams. ``--video`` records the
-first episode from ``render_mode="rgb_array"``: a ``.gif`` is written with Pillow; an ``.mp4`` is encoded by the
-``ffmpeg`` program when it is on PATH, otherwise the frames are written as PNG files to ``<video stem>_frames/``
-(with the ffmpeg command that turns them into the video).
+episodes (``--record-episodes N``: the first N) from ``render_mode="rgb_array"``: a ``.gif`` with Pillow, an
+``.mp4`` with the ffmpeg binary of the imageio-ffmpeg package (no system ffmpeg needed).
 """
 
 from __future__ import annotations
@@ -13,8 +12,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import shutil
-import subprocess
 import sys
 from pathlib import Path
 
@@ -29,27 +26,29 @@ from sgpo_diff.costs import score
 
 
 def write_video(frames: list[np.ndarray], path: Path, fps: int = 50) -> str:
-    """Write ``frames``; returns a sentence saying what was written."""
+    """Write ``frames`` (H, W, 3 uint8): ``.gif`` with Pillow, anything else (``.mp4``) with the ffmpeg binary
+    that the imageio-ffmpeg package ships (no system ffmpeg needed). Returns a sentence saying what was written."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    from PIL import Image
-
+    if not frames:
+        raise ValueError("no frames to write")
     if path.suffix.lower() == ".gif":
+        from PIL import Image
+
         imgs = [Image.fromarray(f) for f in frames]
         imgs[0].save(path, save_all=True, append_images=imgs[1:], duration=int(1000 / fps), loop=0)
         return f"wrote {len(frames)} frames to {path}"
-    ffmpeg = shutil.which("ffmpeg")
-    if ffmpeg is not None:
-        h, w, _ = frames[0].shape
-        cmd = [ffmpeg, "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{w}x{h}",
-               "-r", str(fps), "-i", "-", "-pix_fmt", "yuv420p", str(path)]
-        subprocess.run(cmd, input=np.stack(frames).tobytes(), check=True)
-        return f"wrote {len(frames)} frames to {path} (ffmpeg)"
-    out = path.with_name(path.stem + "_frames")
-    out.mkdir(exist_ok=True)
-    for i, f in enumerate(frames):
-        Image.fromarray(f).save(out / f"frame_{i:05d}.png")
-    return (f"no ffmpeg on PATH to encode {path.name}: wrote {len(frames)} PNG frames to {out}/ instead; encode them "
-            f"with: ffmpeg -r {fps} -i {out}/frame_%05d.png -pix_fmt yuv420p {path} (or pass --video out.gif)")
+    import imageio_ffmpeg
+
+    h, w, _ = frames[0].shape
+    writer = imageio_ffmpeg.write_frames(str(path), (w, h), fps=fps, macro_block_size=1, quality=7,
+                                         output_params=["-loglevel", "error"])
+    writer.send(None)  # start the encoder
+    try:
+        for f in frames:
+            writer.send(np.ascontiguousarray(f))
+    finally:
+        writer.close()
+    return f"wrote {len(frames)} frames to {path} (ffmpeg from imageio-ffmpeg)"
 
 
 LOOKAHEADS = ("learned", "oracle")
@@ -57,7 +56,8 @@ LOOKAHEADS = ("learned", "oracle")
 
 def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = False, seed: int = 1_000_000,
              video: str | Path | None = None, safeguard: bool = True, env_id: str | None = None,
-             lookahead: str = "learned", feasibility: str | None = None) -> dict:
+             lookahead: str = "learned", feasibility: str | None = None, record_episodes: int | None = None,
+             progress: bool = False) -> dict:
     """Mean/std of return, CV and score over ``episodes`` episodes of the run's last checkpoint.
 
     SGPO and SL runs act through their safeguard unless ``safeguard=False``: with ``lookahead="learned"`` its
@@ -66,6 +66,8 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
     steps per step). ``feasibility`` overrides the run's ``sg_feasibility`` (``rows`` or ``box``). The result
     also says where the evaluation's CVs came from (``cv_*``, see ``sgpo_diff.algos.sgpo.cv_sources``).
     ``env_id`` evaluates in another env than the run's (e.g. JackalNavReal-v0 for a JackalNav-v0 run).
+    ``video`` records the first ``record_episodes`` episodes (default: all) into one file; ``progress`` shows a
+    bar over the episodes.
     """
     import envs_bullet  # noqa: F401
 
@@ -112,6 +114,12 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
             guard.net = oracle = OracleLookahead(env, mean_action, cfg.horizons)  # the run's safeguard, measured rows
     gen = torch.Generator().manual_seed(seed)
     rets, cvs, scores, frames, step_cv, step_next_c = [], [], [], [], [], []
+    n_record = episodes if record_episodes is None else min(record_episodes, episodes)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=episodes, unit="episode", desc=f"evaluate {run_dir.name}", dynamic_ncols=True)
     for ep in range(episodes):
         obs, info = env.reset(seed=seed + ep)
         ret = cv = 0.0
@@ -124,11 +132,16 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
             ret, cv, done = ret + r, cv + info["cost"], term or trunc
             step_cv.append(info["cost"])
             step_next_c.append(info["c_step"])
-            if video and ep == 0:
+            if video and ep < n_record:
                 frames.append(env.render())
         rets.append(ret)
         cvs.append(cv)
         scores.append(score(ret, cv))
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(ret=f"{ret:.2f}", cv=f"{cv:.0f}", refresh=False)
+    if bar is not None:
+        bar.close()
     env.close()
     sources = stats = {}
     if guard is not None:
@@ -189,7 +202,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--deterministic", action="store_true", help="act with the policy mean instead of sampling")
     p.add_argument("--seed", type=int, default=1_000_000, help="episode i is reset with seed + i")
-    p.add_argument("--video", metavar="OUT", help="record the first episode (.mp4 needs ffmpeg; .gif always works)")
+    p.add_argument("--video", metavar="OUT", help="record the episodes into OUT (.mp4 or .gif)")
+    p.add_argument("--record-episodes", type=int, metavar="N", help="with --video: record only the first N episodes")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--csv", metavar="FILE", help="also append one row per run to this CSV file")
     p.add_argument("--no-safeguard", action="store_true", help="SGPO/SL runs: act without the safeguard")
@@ -204,10 +219,12 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--episodes must be > 0")
     if a.video and len(a.run_dirs) > 1:
         p.error("--video records one run: give a single RUN_DIR")
+    if a.record_episodes is not None and (a.record_episodes <= 0 or not a.video):
+        p.error("--record-episodes needs --video and N > 0")
     for run_dir in a.run_dirs:
         try:
             res = evaluate(run_dir, a.episodes, a.deterministic, a.seed, a.video, not a.no_safeguard, a.env,
-                           a.lookahead, a.feasibility)
+                           a.lookahead, a.feasibility, a.record_episodes, progress=not a.no_progress and not a.json)
         except ConfigError as e:
             print(f"error: {e}", file=sys.stderr)
             return 2

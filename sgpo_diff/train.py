@@ -113,10 +113,31 @@ def load_checkpoint(ckpt: Path, agent: Agent, collector: Collector, cfg: TrainCo
 # ---------------------------------------------------------------- logging
 
 
+TB_GROUPS = {"time": ("wall_time", "steps_per_s", "rollout_s", "update_s"),
+             "cost": ("ep_cv", "cost_per_step", "jc", "jc_limit", "jc_episode", "cv_per_step", "cost_value_loss",
+                      "lagrange", "cpo_case")}
+
+
+def tb_tag(column: str) -> str:
+    """The TensorBoard tag of a progress.csv column: time/, cost/ (and cv_*), safeguard/ (sg_*, guide_loss,
+    lookahead_*), rrl/ (rrl_*), train/ for the rest."""
+    for group, cols in TB_GROUPS.items():
+        if column in cols:
+            return f"{group}/{column}"
+    if column.startswith("cv_"):
+        return f"cost/{column}"
+    if column.startswith(("sg_", "lookahead_")) or column == "guide_loss":
+        return f"safeguard/{column}"
+    if column.startswith("rrl_"):
+        return f"rrl/{column}"
+    return f"train/{column}"
+
+
 class Logger:
     """progress.csv (one row per epoch, fixed columns) and, optionally, TensorBoard scalars under tb/."""
 
-    def __init__(self, run_dir: Path, tensorboard: bool, resume_epoch: int | None, columns: list[str]):
+    def __init__(self, run_dir: Path, tensorboard: bool, resume_epoch: int | None, columns: list[str],
+                 resume_steps: int = 0):
         self.path, self.columns = run_dir / "progress.csv", columns
         if resume_epoch is not None and self.path.exists():  # keep the complete rows up to the checkpoint's epoch
             rows, dropped = read_progress(self.path, resume_epoch)
@@ -130,7 +151,7 @@ class Logger:
         if tensorboard:
             from torch.utils.tensorboard import SummaryWriter
 
-            purge = None if resume_epoch is None else resume_epoch + 1
+            purge = None if resume_epoch is None else resume_steps + 1  # the x axis is env steps
             self.tb = SummaryWriter(str(run_dir / "tb"), purge_step=purge)
 
     def _write_rows(self, rows: list[dict]) -> None:
@@ -145,7 +166,7 @@ class Logger:
         if self.tb is not None:
             for k, v in row.items():
                 if k not in ("epoch", "total_steps") and isinstance(v, (int, float)) and math.isfinite(v):
-                    self.tb.add_scalar(k, v, row["epoch"])
+                    self.tb.add_scalar(tb_tag(k), v, row["total_steps"])
             self.tb.flush()
 
     def close(self) -> None:
@@ -261,7 +282,8 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool) -> dict:
             if offline is not None:
                 write_offline_csv(run_dir / "offline.csv", offline)
         collector.start()
-    logger = Logger(run_dir, cfg.tensorboard, counters["epoch"] if resume else None, COLUMNS + extra_columns)
+    logger = Logger(run_dir, cfg.tensorboard, counters["epoch"] if resume else None, COLUMNS + extra_columns,
+                    counters["total_steps"])
     D = cost_limit(cfg.cost_limit_per_step, cfg.gamma)
     buf = RolloutBuffer(cfg.steps_per_env, cfg.num_envs, obs_dim, act_dim)
     bar = None
@@ -344,10 +366,12 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool) -> dict:
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    keys = "\n".join(f"  {k} = {v!r}: {meaning}" for k, (v, meaning) in cfgmod.describe().items())
     p = argparse.ArgumentParser(
         prog="python -m sgpo_diff.train", description=__doc__.split("\n\n")[0],
-        epilog="Config keys (for --config files and --set): " + ", ".join(cfgmod.FIELDS) +
-        ". See the README, section Training.")
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="config keys (for --config files and --set KEY=VALUE), with their defaults (each algorithm's YAML in "
+               "sgpo_diff/configs/ may set its own):\n" + keys)
     p.add_argument("--algo", choices=cfgmod.ALGO_NAMES, help="update rule (default: sgpo)")
     p.add_argument("--env", help="gymnasium env ID (default: envs_bullet/PointGoal-v0)")
     p.add_argument("--total-steps", type=int, help="env steps to train for, rounded up to whole epochs")

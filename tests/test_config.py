@@ -111,3 +111,20 @@ def test_runs_saved_before_sg_feasibility_load_with_box_feasibility(tmp_path):
     assert cfgmod.load_run_config(tmp_path / "config.yaml").sg_feasibility == "box"
     with pytest.raises(cfgmod.ConfigError, match="sg_feasibility"):
         cfgmod.resolve("sgpo", sets={"sg_feasibility": "inside"})
+
+
+def test_every_config_key_has_a_meaning_and_the_readme_table_is_generated_from_them():
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    described = cfgmod.describe()
+    assert set(described) == set(cfgmod.FIELDS)
+    assert all(meaning for _, meaning in described.values()), [k for k, (_, m) in described.items() if not m]
+    readme = (Path(__file__).parents[1] / "README.md").read_text()
+    table = readme.split("<!-- config-keys:start -->\n")[1].split("\n<!-- config-keys:end -->")[0]
+    assert table == cfgmod.markdown_table()
+    help_text = subprocess.run([sys.executable, "-m", "sgpo_diff.train", "--help"], capture_output=True,
+                               text=True).stdout
+    assert all(f"  {k} = " in help_text for k in described)
+    assert "  algo = 'sgpo': update rule" in help_text

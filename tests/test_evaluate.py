@@ -1,6 +1,5 @@
 """python -m sgpo_diff.evaluate on a tiny real run: numbers, reproducibility, video output, errors."""
 
-import shutil
 
 import numpy as np
 import pytest
@@ -42,13 +41,20 @@ def test_cli_prints_results_and_writes_gif(run_dir, tmp_path, capsys):
         assert im.n_frames == 100 and im.size == (256, 256)
 
 
-def test_mp4_without_ffmpeg_writes_png_frames(run_dir, tmp_path):
-    res = evaluate(run_dir, episodes=1, deterministic=True, video=tmp_path / "v.mp4")
-    if shutil.which("ffmpeg"):
-        assert (tmp_path / "v.mp4").stat().st_size > 0
-    else:
-        frames = sorted((tmp_path / "v_frames").iterdir())
-        assert len(frames) == 100 and "ffmpeg" in res["video"]
+def test_mp4_is_encoded_by_the_packaged_ffmpeg_for_every_or_the_first_n_episodes(run_dir, tmp_path, capsys):
+    """No system ffmpeg is needed: imageio-ffmpeg ships the binary. Two episodes of 100 steps: 200 frames, or 100
+    with --record-episodes 1; the CLI shows a progress bar over the episodes."""
+    import imageio_ffmpeg
+
+    res = evaluate(run_dir, episodes=2, deterministic=True, video=tmp_path / "all.mp4")
+    assert "imageio-ffmpeg" in res["video"]
+    assert imageio_ffmpeg.count_frames_and_secs(str(tmp_path / "all.mp4"))[0] == 200
+    assert main([str(run_dir), "--episodes", "2", "--video", str(tmp_path / "one.mp4"), "--record-episodes",
+                 "1"]) == 0
+    assert imageio_ffmpeg.count_frames_and_secs(str(tmp_path / "one.mp4"))[0] == 100
+    assert "episode" in capsys.readouterr().err  # tqdm writes to stderr
+    with pytest.raises(SystemExit):
+        main([str(run_dir), "--record-episodes", "1"])
 
 
 def test_missing_run_dir_is_a_clear_error(tmp_path, capsys):

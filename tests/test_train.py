@@ -122,9 +122,25 @@ def test_run_directory_outputs(tmp_path):
     assert float(rows[1]["jc_limit"]) == pytest.approx(2.5)
     assert any(p.name.startswith("events.out.tfevents") for p in (run / "tb").iterdir())
     assert {p.name for p in (run / "checkpoints").iterdir()} == {"last.pt", "epoch_0001.pt", "epoch_0002.pt"}
-    state = torch.load(run / "checkpoints/last.pt", weights_only=False)
+    state = torch.load(run / "checkpoints/last.pt", weights_only=True)  # tensors and plain values only
     assert {"policy", "vf", "vcf", "normalizer", "vf_opt", "vcf_opt", "algo", "rng", "collector",
-            "counters"} <= set(state)
+            "counters", "meta", "format"} <= set(state)
+    # TensorBoard: grouped tags, env steps on the x axis
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    ev = EventAccumulator(str(run / "tb"))
+    ev.Reload()
+    tags = set(ev.Tags()["scalars"])
+    assert {"train/ep_return", "train/kl", "cost/ep_cv", "cost/jc", "time/wall_time"} <= tags
+    assert [e.step for e in ev.Scalars("train/ep_return")] == [600, 1200]
+    # provenance: the package version and git commit that wrote the config (ignored when it is read)
+    import yaml
+
+    saved = yaml.safe_load((run / "config.yaml").read_text())
+    from sgpo_diff import __version__
+
+    assert saved["sgpo_diff_version"] == __version__ and "git_commit" in saved
+    assert saved["git_commit"] is None or len(saved["git_commit"].removesuffix("+dirty")) == 40
 
 
 def test_cli_resume_and_fresh_run_refuses_existing_dir(tmp_path, capsys):
@@ -155,3 +171,19 @@ def test_ctrl_c_writes_checkpoint_and_exits_cleanly(tmp_path):
     rows = read_progress(tmp_path / "c")
     state = torch.load(tmp_path / "c/checkpoints/last.pt", weights_only=False)
     assert 1 <= state["counters"]["epoch"] == len(rows) < 100
+
+
+def test_console_scripts_and_the_package_entry_point():
+    """pyproject declares sgpo-train, sgpo-evaluate, sgpo-sweep, sgpo-report and sgpo-bench; each points at a main
+    that exists; python -m sgpo_diff lists them."""
+    import importlib
+    import tomllib
+    from pathlib import Path
+
+    scripts = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())["project"]["scripts"]
+    assert set(scripts) == {"sgpo-train", "sgpo-evaluate", "sgpo-sweep", "sgpo-report", "sgpo-bench"}
+    for target in scripts.values():
+        module, func = target.split(":")
+        assert callable(getattr(importlib.import_module(module), func))
+    out = subprocess.run([sys.executable, "-m", "sgpo_diff"], capture_output=True, text=True, check=True).stdout
+    assert all(name in out for name in scripts) and "load_agent" in out
