@@ -177,8 +177,9 @@ def test_console_scripts_and_the_package_entry_point():
     """pyproject declares sgpo-train, sgpo-evaluate, sgpo-sweep, sgpo-report and sgpo-bench; each points at a main
     that exists; python -m sgpo_diff lists them."""
     import importlib
-    import tomllib
     from pathlib import Path
+
+    import tomllib
 
     scripts = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())["project"]["scripts"]
     assert set(scripts) == {"sgpo-train", "sgpo-evaluate", "sgpo-sweep", "sgpo-report", "sgpo-bench"}
