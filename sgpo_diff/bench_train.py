@@ -17,11 +17,11 @@ from sgpo_diff.train import train
 
 
 def measure(num_envs: int, epochs: int, steps_per_epoch: int, algo: str = "cpo",
-            env: str = "envs_bullet/PointGoal-v0") -> dict:
+            env: str = "envs_bullet/PointGoal-v0", sets: dict | None = None) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         cfg = cfgmod.resolve(algo, env, sets={
             "num_envs": num_envs, "steps_per_epoch": steps_per_epoch, "total_steps": epochs * steps_per_epoch,
-            "tensorboard": False, "progress_bar": False, "logdir": tmp, "run_name": "bench"})
+            "tensorboard": False, "progress_bar": False, "logdir": tmp, "run_name": "bench", **(sets or {})})
         t0 = time.perf_counter()
         train(cfg, Path(tmp) / "bench")
         total = time.perf_counter() - t0
@@ -61,6 +61,13 @@ def run(quick: bool = False) -> str:
     ratio, cpo, sgpo = sgpo_cpo_ratio(epochs, spe)
     lines.append(f"SGPO / CPO wall time per env step (8 envs, median epoch of two alternating runs each): {ratio:.2f}x "
                  f"({sgpo:.2f} s vs {cpo:.2f} s per epoch of {spe}; target <= 1.3x)")
+    # the conic reference in the loop: safeguard_method=cvxpylayers (2 epochs of 2000 steps: it is slow)
+    exact = measure(8, 2, 2000, "sgpo")
+    conic = measure(8, 2, 2000, "sgpo", sets={"safeguard_method": "cvxpylayers"})
+    per = lambda m: 1e3 / m["rollout"]  # noqa: E731  (ms of rollout per env step)
+    lines.append(f"SGPO with safeguard_method=cvxpylayers (8 envs, 2 epochs of 2000 steps, second epoch): rollout "
+                 f"{per(conic):.2f} ms per env step against {per(exact):.3f} ms with the exact solver "
+                 f"({per(conic) / per(exact):.0f}x)")
     return "\n".join(lines)
 
 

@@ -22,7 +22,7 @@ CHOICES = {"algo": ALGO_NAMES, "vector": ("sync", "async"), "jc_estimator": ("ra
            "cpo_dual": ("casadi", "closed_form"), "guide_grad": ("detach", "through"),
            "lookahead_activation": ("relu", "tanh"), "sg_fallback": ("none", "descend"),
            "sg_feasibility": ("rows", "box"), "guide_target": ("executed", "projection"),
-           "sg_executed": ("clip", "nearest_in_box")}
+           "sg_executed": ("clip", "nearest_in_box"), "safeguard_method": ("exact", "cvxpylayers")}
 
 
 class ConfigError(ValueError):
@@ -88,6 +88,7 @@ class TrainConfig:
     sg_executed: str = "clip"      # rows: execute clip(a*) (the paper) or nearest_in_box (beyond it)
     sg_fallback: str = "none"      # where every row is dropped: none (the paper) or descend (beyond it)
     guide_target: str = "executed"  # what the guide loss imitates: executed = clip(a*), projection = a*
+    safeguard_method: str = "exact"  # project()'s solver: exact (active sets) or cvxpylayers (the conic reference)
     lookahead_hidden: list = field(default_factory=lambda: [64, 64])  # MLP sizes of the look-ahead networks
     lookahead_activation: str = "relu"  # hidden activation of the look-ahead MLPs (relu: lower L1 error, faster)
     lookahead_lr: float = 1e-3     # Adam learning rate of the look-ahead networks

@@ -436,3 +436,33 @@ def test_descend_fallback_needs_detached_guide():
         with pytest.raises(ValueError, match="guide_grad=detach and guide_target=executed"):
             SGPO(GaussianPolicy(24, 2), resolve("sgpo", sets=sets), torch.Generator().manual_seed(0),
                  gym.spaces.Box(-1.0, 1.0, (2,)))
+
+
+def test_training_with_the_cvxpylayers_safeguard(tmp_path):
+    """safeguard_method=cvxpylayers: a short SGPO run goes through the conic layer, and the trained safeguard
+    acts as the exact one does on the run's own states (SCS accuracy)."""
+    import gymnasium as gym
+
+    import sgpo_diff
+    from sgpo_diff import config as cfgmod
+    from sgpo_diff.train import train
+
+    cfg = cfgmod.validate(cfgmod.TrainConfig(
+        algo="sgpo", env="envs_bullet/PointGoal-v0", env_kwargs={"max_episode_steps": 50}, num_envs=2,
+        steps_per_epoch=100, total_steps=200, tensorboard=False, progress_bar=False, seed=4,
+        safeguard_method="cvxpylayers"))
+    summary = train(cfg, tmp_path / "run")
+    assert summary["epochs"] == 2 and np.isfinite(summary["last"]["sg_intervention"])
+    agent = sgpo_diff.load_agent(tmp_path / "run")
+    guard = agent.safeguard
+    assert guard.method == "cvxpylayers"
+    env = gym.make("envs_bullet/PointGoal-v0")
+    obs, info = env.reset(seed=0)
+    for _ in range(20):
+        a_conic = agent.act(obs, info)
+        guard.method = "exact"
+        a_exact = agent.act(obs, info)
+        guard.method = "cvxpylayers"
+        np.testing.assert_allclose(a_conic, a_exact, atol=2e-4)
+        obs, _, _, _, info = env.step(a_exact)
+    env.close()

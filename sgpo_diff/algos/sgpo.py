@@ -57,7 +57,8 @@ class LookaheadSafeguard:
     """
 
     def __init__(self, net: LookaheadNet, d_step: float, low: np.ndarray, high: np.ndarray,
-                 fallback: str = "none", feasibility: str = "rows", executed: str = "clip") -> None:
+                 fallback: str = "none", feasibility: str = "rows", executed: str = "clip",
+                 method: str = "exact") -> None:
         if fallback not in FALLBACKS:
             raise ValueError(f"unknown fallback {fallback!r}; choose one of {FALLBACKS}")
         if feasibility not in FEASIBILITY:
@@ -65,7 +66,7 @@ class LookaheadSafeguard:
         if executed not in EXECUTED:
             raise ValueError(f"unknown executed action {executed!r}; choose one of {EXECUTED}")
         self.net, self.d_step, self.fallback, self.feasibility = net, float(d_step), fallback, feasibility
-        self.executed = executed
+        self.executed, self.method = executed, method  # method: project()'s solver, exact or cvxpylayers
         self.low, self.high = np.asarray(low, np.float64), np.asarray(high, np.float64)
         self._trace: list[tuple] = []  # per call: a, a*, executed, kept, moved, g_1, b_1, c_step
         self._stats_from = 0  # the first call of the trace not yet counted in _sums
@@ -88,7 +89,7 @@ class LookaheadSafeguard:
         c_step = np.array(c_step, np.float64)  # a copy: the trace keeps it
         G, h = safeguard_rows(g.astype(np.float64), b, c_step, self.d_step)
         a = np.array(action, np.float64)
-        res = project(a, G, h, *self._box())
+        res = project(a, G, h, *self._box(), method=self.method)
         a_star = res.action
         out = np.clip(a_star, self.low, self.high)
         if self.executed == "nearest_in_box":
@@ -114,7 +115,7 @@ class LookaheadSafeguard:
         keep = np.arange(K)[None, :] < kept[idx, None]
         Gk = np.where(keep[..., None], G[idx], 0.0)  # dropped rows become 0 . x <= 1
         hk = np.where(keep, h[idx], 1.0)
-        res = project(a[idx], Gk, hk, self.low, self.high)
+        res = project(a[idx], Gk, hk, self.low, self.high, method=self.method)
         inside = res.num_kept == K
         out[idx[inside]] = res.action[inside]
         return out
@@ -186,7 +187,7 @@ class LookaheadSafeguard:
         low = torch.as_tensor(self.low, dtype=a.dtype)
         high = torch.as_tensor(self.high, dtype=a.dtype)
         box = (low, high) if self.feasibility == "box" else (None, None)
-        a_star = project(a, G.to(a.dtype), h.to(a.dtype), *box).action
+        a_star = project(a, G.to(a.dtype), h.to(a.dtype), *box, method=self.method).action
         return torch.clamp(a_star, low, high) if clip else a_star
 
 
@@ -255,7 +256,7 @@ def safeguard_from_state(cfg, algo_state: dict, policy: GaussianPolicy, action_s
                        algo_state.get("lookahead_activation", "tanh"))  # checkpoints before the option: tanh
     net.load_state_dict(algo_state["lookahead"])
     return LookaheadSafeguard(net, resolve_d_step(cfg), action_space.low, action_space.high, cfg.sg_fallback,
-                              cfg.sg_feasibility, cfg.sg_executed)
+                              cfg.sg_feasibility, cfg.sg_executed, cfg.safeguard_method)
 
 
 class SGPO:
@@ -276,7 +277,8 @@ class SGPO:
             raise ValueError("sg_fallback=descend and sg_executed=nearest_in_box change the executed action outside "
                              "the projection; use them with guide_grad=detach and guide_target=executed")
         self.safeguard = LookaheadSafeguard(self.net, resolve_d_step(cfg), action_space.low, action_space.high,
-                                            cfg.sg_fallback, cfg.sg_feasibility, cfg.sg_executed)
+                                            cfg.sg_fallback, cfg.sg_feasibility, cfg.sg_executed,
+                                            cfg.safeguard_method)
         self.corrector = self.safeguard
         self.columns = ["sg_intervention", "sg_clipped", "sg_correction", "sg_outside_box", "sg_kept_rows",
                         "guide_loss", *(f"lookahead_l1_{i}" for i in self.net.horizons), *CV_SOURCE_COLUMNS]
