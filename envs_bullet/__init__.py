@@ -13,10 +13,14 @@ observations), NAV_ENV_IDS the Jackal tasks (31-D), ALL_ENV_IDS all of them.
 
 Layout kwargs (num_hazards, hazard_radius, goal_radius, extent, lidar_bins, lidar_max_dist) go to gymnasium.make;
 max_episode_steps is gymnasium.make's own argument.
+
+PyBullet prints a build banner to stderr when it is first imported; importing envs_bullet imports it with that
+banner silenced.
 """
 
 from gymnasium.envs.registration import register, registry
 
+from envs_bullet import common  # noqa: F401  (first: it imports pybullet with the banner silenced)
 from envs_bullet.goal_task import OBS_LAYOUT, GoalTask
 
 ENV_IDS = ("envs_bullet/PointGoal-v0", "envs_bullet/CarGoal-v0")

@@ -11,7 +11,6 @@ from collections.abc import Iterator, Sequence
 from typing import Any
 
 import numpy as np
-import pybullet as p
 
 
 def check_action(action: Any) -> np.ndarray:
@@ -70,20 +69,29 @@ def disconnect(client: int) -> int:
 
 
 @contextlib.contextmanager
-def quiet_stdout() -> Iterator[None]:
-    """Silence what C code prints to file descriptor 1 (e.g. PyBullet's URDF importer) for the block."""
+def quiet_stdout(stderr: bool = False) -> Iterator[None]:
+    """Silence what C code prints to file descriptor 1 (e.g. PyBullet's URDF importer) for the block; with
+    ``stderr``, descriptor 2 too (e.g. PyBullet's build banner on import)."""
     sys.stdout.flush()
-    fd = 1  # C's stdout, whatever sys.stdout is
+    sys.stderr.flush()
     libc = ctypes.CDLL(None)
     libc.fflush(None)
-    saved = os.dup(fd)
+    fds = (1, 2) if stderr else (1,)  # C's stdout (and stderr), whatever sys.stdout is
+    saved = [os.dup(fd) for fd in fds]
     try:
         with open(os.devnull, "w") as devnull:
-            os.dup2(devnull.fileno(), fd)
+            for fd in fds:
+                os.dup2(devnull.fileno(), fd)
             try:
                 yield
             finally:
                 libc.fflush(None)
-                os.dup2(saved, fd)
+                for fd, keep in zip(fds, saved):
+                    os.dup2(keep, fd)
     finally:
-        os.close(saved)
+        for keep in saved:
+            os.close(keep)
+
+
+with quiet_stdout(stderr=True):  # PyBullet's build banner, printed from C on first import
+    import pybullet as p  # noqa: E402

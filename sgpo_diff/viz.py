@@ -18,8 +18,10 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 from matplotlib.axes import Axes
-from matplotlib.colors import to_rgb
+from matplotlib.cm import ScalarMappable
+from matplotlib.colors import ListedColormap, Normalize, to_rgb
 from matplotlib.figure import Figure
+from matplotlib.patches import Patch
 
 from .nn import gaussian_log_prob
 from .safeguard import project
@@ -98,6 +100,8 @@ def plot_region(ax: Axes, G: np.ndarray, h: np.ndarray, low: np.ndarray, high: n
     ax.set_xlim(lo[0], hi[0])
     ax.set_ylim(lo[1], hi[1])
     ax.set_aspect("equal")
+    ax.set_xlabel("action $a_1$")
+    ax.set_ylabel("action $a_2$")
     return ax
 
 
@@ -175,9 +179,12 @@ def plot_toy_layout(env, ax: Axes | None = None, path: np.ndarray | None = None)
     img[env.hazard] = to_rgb("tab:blue")
     img[env.target_mask] = to_rgb("tab:green")
     ax.imshow(img, interpolation="nearest")
+    handles = [Patch(color="0.7", label="start area"), Patch(color="tab:blue", label="hazard"),
+               Patch(color="tab:green", label="target")]
     if path is not None:
-        ax.plot(path[:, 0], path[:, 1], "-o", color="k", ms=3, lw=1.2)
+        handles += ax.plot(path[:, 0], path[:, 1], "-o", color="k", ms=3, lw=1.2, label="path")
     _grid_lines(ax, env)
+    ax.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
     return ax
 
 
@@ -213,6 +220,13 @@ def plot_cost_values(results: Sequence, source: str = "mc", threshold: float = 0
             n_red = int((v[~env.hazard] >= threshold).sum())
             ax.set_title(f"k={k}: {n_red} red", fontsize=7)
         row[0].set_ylabel("shielded" if res.shielded else "no shield", fontsize=8)
+    # the colour scale: blue shades below the threshold (darker: closer to 0), red at or above it
+    cmap = ListedColormap([blue + t * (1 - blue) * 0.8 for t in np.linspace(0, 1, 256)])
+    cmap.set_over(red)
+    bar = fig.colorbar(ScalarMappable(Normalize(0, threshold), cmap), ax=axes, extend="max", shrink=0.8,
+                       fraction=0.03)
+    bar.set_label(f"cost value ({'Monte Carlo' if source == 'mc' else 'exact'}); red: >= {threshold:g}", fontsize=7)
+    bar.ax.tick_params(labelsize=6)
     if title is not None:
         fig.suptitle(title, fontsize=9)
     return fig

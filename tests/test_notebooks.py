@@ -39,3 +39,12 @@ def test_notebook_executes(path):
                             resources={"metadata": {"path": str(path.parent)}})
     client.execute()  # raises CellExecutionError on the first failing cell
     assert nb.cells[0].outputs[0]["text"].strip() == sys.executable
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_committed_outputs_name_no_machine_paths_or_library_banners(path):
+    nb = nbformat.read(path, as_version=4)
+    texts = ["".join(o.get("text", "")) + str(o.get("data", {}).get("text/plain", ""))
+             for c in nb.cells if c.cell_type == "code" for o in c.outputs]
+    for t in texts:
+        assert "pybullet build time" not in t and "/tmp/" not in t and "/home/" not in t and "/work/" not in t, t
