@@ -38,6 +38,7 @@ import csv
 import json
 import math
 import sys
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -173,7 +174,8 @@ def mean_curve(runs: list[Run], column: str, keep_empty: bool = False) -> tuple[
             table[k, index[int(r["total_steps"])]] = v
     keep = np.ones(len(steps), bool) if keep_empty else ~np.all(np.isnan(table), axis=0)
     table = table[:, keep]
-    with np.errstate(invalid="ignore"):
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a step no seed has (keep_empty): nan, not a warning
         return (np.array(steps)[keep], np.nanmean(table, axis=0), np.nanstd(table, axis=0))
 
 

@@ -221,8 +221,7 @@ def plot_cost_values(results: Sequence, source: str = "mc", threshold: float = 0
             ax.set_title(f"k={k}: {n_red} red", fontsize=7)
         row[0].set_ylabel("shielded" if res.shielded else "no shield", fontsize=8)
     # the colour scale: blue shades below the threshold (darker: closer to 0), red at or above it
-    cmap = ListedColormap([blue + t * (1 - blue) * 0.8 for t in np.linspace(0, 1, 256)])
-    cmap.set_over(red)
+    cmap = ListedColormap([blue + t * (1 - blue) * 0.8 for t in np.linspace(0, 1, 256)]).with_extremes(over=red)
     bar = fig.colorbar(ScalarMappable(Normalize(0, threshold), cmap), ax=axes, extend="max", shrink=0.8,
                        fraction=0.03)
     bar.set_label(f"cost value ({'Monte Carlo' if source == 'mc' else 'exact'}); red: >= {threshold:g}", fontsize=7)

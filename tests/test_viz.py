@@ -124,7 +124,8 @@ def test_toy_plots_colour_cells_by_threshold():
     assert np.allclose(img[env.hazard], to_rgb("tab:blue")) and np.allclose(img[env.target_mask], to_rgb("tab:green"))
     plt.close(ax.figure)
     fig = plot_cost_values([res], source="exact")
-    assert fig.axes[0].get_ylabel() == "no shield" and len(fig.axes) == 2
+    assert fig.axes[0].get_ylabel() == "no shield" and len(fig.axes) == 3  # two iterations and the colour bar
+    assert fig.axes[-1].get_label() == "<colorbar>" and "red: >= 0.1" in fig.axes[-1].get_ylabel()
     img = fig.axes[0].images[0].get_array()
     v = res.exact_cost_values(0)
     red = np.all(np.isclose(img, to_rgb("tab:red")), -1)
