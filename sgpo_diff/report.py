@@ -12,8 +12,9 @@ green, PPO red. ``results.md`` holds one table per env (rows: curves) with
   epoch is above the limit);
 * training CVs: the total number of constraint violations over all training steps, sum_epochs cv_per_step x
   steps_per_epoch (mean +- std over seeds);
-* final return / final score / final CV: mean over the last ``--final-epochs`` epochs that finished episodes,
-  then mean +- std over seeds;
+* final return / final score / final CV / final episode length: mean over the last ``--final-epochs`` epochs that
+  finished episodes, then mean +- std over seeds (the length shows where a low CV per episode comes from episodes
+  that end early, e.g. JackalNav's termination near an obstacle);
 * wall time: training seconds (progress.csv ``wall_time``), mean over seeds, and per env step relative to the
   CPO curve of the same env (n/a without one; a ratio is only fair for runs trained on the same machine at the
   same load); seeds: how many runs;
@@ -215,6 +216,7 @@ def summarise(runs: list[Run], final_epochs: int = 3) -> dict:
         "final_return": [final(r, "ep_return") for r in runs],
         "final_score": [final(r, "score") for r in runs],
         "final_cv": [final(r, "ep_cv") for r in runs],
+        "final_length": [final(r, "ep_length") for r in runs],
         "wall_time": [float(r.col("wall_time")[-1]) for r in runs],
         "total_steps": [int(r.rows[-1]["total_steps"]) for r in runs],
         "seeds": [r.seed for r in runs],
@@ -234,9 +236,9 @@ def markdown_table(env: str, groups: dict[str, list[Run]], final_epochs: int = 3
                  " Offline: the steps and CVs of RRL's offline phase, before training and not among the env "
                  "steps or the training CVs." if offline else ""), "",
              "| algorithm | steps to constraint | training CVs | final return | final score | final CV/episode | "
-             "env steps | wall time (s) | wall time per step / CPO's | seeds |" + (
+             "final episode length | env steps | wall time (s) | wall time per step / CPO's | seeds |" + (
                  " offline steps (CVs) |" if offline else ""),
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|" + ("---:|" if offline else "")]
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|" + ("---:|" if offline else "")]
     per_step = lambda runs: np.mean([r.col("wall_time")[-1] / float(r.rows[-1]["total_steps"]) for r in runs])  # noqa: E731
     cpo = per_step(groups["cpo"]) if "cpo" in groups else math.nan
     for runs in groups.values():
@@ -244,7 +246,7 @@ def markdown_table(env: str, groups: dict[str, list[Run]], final_epochs: int = 3
         stc = "not reached" if math.isnan(s["steps_to_constraint"]) else f"{s['steps_to_constraint']:,.0f}"
         steps = sorted(set(s["total_steps"]))
         lines.append(f"| {runs[0].title} | {stc} | {_ms(s['train_cvs'], ',.0f')} | {_ms(s['final_return'], '.2f')} "
-                     f"| {_ms(s['final_score'], '.3f')} | {_ms(s['final_cv'], '.1f')} | "
+                     f"| {_ms(s['final_score'], '.3f')} | {_ms(s['final_cv'], '.1f')} | {_ms(s['final_length'], '.0f')} | "
                      f"{'/'.join(f'{x:,}' for x in steps)} | {np.mean(s['wall_time']):.0f} | "
                      f"{_ratio(per_step(runs), cpo)} | {len(runs)} |" + (f" {_offline_cell(runs)} |" if offline else ""))
     return "\n".join(lines) + "\n"
