@@ -12,9 +12,10 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import envs_bullet
-from envs_bullet.doggo import lowlevel, quadruped, train_lowlevel
+from envs_bullet.doggo import lowlevel, quadruped
 from envs_bullet.goal_task import OBS_LAYOUT, GoalTask
 from envs_bullet.robots import ROBOTS, DoggoRobot
+from sgpo_diff import train_doggo_lowlevel as train_lowlevel
 
 ENV_ID = envs_bullet.DOGGO_ENV_IDS[0]
 INFO_KEYS = {"c_step", "cost", "goal_dist", "hazard_dist", "goal_reached"}

@@ -455,3 +455,16 @@ def test_car_robot_is_registered_under_car() -> None:
     assert isinstance(env.unwrapped.robot, CarRobot)
     assert env.unwrapped.dt == pytest.approx(0.02) and env.metadata["render_fps"] == 50
     env.close()
+
+
+def test_envs_bullet_stands_alone():
+    """import envs_bullet, make and step every env: neither torch nor sgpo_diff gets imported."""
+    import subprocess
+    import sys
+
+    code = ("import sys, gymnasium as gym, envs_bullet\n"
+            "for i in envs_bullet.ALL_ENV_IDS:\n"
+            "    e = gym.make(i); e.reset(seed=0); e.step(e.action_space.sample()); e.close()\n"
+            "print('torch' in sys.modules, sorted(m for m in sys.modules if m.startswith('sgpo_diff')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
+    assert out == "False []", out

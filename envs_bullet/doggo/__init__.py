@@ -1,2 +1,3 @@
-"""The hierarchical Doggo of DoggoGoal-v0: the A1 body and trot gait generator (quadruped.py), the residual
-low-level waypoint policy and its quality measure (lowlevel.py), and its TRPO training (train_lowlevel.py)."""
+"""The hierarchical Doggo of DoggoGoal-v0: the A1 body and trot gait generator (quadruped.py), and the residual
+low-level waypoint policy, its training episodes and quality measure (lowlevel.py). The policy is trained by
+``python -m sgpo_diff.train_doggo_lowlevel``, on the training side: envs_bullet imports nothing of sgpo_diff."""

@@ -9,7 +9,7 @@ A residual policy on top of the trot gait generator (envs_bullet.doggo.quadruped
 
 The observation o (24-D) is [waypoint (body frame, clipped to 2 m), roll, pitch, body angular velocity (3), body
 linear velocity (3), gait phase (sin, cos), joint angles - standing pose (12)], normalised by the running
-statistics saved with the weights. Trained with the project's TRPO by `python -m envs_bullet.doggo.train_lowlevel`.
+statistics saved with the weights. Trained with the project's TRPO by `python -m sgpo_diff.train_doggo_lowlevel`.
 """
 
 from __future__ import annotations
@@ -54,7 +54,7 @@ class MLPPolicy:
         if path is None:
             with resources.as_file(resources.files("envs_bullet") / "assets" / WEIGHTS) as f:
                 if not f.exists():
-                    raise FileNotFoundError(f"{f} is missing; run `python -m envs_bullet.doggo.train_lowlevel`")
+                    raise FileNotFoundError(f"{f} is missing; run `python -m sgpo_diff.train_doggo_lowlevel`")
                 return cls(dict(np.load(f)))
         return cls(dict(np.load(path)))
 

@@ -1,6 +1,9 @@
 """Train the Doggo low-level residual policy with the project's TRPO and save it to envs_bullet/assets/.
 
-    python -m envs_bullet.doggo.train_lowlevel [--seed 0] [--iters 60] [--steps 4000] [--out PATH]
+It lives on the training side: envs_bullet holds the low level's deployment code (envs_bullet.doggo.lowlevel, the
+waypoint episodes it trains on) and the shipped weights, and imports nothing of sgpo_diff.
+
+    python -m sgpo_diff.train_doggo_lowlevel [--seed 0] [--iters 60] [--steps 4000] [--out PATH]
 
 Each iteration collects `steps` control steps of WaypointEnv episodes (250 steps = 5 s each, truncated; terminated
 on a fall), computes GAE(gamma=0.99, lambda=0.95) advantages with a ValueNet critic, and takes one TRPO step
