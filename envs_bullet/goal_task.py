@@ -6,7 +6,7 @@ The robot must reach a goal disk while avoiding hazard disks. Per step (dt = 0.0
     c_step  = hazard_radius - d_h,   cost = 1[c_step > 0]               (section V-A; d_h to the nearest centre)
 
 When the goal is reached a new goal is drawn and the episode goes on; the task itself never terminates (the
-registered IDs add a TimeLimit of 1000 steps). Observation layout: see OBS_LAYOUT / `obs_layout` and the README.
+registered IDs add a TimeLimit of 1000 steps). Observation layout: see OBS_LAYOUT / `obs_layout` and docs/envs.md.
 """
 
 from __future__ import annotations

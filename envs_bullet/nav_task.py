@@ -11,7 +11,7 @@ through a forward 2-D LiDAR (270 degrees, `rayTestBatch`). Per task step (dt = 0
 
 On reaching a goal a new goal is drawn and the episode goes on (as in the goal tasks). `JackalNavReal-v0` is the
 same task with the sim-to-real gap made explicit: per-episode mass and friction scales, an actuation delay, LiDAR
-noise and dropped beams (see `NavTask.__init__` and the README, JackalNavReal-v0).
+noise and dropped beams (see `NavTask.__init__` and docs/envs.md, JackalNavReal-v0).
 """
 
 from __future__ import annotations

@@ -96,7 +96,7 @@ class Batch:
     ret: torch.Tensor
     cost_ret: torch.Tensor
     c_step: torch.Tensor  # c_step(s_t), for SGPO's safeguard rows
-    jc: float          # J_C estimate of the current policy (see costs.py and the README)
+    jc: float          # J_C estimate of the current policy (see costs.py and docs/training.md)
     cost_limit: float  # D = d / (1 - gamma)
     gamma: float
 

@@ -300,7 +300,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
 
 def describe() -> dict[str, tuple[object, str]]:
     """{key: (default, meaning)} for every TrainConfig field, read from the comments of its definition above (the
-    one source of ``train --help``, ``python -m sgpo_diff.config --markdown`` and the README's table)."""
+    one source of ``train --help``, ``python -m sgpo_diff.config --markdown`` and docs/training.md's table)."""
     import inspect
     import re
 

@@ -21,7 +21,7 @@ green, PPO red. ``results.md`` holds one table per env (rows: curves) with
 * for SGPO/SL runs, a second table of where the training CVs came from (:func:`cv_sources_table`).
 
 The CV limit per episode is d x T, with d = ``cost_limit_per_step`` and T the episode length (max_episode_steps):
-the J_C <= d / (1 - gamma) constraint of the training loop read as "mean cost per step <= d" (README, Training),
+the J_C <= d / (1 - gamma) constraint of the training loop read as "mean cost per step <= d" (docs/training.md),
 e.g. 25 CVs for the 1000-step goal tasks. Runs with an ``eval_real.csv`` (JackalNav, sweep.py) add a real-env
 table and ``<Env>_real.png``; with several envs ``figure5.png`` puts them side by side. RRL runs with an
 ``offline.csv`` (the offline phase, not part of total_steps) add the offline steps and CVs as a column.

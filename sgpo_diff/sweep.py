@@ -3,7 +3,7 @@
 Every run is one ``python -m sgpo_diff.train`` process in ``OUT/<Env>/<label>/s<seed>`` (the run's spec in its
 ``sweep.json``, the process output in ``OUT/logs/<Env>_<label>_s<seed>.log``), so both backends write the same directories and the report
 (``python -m sgpo_diff.report OUT``) reads either. The sweep is resumable: a run whose progress.csv reaches its
-last epoch is skipped, one with a checkpoint is continued with ``train --resume`` (exact, see the README), and one
+last epoch is skipped, one with a checkpoint is continued with ``train --resume`` (exact, see docs/training.md), and one
 without a checkpoint is started again from scratch.
 
 Runs on ``JackalNav-v0`` are trained in chunks of ``--real-eval-every`` (400k) env steps; after each chunk the

@@ -121,7 +121,7 @@ def test_every_config_key_has_a_meaning_and_the_readme_table_is_generated_from_t
     described = cfgmod.describe()
     assert set(described) == set(cfgmod.FIELDS)
     assert all(meaning for _, meaning in described.values()), [k for k, (_, m) in described.items() if not m]
-    readme = (Path(__file__).parents[1] / "README.md").read_text()
+    readme = (Path(__file__).parents[1] / "docs" / "training.md").read_text()
     table = readme.split("<!-- config-keys:start -->\n")[1].split("\n<!-- config-keys:end -->")[0]
     assert table == cfgmod.markdown_table()
     help_text = subprocess.run([sys.executable, "-m", "sgpo_diff.train", "--help"], capture_output=True,
