@@ -11,8 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import linprog
 
-from sgpo_diff import safeguard as sg
 from sgpo_diff.safeguard import SafeguardLayer, num_active_sets, project, safeguard_rows
+from sgpo_diff.safeguard.enumeration import _active_sets
 
 KINDS = ("feasible", "touching", "conflict", "zero_rows")
 
@@ -301,7 +301,7 @@ def test_active_set_count_and_limit():
     assert num_active_sets(2, 5) == 44  # the "46" of a naive count includes both bounds of one coordinate
     assert num_active_sets(2, 5, has_low=False, has_high=False) == 1 + 5 + 10
     for m, K, lo, hi in ((2, 5, True, True), (3, 4, True, False), (4, 2, True, True)):
-        assert len(sg._active_sets(m, K, lo, hi).maxrow) == num_active_sets(m, K, lo, hi)
+        assert len(_active_sets(m, K, lo, hi).maxrow) == num_active_sets(m, K, lo, hi)
     for B in (1, 50):  # both exact paths refuse the same sizes
         with pytest.raises(ValueError, match="75440 active sets.*use method='cvxpylayers'"):
             project(np.zeros((B, 6)), np.zeros((B, 10, 6)), np.ones((B, 10)), -np.ones(6), np.ones(6))

@@ -1,0 +1,178 @@
+"""The dual active-set method of Goldfarb and Idnani in plain Python: a few instances (a rollout step) at once.
+
+Project onto the box (the clip), then add rows one at a time, nearest first, re-optimising from the previous
+optimum; a row that the active constraints make infeasible ends the prefix. No numpy or torch overhead.
+"""
+
+from __future__ import annotations
+
+import math
+import operator
+
+import numpy as np
+
+
+def _dot(u, v) -> float:
+    return sum(map(operator.mul, u, v))
+
+
+def _solve_small(M: list, c: list) -> list:
+    """Gaussian elimination with partial pivoting on a tiny dense system (plain Python lists)."""
+    s = len(c)
+    if s == 1:
+        return [c[0] / M[0][0]]
+    if s == 2:
+        det = M[0][0] * M[1][1] - M[0][1] * M[1][0]
+        return [(c[0] * M[1][1] - c[1] * M[0][1]) / det, (c[1] * M[0][0] - c[0] * M[1][0]) / det]
+    T = [list(row) + [ci] for row, ci in zip(M, c)]
+    for j in range(s):
+        p = max(range(j, s), key=lambda i: abs(T[i][j]))
+        T[j], T[p] = T[p], T[j]
+        for i in range(j + 1, s):
+            f = T[i][j] / T[j][j]
+            T[i] = [tij - f * tjj for tij, tjj in zip(T[i], T[j])]
+    x = [0.0] * s
+    for i in reversed(range(s)):
+        x[i] = (T[i][s] - sum(T[i][k] * x[k] for k in range(i + 1, s))) / T[i][i]
+    return x
+
+
+class _Slack:
+    """The feasibility test of :func:`_select` for the plain-Python path: row i is violated at x when
+    ``A_i x - b_i > tol (|b_i| + |a| + |x - a|)``; a zero row when ``b_i < 0``, exactly."""
+
+    def __init__(self, a: list, A: list, b: list, tol: float) -> None:
+        self.a, self.b, self.tol = a, b, tol
+        self.norm_a = math.sqrt(_dot(a, a))
+        self.zero = [not any(row) for row in A]
+
+    def base(self, x: list) -> float:
+        """|a| + |x - a|, the part of the tolerance that depends on x."""
+        return self.norm_a + math.sqrt(sum((xc - ac) ** 2 for xc, ac in zip(x, self.a)))
+
+    def excess(self, A: list, x: list, i: int, base: float | None = None) -> float:
+        """A_i x - b_i minus the tolerance (``base``: :meth:`base` of x, if already computed): > 0 iff violated."""
+        v = _dot(A[i], x) - self.b[i]
+        if self.zero[i]:
+            return v
+        return v - self.tol * (abs(self.b[i]) + (self.base(x) if base is None else base))
+
+
+def _dual_active_set(a: list, A: list, b: list, K: int, tol: float, max_iter: int = 200):
+    """Algorithm 1 for one instance by the dual active-set method of Goldfarb and Idnani (plain Python).
+
+    Solves  min 1/2 ||x - a||^2  over the box, then adds the look-ahead rows one by one, nearest horizon
+    first, re-optimising from the previous optimum (dual feasibility is kept throughout). Adding a violated
+    row p moves along  z = n_p - N (N^T N)^{-1} N^T n_p  (N: active normals) while the multipliers change by
+    -(N^T N)^{-1} N^T n_p; when z = 0 and no multiplier can decrease, row p is inconsistent with the
+    active constraints, so the prefix that ends with p is infeasible and the previous optimum is the
+    answer. ``A`` rows are unit vectors (zero rows allowed), constraints K.. are the box faces.
+    Returns ``(x, active, u, kept)`` with multipliers ``u`` of 1/2 ||x - a||^2 on the ``active`` indices.
+    """
+    n = len(A)
+    slack = _Slack(a, A, b, tol)
+    x, active, u = list(a), [], []
+    for i in range(K, n):  # the box: its projection is the clip, multipliers from 2 (x - a) = -mu n
+        j = (i - K) % len(a)  # face i bounds coordinate j, with normal +e_j (high) or -e_j (low)
+        over = A[i][j] * a[j] - b[i]
+        if over > 0:
+            x[j] = b[i] * A[i][j]
+            active.append(i)
+            u.append(over)
+    considered = list(range(K, n))
+    for k in range(K):
+        if slack.zero[k]:  # a zero row: satisfied iff 0 <= h
+            if b[k] < 0:
+                return x, active, u, k
+            continue
+        considered.append(k)
+        if slack.excess(A, x, k) <= 0:
+            continue  # the previous optimum satisfies row k: it stays optimal
+        saved = (list(x), list(active), list(u))
+        if not _dual_active_set_solve(x, active, u, A, b, considered, slack, max_iter):
+            return (*saved, k)
+    return x, active, u, K
+
+
+def _dual_active_set_solve(x, active, u, A, b, considered, slack, max_iter) -> bool:
+    """Goldfarb-Idnani iterations over ``considered`` (in place). False when they are infeasible."""
+    m = len(x)
+    for _ in range(max_iter):
+        p, worst, base = -1, 0.0, slack.base(x)
+        for i in considered:
+            v = slack.excess(A, x, i, base)
+            if v > worst and i not in active:
+                p, worst = i, v
+        if p < 0:
+            return True
+        n_p, u_p = A[p], 0.0
+        while True:
+            if active:
+                N = [A[i] for i in active]
+                r = _solve_small([[_dot(Ni, Nj) for Nj in N] for Ni in N], [_dot(Ni, n_p) for Ni in N])
+                # m independent active normals span R^m: n_p lies in their span (exactly 0, whatever rounding says)
+                z = [0.0] * m if len(active) >= m else [n_p[c] - sum(ri * Ni[c] for ri, Ni in zip(r, N)) for c in range(m)]
+            else:
+                r, z = [], list(n_p)
+            zz = _dot(z, z)
+            t2 = (_dot(n_p, x) - b[p]) / zz if zz > 1e-12 else float("inf")  # full step: row p active
+            t1, drop = float("inf"), -1  # partial step: an active multiplier reaches zero
+            for q, rq in enumerate(r):
+                if rq > 1e-12 and u[q] / rq < t1:
+                    t1, drop = u[q] / rq, q
+            if t1 == float("inf") and t2 == float("inf"):
+                return False  # n_p is a non-positive combination of active normals: infeasible
+            t = min(t1, t2)
+            if t2 < float("inf"):
+                for c in range(m):
+                    x[c] -= t * z[c]
+            for q in range(len(u)):
+                u[q] -= t * r[q]
+            u_p += t
+            if t2 <= t1:
+                active.append(p)
+                u.append(u_p)
+                break
+            del active[drop], u[drop]
+    raise RuntimeError("the dual active-set method did not converge; use the batched exact path")
+
+
+def _solve_few(a, G, h, low, high, tol):
+    """Instances one by one with the dual active-set method, all in plain Python (a rollout step's few
+    corrections): each is scaled as :func:`_unit_rows` and :func:`_instance_scale` do, with the same floating-point
+    operations, solved, and mapped back. Returns ``(actions, kept, support, nu)`` in the original units: the support
+    padded like :class:`_ActiveSets` and the multipliers ``nu`` (B, n) of 1/2 ||x - a||^2.
+    """
+    B, K, m = G.shape
+    n = K + m * ((low is not None) + (high is not None))
+    eye = [[float(j == c) for c in range(m)] for j in range(m)]
+    box_rows = (eye if high is not None else []) + ([[-v for v in e] for e in eye] if low is not None else [])
+    high_l = high.tolist() if high is not None else [[]] * B
+    low_l = low.tolist() if low is not None else [[]] * B
+    actions, kept, support, nu = [], [], [], []
+    for a_i, G_i, h_i, hi_i, lo_i in zip(a.tolist(), G.tolist(), h.tolist(), high_l, low_l):
+        rows, rhs, norms = [], [], []
+        for g, hk in zip(G_i, h_i):  # unit rows (zero rows stay zero), overflow-safe
+            big = max(map(abs, g))
+            big = big if big > 0 else 1.0
+            nk = math.sqrt(sum(v * v for v in (u / big for u in g))) * big
+            safe = nk if nk > 0 else 1.0
+            rows.append([u / safe for u in g])
+            rhs.append(hk / safe)
+            norms.append(safe)
+        v = max(map(abs, a_i), default=0.0)
+        v = max(v, max((abs(r) for r, row in zip(rhs, G_i) if any(row)), default=0.0))
+        v = max(v, max(map(abs, hi_i), default=0.0), max(map(abs, lo_i), default=0.0))
+        sc = math.ldexp(1.0, math.frexp(v)[1]) if v > 0 else 1.0  # the power of two of _instance_scale
+        x, active, u, k = _dual_active_set([c / sc for c in a_i], rows + box_rows,
+                                           [r / sc for r in rhs] + [c / sc for c in hi_i] + [-(c / sc) for c in lo_i],
+                                           K, tol)
+        lam = [0.0] * n
+        for q, uq in zip(active, u):
+            lam[q] = uq * sc / (norms[q] if q < K else 1.0)
+        actions.append([c * sc for c in x])
+        kept.append(k)
+        support.append(active + list(range(n + len(active), n + m)))
+        nu.append(lam)
+    return (np.array(actions).reshape(B, m), np.array(kept, dtype=np.int64),
+            np.array(support, dtype=np.int64).reshape(B, m), np.array(nu).reshape(B, n))

@@ -1,0 +1,335 @@
+"""Active-set enumeration: every set S of at most m active constraints with independent normals gives the candidate
+
+    x_S = a - A_S^T (A_S A_S^T)^{-1} (A_S a - b_S);
+
+the optimum is the feasible candidate nearest to a, and P_k is non-empty iff some candidate using rows < k meets
+them, so one vectorised pass gives k* and a*. The chosen set is re-solved in torch for exact gradients.
+"""
+
+from __future__ import annotations
+
+import functools
+import itertools
+from dataclasses import dataclass
+from math import comb
+
+import numpy as np
+import torch
+
+from sgpo_diff.safeguard.base import (
+    _CHUNK_ELEMENTS,
+    _DUAL_PENALTY,
+    _SMALL_BATCH,
+    MAX_ACTIVE_SETS,
+    ProjectionResult,
+    _instance_scale,
+    _row_norms_torch,
+    _unit_rows,
+)
+from sgpo_diff.safeguard.dual_active_set import _solve_few
+
+
+@dataclass(frozen=True)
+class _ActiveSets:
+    """Every candidate active set for (m, K, box), as constraint indices padded to length m.
+
+    Constraint order: look-ahead rows 0..K-1, then ``x_j <= high_j``, then ``-x_j <= -low_j``. Slot k of a
+    set of size s < m is padded with index n + k, a virtual constraint whose unit normal is orthogonal to
+    all others and whose residual is zero, so a padded slot gets a zero multiplier.
+    """
+
+    support: np.ndarray  # (C, m) constraint indices of each candidate, slot k padded with n + k
+    maxrow: np.ndarray  # (C,) largest look-ahead row index in the candidate, -1 if none
+    n: int  # number of real constraints
+
+
+def num_active_sets(m: int, K: int, has_low: bool = True, has_high: bool = True) -> int:
+    """Number of candidate active sets the exact method enumerates (44 for m=2, K=5 and a box).
+
+    All subsets of at most m of the K + (box) constraints, less those holding both bounds of a coordinate
+    (their normals are parallel). Counting those too gives the 46 of a naive count for m=2, K=5.
+    """
+    n_other = K + m * (has_low != has_high)  # constraints outside any {low_j, high_j} pair
+    pairs = m if (has_low and has_high) else 0
+    # choose p pairs that contribute one member each (2 ways), the rest from the other constraints
+    return sum(comb(pairs, p) * 2**p * comb(n_other, s - p) for s in range(m + 1) for p in range(min(s, pairs) + 1))
+
+
+@functools.lru_cache(maxsize=64)
+def _active_sets(m: int, K: int, has_low: bool, has_high: bool) -> _ActiveSets:
+    count = num_active_sets(m, K, has_low, has_high)
+    if count > MAX_ACTIVE_SETS:
+        raise ValueError(
+            f"method='exact' would enumerate {count} active sets for m={m} actions and K={K} rows "
+            f"(limit {MAX_ACTIVE_SETS}); use method='cvxpylayers' for problems this large"
+        )
+    n = K + m * (has_low + has_high)
+    opposite = {K + j: K + m + j for j in range(m)} if (has_low and has_high) else {}
+    support, maxrow = [], []
+    for s in range(m + 1):
+        for c in itertools.combinations(range(n), s):
+            if any(opposite.get(i) in c for i in c):
+                continue
+            support.append(list(c) + [n + k for k in range(s, m)])
+            maxrow.append(max([i for i in c if i < K], default=-1))
+    assert len(support) == count
+    return _ActiveSets(np.array(support, dtype=np.int64).reshape(-1, m), np.array(maxrow, dtype=np.int64), n)
+
+
+def _constraints(G, h, low, high):
+    """Stack rows and box as A x <= b: A (B, n, m), b (B, n). Works for numpy arrays and torch tensors."""
+    B, K, m = G.shape
+    if isinstance(G, torch.Tensor):
+        eye, cat = torch.eye(m, dtype=G.dtype, device=G.device).expand(B, m, m), torch.cat
+    else:
+        eye, cat = np.broadcast_to(np.eye(m, dtype=G.dtype), (B, m, m)), np.concatenate
+    A, b = [G], [h]
+    if high is not None:
+        A.append(eye)
+        b.append(high)
+    if low is not None:
+        A.append(-eye)
+        b.append(-low)
+    return cat(A, 1), cat(b, 1)
+
+
+def _spd_solve(M: list, r: list, eps: float) -> tuple[list, np.ndarray]:
+    """Solve M nu = r for a small SPD system of arrays, by unrolled Cholesky (batch dimensions last).
+
+    ``M[i][j]`` and ``r[i]`` are arrays of the batch shape. Returns ``(nu, ok)``; ``ok`` is False where a
+    pivot (for unit rows: the squared sine of the angle between a normal and the span of the previous
+    ones) is below ``eps``, i.e. the normals are linearly dependent.
+    """
+    s = len(r)
+    L = [[None] * s for _ in range(s)]
+    ok = np.ones(r[0].shape, dtype=bool)
+    for j in range(s):
+        d = M[j][j] - sum(L[j][k] * L[j][k] for k in range(j)) if j else M[j][j]
+        ok &= d > eps
+        L[j][j] = np.sqrt(np.where(d > eps, d, 1.0))
+        for i in range(j + 1, s):
+            dot = M[i][j] - sum(L[i][k] * L[j][k] for k in range(j)) if j else M[i][j]
+            L[i][j] = dot / L[j][j]
+    y = [None] * s
+    for i in range(s):
+        y[i] = (r[i] - sum(L[i][k] * y[k] for k in range(i))) / L[i][i] if i else r[i] / L[i][i]
+    nu = [None] * s
+    for i in reversed(range(s)):
+        rest = sum(L[k][i] * nu[k] for k in range(i + 1, s)) if i + 1 < s else 0.0
+        nu[i] = (y[i] - rest) / L[i][i]
+    return nu, ok
+
+
+def _select(a: np.ndarray, A: np.ndarray, b: np.ndarray, K: int, sets: _ActiveSets, tol: float):
+    """Algorithm 1 by active-set enumeration over a batch of scaled unit-row instances (float64 numpy).
+
+    Everything is expressed through P = A A^T and r = A a - b: a candidate S solves  P[S, S] nu = r[S]  and has
+    x_S = a - A_S^T nu,  residuals  A x_S - b = r - P[:, S] nu  and  ||x_S - a||^2 = nu . r[S].  Constraint k
+    counts as violated by candidate S when its residual exceeds ``tol (|b_k| + |a| + |x_S - a|)`` (0 for a
+    zero row, whose residual -b_k is exact): the size of the terms that the residual is computed from, so the
+    test means the same at every scale of the problem. Arrays keep the batch as their last axis so every
+    operation runs over long contiguous loops. Returns the chosen candidate (B,), the kept prefix k* (B,),
+    a* (B, m) and the multipliers nu (B, m) of 1/2 ||x - a||^2 on the chosen support (0 on padding).
+    """
+    B, n, m = A.shape
+    P = np.zeros((n + m, n + m, B))  # indices n.. : the virtual padding constraints
+    P[:n, :n] = (A @ np.swapaxes(A, 1, 2)).transpose(1, 2, 0)
+    P[range(n, n + m), range(n, n + m)] = 1.0
+    r = np.zeros((n + m, B))
+    r[:n] = (np.einsum("bnm,bm->bn", A, a) - b).T
+    nonzero = (np.abs(A).max(axis=2) > 0).T  # (n, B)
+
+    sup = sets.support
+    M = [[P[sup[:, i], sup[:, j]] for j in range(m)] for i in range(m)]  # (C, B) each
+    rS = [r[sup[:, i]] for i in range(m)]
+    nu, independent = _spd_solve(M, rS, 1e-12)
+    resid = r[None, :n] - nu[0][:, None, :] * P[sup[:, 0], :n]  # (C, n, B): A x_S - b
+    for k in range(1, m):
+        resid -= nu[k][:, None, :] * P[sup[:, k], :n]
+    dist2 = sum(nu[k] * rS[k] for k in range(m))  # (C, B)
+    size = np.sqrt((a * a).sum(axis=1))[None] + np.sqrt(np.abs(dist2))  # |a| + |x_S - a|
+    slack = tol * (np.abs(b).T[None] + size[:, None, :]) * nonzero[None]
+    violated = resid > slack
+
+    row_bad = violated[:, :K]
+    first_bad = np.where(row_bad.any(axis=1), row_bad.argmax(axis=1), K)  # (C, B), K: no row violated
+    usable = independent & ~violated[:, K:].any(axis=1) & (first_bad > sets.maxrow[:, None])
+    kstar = np.where(usable, first_bad, -1).max(axis=0)  # the longest feasible prefix, >= 0
+
+    # among candidates feasible for the kept prefix, the nearest is a*; ties prefer non-negative duals
+    dual_ok = functools.reduce(np.minimum, nu) >= -10 * tol * size
+    key = np.where(usable & (first_bad == kstar), dist2 + np.where(dual_ok, 0.0, _DUAL_PENALTY), np.inf)
+    best = key.argmin(axis=0)
+    cols = np.arange(B)
+    nu_best = np.stack([v[best, cols] for v in nu], axis=1)  # (B, m)
+    sup_best = sup[best]
+    A_pad = np.concatenate([A, np.zeros((B, m, m))], axis=1)
+    action = a - np.einsum("bk,bkm->bm", nu_best, A_pad[cols[:, None], sup_best])
+    return best, kstar.astype(np.int64), action, nu_best
+
+
+def _select_batch(a, A, b, K, sets, tol):
+    """:func:`_select` over the batch in chunks that keep the candidate arrays in cache."""
+    B, n, _ = A.shape
+    chunk = max(1, _CHUNK_ELEMENTS // (len(sets.maxrow) * n))
+    if B <= chunk:
+        return _select(a, A, b, K, sets, tol)
+    parts = [_select(a[i : i + chunk], A[i : i + chunk], b[i : i + chunk], K, sets, tol) for i in range(0, B, chunk)]
+    return tuple(np.concatenate(p) for p in zip(*parts))
+
+
+def _split_multipliers(lam_full, K: int, m: int, has_low: bool, has_high: bool):
+    """(B, n) multipliers of A x <= b -> rows (B, K) and box (B, m, 2) [low, high]."""
+    if isinstance(lam_full, torch.Tensor):
+        zeros, stack = lam_full.new_zeros((lam_full.shape[0], m)), torch.stack
+    else:
+        zeros, stack = np.zeros((lam_full.shape[0], m), dtype=lam_full.dtype), np.stack
+    high_l = lam_full[:, K : K + m] if has_high else zeros
+    start = K + m * has_high
+    low_l = lam_full[:, start : start + m] if has_low else zeros
+    return lam_full[:, :K], stack([low_l, high_l], -1)
+
+
+def _clip_support(a, low, high, K: int) -> np.ndarray:
+    """The active set of clip(a) in the padded layout of :class:`_ActiveSets`: slot j is the bound that clips
+    coordinate j, else the padding index n + j."""
+    B, m = a.shape
+    n = K + m * ((low is not None) + (high is not None))
+    sup = np.broadcast_to(n + np.arange(m), (B, m)).copy()
+    if high is not None:
+        sup = np.where(a > high, K + np.arange(m), sup)
+    if low is not None:
+        sup = np.where(a < low, K + m * (high is not None) + np.arange(m), sup)
+    return sup
+
+
+def _fast_path(x, a, G, h, low, high, tol):
+    """The common cases, where x = clip(a) is the projection (unit rows); returns ``(ok, k*)`` per instance.
+
+    Row k alone is infeasible over the box when ``min_{low <= x <= high} G_k x = sum_j min(G_kj low_j, G_kj high_j)``
+    exceeds h_k, so no prefix that holds it is feasible and k* <= k for the first such k (k_inf). If clip(a)
+    satisfies every row before k_inf, that prefix is feasible and its projection is clip(a): k* = k_inf
+    (k_inf = K when no row is infeasible on its own: the plain case "clip(a) satisfies every row").
+    Without a two-sided box only a zero row with h_k < 0 is infeasible on its own.
+    """
+    K = G.shape[1]
+    nonzero = np.abs(G).max(axis=-1, initial=0.0) > 0
+    size = np.sqrt((a * a).sum(axis=1)) + np.sqrt(((x - a) ** 2).sum(axis=1))
+    slack = tol * (np.abs(h) + size[:, None]) * nonzero  # the test of _select
+    violated = np.einsum("bkm,bm->bk", G, x) - h > slack
+    if low is None or high is None:
+        alone_infeasible = ~nonzero & (h < 0)
+    else:
+        box_min = np.minimum(G * low[:, None, :], G * high[:, None, :])  # low, high: (B, m)
+        alone_infeasible = box_min.sum(axis=-1) - h > slack
+    k_inf = np.where(alone_infeasible.any(axis=1), alone_infeasible.argmax(axis=1), K)
+    ok = ~(violated & (np.arange(K) < k_inf[:, None])).any(axis=1)
+    return ok, k_inf
+
+
+def _solve(a, G, h, low, high, tol, sets: _ActiveSets, need_support: bool = False):
+    """Algorithm 1 for a float64 batch: ``(a*, k*, support, row multipliers, box multipliers)`` (the support, in
+    the padded layout of :class:`_ActiveSets`, only with ``need_support``).
+
+    The cheap cases first (clip(a) is the answer); the rest is solved on the scaled unit-row problem
+    (:func:`_unit_rows`, :func:`_instance_scale`), by the dual active-set method for a few instances and by the
+    enumeration for many, and mapped back: x = s x_hat, lambda_k = 2 s nu_k / |G_k|, mu = 2 s nu.
+    """
+    B, K, m = G.shape
+    has_low, has_high = low is not None, high is not None
+    n = sets.n
+    action = np.clip(a, low, high) if has_low or has_high else a.copy()
+    kstar = np.full(B, K, dtype=np.int64)
+    Gx = np.matmul(G, action[..., None])[..., 0]
+    todo = np.flatnonzero(~(Gx <= h).all(axis=1))  # the rollout's usual case: clip(a) meets every row exactly
+    support = _clip_support(a, low, high, K) if need_support else None
+    nu = np.zeros((B, n))
+    if high is not None:
+        nu[:, K : K + m] = np.maximum(a - high, 0)  # stationarity of the clip: x - a = -nu n
+    if low is not None:
+        nu[:, K + m * has_high : n] = np.maximum(low - a, 0)
+    few = todo  # the instances for the plain-Python dual active-set method
+    if todo.size > _SMALL_BATCH:
+        Gn, hn, norms = _unit_rows(G[todo], h[todo])
+        lo_t, hi_t = (None if v is None else v[todo] for v in (low, high))
+        s = _instance_scale(a[todo], hn, norms, lo_t, hi_t)
+        sc = lambda v: None if v is None else v / s[:, None]  # noqa: E731
+        a_s, h_s, lo_s, hi_s = sc(a[todo]), hn / s[:, None], sc(lo_t), sc(hi_t)
+        easy, k_easy = _fast_path(action[todo] / s[:, None], a_s, Gn, h_s, lo_s, hi_s, tol)
+        kstar[todo] = k_easy
+        hard = np.flatnonzero(~easy)
+        few = todo[hard] if hard.size <= _SMALL_BATCH else few[:0]
+        if hard.size > _SMALL_BATCH:  # many corrections: the enumeration, vectorised
+            idx = todo[hard]
+            pick = lambda v: None if v is None else v[hard]  # noqa: E731
+            A, b = _constraints(Gn[hard], h_s[hard], pick(lo_s), pick(hi_s))
+            best, k, x, nu_s = _select_batch(a_s[hard], A, b, K, sets, tol)
+            nu_h = np.zeros((hard.size, n + m))
+            np.put_along_axis(nu_h, sets.support[best], nu_s, axis=1)  # padding lands in columns n..
+            sh = s[hard][:, None]
+            action[idx], kstar[idx] = x * sh, k
+            if need_support:
+                support[idx] = sets.support[best]
+            scale = np.concatenate([np.where(norms[hard] > 0, norms[hard], 1.0), np.ones((hard.size, n - K))], axis=1)
+            nu[idx] = nu_h[:, :n] * sh / scale
+    if few.size:  # few corrections (a rollout over envs); the dual active-set method covers the shortcuts' cases
+        pick = lambda v: None if v is None else v[few]  # noqa: E731
+        action[few], kstar[few], sup, nu[few] = _solve_few(a[few], G[few], h[few], pick(low), pick(high), tol)
+        if need_support:
+            support[few] = sup
+    if has_low or has_high:  # the box holds exactly (a*'s bound coordinates equal the bound)
+        np.clip(action, low, high, out=action)
+    lam_rows, lam_box = _split_multipliers(2 * nu, K, m, has_low, has_high)
+    return action, kstar, support, lam_rows, lam_box
+
+
+def _project_numpy(a, G, h, low, high, tol) -> ProjectionResult:
+    B, K, m = G.shape
+    sets = _active_sets(m, K, low is not None, high is not None)  # also enforces the size limit on every path
+    f64 = lambda v: None if v is None else np.broadcast_to(np.asarray(v, np.float64), (B, m))  # noqa: E731
+    action, kstar, _, lam_rows, lam_box = _solve(a.astype(np.float64, copy=False), G.astype(np.float64, copy=False),
+                                                 h.astype(np.float64, copy=False), f64(low), f64(high), tol, sets)
+    out = lambda v: v.astype(a.dtype, copy=False)  # noqa: E731
+    return ProjectionResult(out(action), out(lam_rows), out(lam_box), kstar)
+
+
+def _project_exact_torch(a, G, h, low, high, tol) -> ProjectionResult:
+    """Select the active set in float64 numpy, then re-solve it in torch (float64) so that autograd gives the
+    exact Jacobian: the projection onto the active face, ``x = a - A_S^T (A_S A_S^T)^{-1} (A_S a - b_S)``."""
+    B, K, m = G.shape
+    has_low, has_high = low is not None, high is not None
+    host = lambda t: None if t is None else t.detach().cpu().numpy().astype(np.float64, copy=False)  # noqa: E731
+    sets = _active_sets(m, K, has_low, has_high)
+    _, kstar, support, _, _ = _solve(host(a), host(G), host(h), host(low), host(high), tol, sets, need_support=True)
+
+    f64 = lambda t: None if t is None else t.to(torch.float64)  # noqa: E731
+    a64 = f64(a)
+    A, b = _constraints(f64(G), f64(h), f64(low), f64(high))  # (B, n, m), (B, n) with autograd
+    _, scale = _row_norms_torch(A)
+    n = sets.n  # a zero row n stands in for the padded slots (and for every slot when there is no constraint)
+    An = torch.cat([A / scale[..., None], A.new_zeros(B, 1, m)], dim=1)
+    bn = torch.cat([b / scale, b.new_zeros(B, 1)], dim=1)
+    scale = torch.cat([scale, scale.new_ones(B, 1)], dim=1)
+    sup = torch.from_numpy(support).to(a.device)  # (B, m), padded with n..n+m-1
+    real = sup < n
+    mask = real.to(torch.float64)
+    idx = torch.where(real, sup, torch.full_like(sup, n))
+    AS = torch.gather(An, 1, idx[..., None].expand(B, m, m)) * mask[..., None]  # active unit normals (rows)
+    bS = torch.gather(bn, 1, idx) * mask
+    # x = a - A_S^T nu  with  (A_S A_S^T) nu = A_S a - b_S;  padded slots solve nu = 0
+    M = AS @ AS.transpose(1, 2) + torch.diag_embed(1.0 - mask)
+    nu = torch.linalg.solve(M, (AS @ a64[..., None])[..., 0] - bS) * mask
+    action = a64 - (AS.transpose(1, 2) @ nu[..., None])[..., 0]
+    if has_low or has_high:  # a bound in the support is met exactly; the rest stays in the box
+        lo, hi = f64(low), f64(high)
+        face = torch.arange(m, device=a.device)
+        if hi is not None:
+            action = torch.where((sup[:, :, None] == K + face).any(dim=1), hi, action)
+        if lo is not None:
+            action = torch.where((sup[:, :, None] == K + m * has_high + face).any(dim=1), lo, action)
+        action = torch.clamp(action, lo, hi)
+    lam_full = torch.zeros(B, n + 1, dtype=torch.float64, device=a.device)
+    lam_full = lam_full.scatter_add(1, idx, 2 * nu / torch.gather(scale, 1, idx))[:, :n]
+    lam_rows, lam_box = _split_multipliers(lam_full, K, m, has_low, has_high)
+    cast = lambda t: t.to(a.dtype)  # noqa: E731
+    return ProjectionResult(cast(action), cast(lam_rows), cast(lam_box), torch.from_numpy(kstar).to(a.device))
