@@ -8,8 +8,14 @@ import math
 import torch
 
 from sgpo_diff.buffer import Batch
-from sgpo_diff.cpo import conjugate_gradient, fisher_vector_product, flat_grad, flat_params, line_search
 from sgpo_diff.nn import GaussianPolicy, gaussian_kl
+from sgpo_diff.trust_region import (
+    conjugate_gradient,
+    fisher_vector_product,
+    flat_grad,
+    flat_params,
+    line_search,
+)
 
 
 class TRPO:
