@@ -62,7 +62,7 @@ class TrainedAgent:
         o = self.normalizer.normalize(x)
         with torch.no_grad():
             a = (self.policy(o)[0] if deterministic else self.policy.sample(o, generator)).numpy()
-        corrector = getattr(self.algo, "corrector", None) if safeguard else None
+        corrector = self.algo.corrector if safeguard else None
         if corrector is None:
             out = np.clip(a, self.low, self.high)
         else:

@@ -151,7 +151,7 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
         sources = cv_sources(guard.pop_trace(), np.array(step_cv)[:, None], np.array(step_next_c)[:, None],
                              len(guard.net.horizons))
     out = {"run_dir": str(run_dir), "total_steps": agent.total_steps, "env": env_id or cfg.env, "episodes": episodes,
-           "deterministic": deterministic, "corrected": safeguard and getattr(agent.algo, "corrector", None) is not None,
+           "deterministic": deterministic, "corrected": safeguard and agent.algo.corrector is not None,
            "safeguard": guard is not None, "lookahead": lookahead if guard is not None else None,
            "feasibility": guard.feasibility if guard is not None else None,
            **stats, **sources,

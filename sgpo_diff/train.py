@@ -26,6 +26,7 @@ import torch
 from sgpo_diff import checkpoint as ckptmod
 from sgpo_diff import config as cfgmod
 from sgpo_diff.algos import ALGOS
+from sgpo_diff.algos.protocol import UpdateRule
 from sgpo_diff.buffer import RolloutBuffer, make_batch
 from sgpo_diff.config import ConfigError, TrainConfig
 from sgpo_diff.costs import cost_limit, jc_episode_estimate, jc_rate_estimate
@@ -34,8 +35,8 @@ from sgpo_diff.rollout import Collector, make_vector_env
 from sgpo_diff.rundir import RunDirBusy, RunDirLock, read_progress
 
 COLUMNS = ["total_steps", "epoch", "ep_return", "ep_cv", "score", "cost_per_step", "jc", "jc_limit", "kl",
-           "entropy", "cpo_case", "wall_time", "steps_per_s", "episodes", "ep_length", "jc_episode",
-           "cv_per_step", "value_loss", "cost_value_loss", "backtracks", "lagrange", "rollout_s", "update_s"]
+           "entropy", "wall_time", "steps_per_s", "episodes", "ep_length", "jc_episode", "cv_per_step", "value_loss",
+           "cost_value_loss", "rollout_s", "update_s"]  # the loop's own; each update rule adds its ``columns``
 
 
 @dataclass
@@ -48,17 +49,15 @@ class Agent:
     normalizer: ObsNormalizer
     vf_opt: torch.optim.Optimizer
     vcf_opt: torch.optim.Optimizer
-    algo: object
+    algo: UpdateRule
     gen: torch.Generator
 
 
 def build_agent(cfg: TrainConfig, obs_dim: int, act_space) -> Agent:
     """Networks, optimisers and the update rule; ``act_space`` is the env's (single) action Box.
 
-    An update rule may also provide, and the loop then uses:
-    ``corrector`` (the rollout's a -> a* step, e.g. SGPO's safeguard), ``fit_models(buf) -> stats`` (auxiliary
-    models fitted on the epoch's data after the policy update, e.g. the look-ahead networks, Algorithm 2 line
-    12) and ``columns`` (extra progress.csv columns it reports in its stats).
+    The update rule is an ``sgpo_diff.algos.protocol.UpdateRule``: the loop calls its ``corrector`` in the
+    rollout, ``update``, ``fit_models`` and ``pretrain``, and logs its ``columns``.
     """
     torch.manual_seed(cfg.seed)
     hidden, act_dim = tuple(cfg.hidden), act_space.shape[0]
@@ -271,16 +270,15 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool) -> dict:
     obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
     agent = build_agent(cfg, obs_dim, envs.single_action_space)
     collector = Collector(envs, agent.policy, agent.normalizer, cfg.seed, cfg.gamma, cfg.cost_K, agent.gen,
-                          corrector=getattr(agent.algo, "corrector", None))
-    extra_columns = list(getattr(agent.algo, "columns", ()))
+                          corrector=agent.algo.corrector)
+    extra_columns = list(agent.algo.columns)
     counters = {"epoch": 0, "total_steps": 0, "wall_time": 0.0}
     if resume:
         counters = load_checkpoint(ckpt, agent, collector, cfg)
     else:
-        if hasattr(agent.algo, "pretrain"):  # e.g. RRL's offline phase, before the first env step of training
-            offline = agent.algo.pretrain(agent.normalizer)
-            if offline is not None:
-                write_offline_csv(run_dir / "offline.csv", offline)
+        offline = agent.algo.pretrain(agent.normalizer)  # e.g. RRL's offline phase, before the first env step
+        if offline is not None:
+            write_offline_csv(run_dir / "offline.csv", offline)
         collector.start()
     logger = Logger(run_dir, cfg.tensorboard, counters["epoch"] if resume else None, COLUMNS + extra_columns,
                     counters["total_steps"])
@@ -315,8 +313,7 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool) -> dict:
                     batch.logp = agent.policy.log_prob(batch.obs, batch.act)
                 # 3. policy update (eq. 11 for CPO), then the critics on the GAE returns
                 stats = agent.algo.update(batch)
-                if hasattr(agent.algo, "fit_models"):  # e.g. SGPO's look-ahead networks (Algorithm 2, line 12)
-                    stats.update(agent.algo.fit_models(buf))
+                stats.update(agent.algo.fit_models(buf))  # e.g. SGPO's look-ahead networks (Algorithm 2, line 12)
                 vloss = fit_critic(agent.vf, agent.vf_opt, batch.obs, batch.ret, cfg.critic_epochs,
                                    cfg.critic_minibatches, agent.gen)
                 cvloss = fit_critic(agent.vcf, agent.vcf_opt, batch.obs, batch.cost_ret, cfg.critic_epochs,
@@ -329,11 +326,10 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool) -> dict:
                     "total_steps": counters["total_steps"], "epoch": epoch, "ep_return": _mean(eps.returns),
                     "ep_cv": _mean(eps.cvs), "score": _mean(eps.scores), "cost_per_step": float(buf.cost.mean()),
                     "jc": jc, "jc_limit": D, "kl": stats.get("kl", math.nan), "entropy": stats.get("entropy"),
-                    "cpo_case": stats.get("cpo_case", math.nan), "wall_time": round(counters["wall_time"], 3),
+                    "wall_time": round(counters["wall_time"], 3),
                     "steps_per_s": cfg.steps_per_epoch / (t2 - t0), "episodes": len(eps.returns),
                     "ep_length": _mean(eps.lengths), "jc_episode": jc_episode_estimate(eps.disc_costs),
                     "cv_per_step": float(buf.cv.mean()), "value_loss": vloss, "cost_value_loss": cvloss,
-                    "backtracks": stats.get("backtracks", math.nan), "lagrange": stats.get("lagrange", math.nan),
                     "rollout_s": t1 - t0, "update_s": t2 - t1,
                     **{k: stats.get(k, math.nan) for k in extra_columns},
                 }

@@ -117,7 +117,7 @@ def test_run_directory_outputs(tmp_path):
     run = tmp_path / "out"
     assert cfgmod.load_run_config(run / "config.yaml") == cfg
     rows = read_progress(run)
-    assert list(rows[0]) == COLUMNS and len(rows) == 2
+    assert list(rows[0]) == COLUMNS + ["backtracks"] and len(rows) == 2  # the loop's columns, then TRPO's
     assert int(rows[1]["total_steps"]) == 1200 and float(rows[1]["episodes"]) == 2
     assert float(rows[1]["jc_limit"]) == pytest.approx(2.5)
     assert any(p.name.startswith("events.out.tfevents") for p in (run / "tb").iterdir())
@@ -188,3 +188,19 @@ def test_console_scripts_and_the_package_entry_point():
         assert callable(getattr(importlib.import_module(module), func))
     out = subprocess.run([sys.executable, "-m", "sgpo_diff"], capture_output=True, text=True, check=True).stdout
     assert all(name in out for name in scripts) and "load_agent" in out
+
+
+@pytest.mark.parametrize("algo", cfgmod.ALGO_NAMES)
+def test_every_update_rule_meets_the_loop_contract(algo):
+    """Each algorithm is an UpdateRule (algos/protocol.py): the loop calls corrector, update, fit_models, pretrain
+    and logs columns without probing for them; algorithm-specific columns are the rule's, not the loop's."""
+    from sgpo_diff.algos import ALGOS, UpdateRule
+    from sgpo_diff.nn import GaussianPolicy
+
+    cfg = cfgmod.resolve(algo)
+    rule = ALGOS[algo](GaussianPolicy(24, 2), cfg, torch.Generator().manual_seed(0), gym.spaces.Box(-1, 1, (2,)))
+    assert isinstance(rule, UpdateRule)
+    assert isinstance(rule.columns, tuple) and not set(rule.columns) & set(COLUMNS)
+    assert ("cpo_case" in rule.columns) == (algo in ("cpo", "sgpo", "sl"))
+    assert ("lagrange" in rule.columns) == (algo == "ppo-lag")
+    assert (rule.corrector is not None) == (algo in ("sgpo", "sl", "rrl"))

@@ -1,4 +1,5 @@
-"""Policy update rules, one per file: ``update(batch) -> stats``; critics are fitted by the training loop.
+"""Policy update rules, one per file, each an ``UpdateRule`` (``protocol.py``: the loop's contract); critics are
+fitted by the training loop.
 
     ppo      clipped surrogate (Schulman et al. 2017)
     ppo-lag  PPO on the Lagrangian r - lambda c, lambda by projected gradient ascent on J_C - D
@@ -14,10 +15,11 @@ from __future__ import annotations
 from sgpo_diff.algos.cpo import CPO
 from sgpo_diff.algos.ppo import PPO
 from sgpo_diff.algos.ppo_lag import PPOLag
+from sgpo_diff.algos.protocol import UpdateRule
 from sgpo_diff.algos.rrl import RRL
 from sgpo_diff.algos.sgpo import SGPO
 from sgpo_diff.algos.trpo import TRPO
 
 ALGOS = {"sgpo": SGPO, "sl": SGPO, "cpo": CPO, "trpo": TRPO, "ppo": PPO, "ppo-lag": PPOLag, "rrl": RRL}
 
-__all__ = ["ALGOS", "CPO", "PPO", "PPOLag", "RRL", "SGPO", "TRPO"]
+__all__ = ["ALGOS", "CPO", "PPO", "PPOLag", "RRL", "SGPO", "TRPO", "UpdateRule"]

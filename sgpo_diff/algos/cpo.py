@@ -14,9 +14,11 @@ otherwise the policy is left unchanged.
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import torch
 
+from sgpo_diff.algos.protocol import NoExtras
 from sgpo_diff.buffer import Batch
 from sgpo_diff.cpo_dual import CASE_CODE, cpo_step
 from sgpo_diff.nn import GaussianPolicy, gaussian_kl
@@ -28,9 +30,14 @@ from sgpo_diff.trust_region import (
     line_search,
 )
 
+if TYPE_CHECKING:
+    from sgpo_diff.config import TrainConfig
 
-class CPO:
-    def __init__(self, policy: GaussianPolicy, cfg, generator: torch.Generator, action_space=None):
+
+class CPO(NoExtras):
+    columns = ("cpo_case", "backtracks")  # cpo_dual.CASE_CODE of the step; line-search steps (-1: none)
+
+    def __init__(self, policy: GaussianPolicy, cfg: TrainConfig, generator: torch.Generator, action_space=None):
         self.policy, self.cfg = policy, cfg
 
     def update(self, batch: Batch, extra_objective: Callable[[], torch.Tensor] | None = None) -> dict[str, float]:

@@ -2,10 +2,16 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
 
+from sgpo_diff.algos.protocol import NoExtras
 from sgpo_diff.buffer import Batch
 from sgpo_diff.nn import GaussianPolicy, gaussian_kl
+
+if TYPE_CHECKING:
+    from sgpo_diff.config import TrainConfig
 
 
 def clipped_surrogate(policy: GaussianPolicy, obs: torch.Tensor, act: torch.Tensor, logp_old: torch.Tensor,
@@ -15,7 +21,7 @@ def clipped_surrogate(policy: GaussianPolicy, obs: torch.Tensor, act: torch.Tens
     return torch.min(ratio * adv, ratio.clamp(1 - clip, 1 + clip) * adv).mean()
 
 
-def ppo_epochs(policy: GaussianPolicy, opt: torch.optim.Optimizer, batch: Batch, adv: torch.Tensor, cfg,
+def ppo_epochs(policy: GaussianPolicy, opt: torch.optim.Optimizer, batch: Batch, adv: torch.Tensor, cfg: TrainConfig,
                generator: torch.Generator) -> dict[str, float]:
     """``cfg.ppo_epochs`` passes of minibatch ascent on the clipped surrogate (+ entropy bonus); stops early when the
     mean KL to pi_k exceeds ``cfg.target_kl`` (if > 0). Returns KL and entropy after the update."""
@@ -40,10 +46,10 @@ def ppo_epochs(policy: GaussianPolicy, opt: torch.optim.Optimizer, batch: Batch,
     return {"kl": kl, "entropy": float(policy.entropy().detach())}
 
 
-class PPO:
+class PPO(NoExtras):
     """Plain PPO on the reward (costs are logged, not used)."""
 
-    def __init__(self, policy: GaussianPolicy, cfg, generator: torch.Generator, action_space=None):
+    def __init__(self, policy: GaussianPolicy, cfg: TrainConfig, generator: torch.Generator, action_space=None):
         self.policy, self.cfg, self.gen = policy, cfg, generator
         self.opt = torch.optim.Adam(policy.parameters(), lr=cfg.pi_lr)
 

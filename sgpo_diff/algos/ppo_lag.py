@@ -3,15 +3,23 @@ lambda <- max(0, lambda + lr_lambda (J_C - D)) once per epoch, before the policy
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
 
 from sgpo_diff.algos.ppo import ppo_epochs
+from sgpo_diff.algos.protocol import NoExtras
 from sgpo_diff.buffer import Batch
 from sgpo_diff.nn import GaussianPolicy
 
+if TYPE_CHECKING:
+    from sgpo_diff.config import TrainConfig
 
-class PPOLag:
-    def __init__(self, policy: GaussianPolicy, cfg, generator: torch.Generator, action_space=None):
+
+class PPOLag(NoExtras):
+    columns = ("lagrange",)  # the multiplier after the update
+
+    def __init__(self, policy: GaussianPolicy, cfg: TrainConfig, generator: torch.Generator, action_space=None):
         self.policy, self.cfg, self.gen = policy, cfg, generator
         self.opt = torch.optim.Adam(policy.parameters(), lr=cfg.pi_lr)
         self.lagrange = float(cfg.lambda_init)

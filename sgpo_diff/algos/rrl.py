@@ -47,6 +47,7 @@ Deviations from the original (which used SAC for the task policy and DDPG-style 
 from __future__ import annotations
 
 import time
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -56,6 +57,9 @@ from sgpo_diff.algos.ppo import PPO
 from sgpo_diff.buffer import Batch, RolloutBuffer
 from sgpo_diff.nn import GaussianPolicy, ObsNormalizer, mlp, numpy_mlp
 from sgpo_diff.rollout import episode_seed, make_vector_env
+
+if TYPE_CHECKING:
+    from sgpo_diff.config import TrainConfig
 
 OFFLINE_SEED_OFFSET = 1_000_003  # the offline envs' reset seeds: episode_seed(seed + offset, env, episode)
 OFFLINE_COLUMNS = ["offline_steps", "offline_cv", "offline_episodes", "offline_qrisk_loss", "offline_s"]
@@ -137,9 +141,9 @@ class RRL:
     """PPO task policy + safety critic Q_risk + recovery policy; ``corrector`` is the switch, ``fit_models`` the
     critic and recovery-policy fits after each epoch's PPO update."""
 
-    columns = ["rrl_switch_frac", "rrl_qrisk_loss", "rrl_qrisk_mean", "rrl_rec_q", "rrl_replay"]
+    columns = ("rrl_switch_frac", "rrl_qrisk_loss", "rrl_qrisk_mean", "rrl_rec_q", "rrl_replay")
 
-    def __init__(self, policy: GaussianPolicy, cfg, generator: torch.Generator, action_space):
+    def __init__(self, policy: GaussianPolicy, cfg: TrainConfig, generator: torch.Generator, action_space):
         self.policy, self.cfg = policy, cfg
         self.task = PPO(policy, cfg, generator)
         obs_dim, act_dim = policy.mu[0].in_features, action_space.shape[0]

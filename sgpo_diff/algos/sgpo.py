@@ -27,16 +27,21 @@ through the projection (its Jacobian: the projection onto the active face) and t
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from sgpo_diff.algos.cpo import CPO
+from sgpo_diff.algos.protocol import NoExtras
 from sgpo_diff.buffer import Batch, RolloutBuffer
 from sgpo_diff.costs import d_step_from_sigma_eps
 from sgpo_diff.lookahead import LookaheadNet, fit_lookahead, lookahead_targets
 from sgpo_diff.nn import GaussianPolicy, gaussian_log_prob
 from sgpo_diff.safeguard import project, safeguard_rows
+
+if TYPE_CHECKING:
+    from sgpo_diff.config import TrainConfig
 
 FEASIBILITY = ("rows", "box")  # where Algorithm 1 decides feasibility: R^m (the paper, eq. 8) or the action box
 FALLBACKS = ("none", "descend")  # what the safeguard does where every row is dropped (k* = 0); "none" is the paper
@@ -259,14 +264,14 @@ def safeguard_from_state(cfg, algo_state: dict, policy: GaussianPolicy, action_s
                               cfg.sg_feasibility, cfg.sg_executed, cfg.safeguard_method)
 
 
-class SGPO:
+class SGPO(NoExtras):
     """Algorithm 2: the safeguard corrects the rollout's actions (``corrector``), the policy takes a CPO step on
     eq. 11 (reward surrogate - eta * L_guide), then the look-ahead networks are fitted on the epoch (``fit_models``).
 
     With ``horizons=[1]`` and ``eta=0`` this is the Safety Layer of Dalal et al. (``--algo sl``).
     """
 
-    def __init__(self, policy: GaussianPolicy, cfg, generator: torch.Generator, action_space) -> None:
+    def __init__(self, policy: GaussianPolicy, cfg: TrainConfig, generator: torch.Generator, action_space) -> None:
         self.policy, self.cfg, self.gen = policy, cfg, generator
         self.cpo = CPO(policy, cfg, generator)
         obs_dim, act_dim = policy.mu[0].in_features, policy.log_std.numel()
@@ -280,8 +285,8 @@ class SGPO:
                                             cfg.sg_fallback, cfg.sg_feasibility, cfg.sg_executed,
                                             cfg.safeguard_method)
         self.corrector = self.safeguard
-        self.columns = ["sg_intervention", "sg_clipped", "sg_correction", "sg_outside_box", "sg_kept_rows",
-                        "guide_loss", *(f"lookahead_l1_{i}" for i in self.net.horizons), *CV_SOURCE_COLUMNS]
+        self.columns = (*CPO.columns, "sg_intervention", "sg_clipped", "sg_correction", "sg_outside_box", "sg_kept_rows",
+                        "guide_loss", *(f"lookahead_l1_{i}" for i in self.net.horizons), *CV_SOURCE_COLUMNS)
 
     def update(self, batch: Batch) -> dict[str, float]:
         stats = self.safeguard.pop_stats()  # the corrections of the rollout that produced this batch

@@ -4,9 +4,11 @@ backtracking line search that keeps the first step with mean KL <= delta and an 
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import torch
 
+from sgpo_diff.algos.protocol import NoExtras
 from sgpo_diff.buffer import Batch
 from sgpo_diff.nn import GaussianPolicy, gaussian_kl
 from sgpo_diff.trust_region import (
@@ -17,9 +19,14 @@ from sgpo_diff.trust_region import (
     line_search,
 )
 
+if TYPE_CHECKING:
+    from sgpo_diff.config import TrainConfig
 
-class TRPO:
-    def __init__(self, policy: GaussianPolicy, cfg, generator: torch.Generator, action_space=None):
+
+class TRPO(NoExtras):
+    columns = ("backtracks",)  # line-search steps taken (-1: no step)
+
+    def __init__(self, policy: GaussianPolicy, cfg: TrainConfig, generator: torch.Generator, action_space=None):
         self.policy, self.cfg = policy, cfg
 
     def update(self, batch: Batch) -> dict[str, float]:
