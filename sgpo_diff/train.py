@@ -416,7 +416,7 @@ def print_summary(cfg: TrainConfig, s: dict) -> None:
     last = s["last"]
     steps_per_s = s["session_steps"] / s["session_s"] if s["session_s"] > 0 else math.nan
     print(f"\n{cfg.algo} on {cfg.env}, seed {cfg.seed}: {s['epochs']} epochs, {s['total_steps']} env steps, "
-          f"{s['wall_time']:.0f} s training time ({steps_per_s:.0f} env steps/s end to end this session)")
+          f"{s['wall_time']:.0f} s training time ({steps_per_s:.0f} env steps/s end to end in this process)")
     if last:
         print(f"  last epoch: return {last['ep_return']:.2f}, CV/episode {last['ep_cv']:.1f}, score "
               f"{last['score']:.3f}, cost/step {last['cost_per_step']:.4f}, J_C {last['jc']:.3f} "

@@ -1,4 +1,4 @@
-"""Tests of envs_bullet's DoggoGoal-v0 (issue 6): the goal task's API over the hierarchical A1 quadruped, the
+"""Tests of envs_bullet's DoggoGoal-v0: the goal task's API over the hierarchical A1 quadruped, the
 waypoint action, the gait generator's IK, the shipped low-level weights and their quality, seeded retraining."""
 
 from __future__ import annotations

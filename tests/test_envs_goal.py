@@ -1,4 +1,4 @@
-"""Tests of envs_bullet's PointGoal-v0 and CarGoal-v0 (issue 3): API, determinism, geometry, physics, vector envs."""
+"""Tests of envs_bullet's PointGoal-v0 and CarGoal-v0: API, determinism, geometry, physics, vector envs."""
 
 from __future__ import annotations
 

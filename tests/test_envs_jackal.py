@@ -1,4 +1,4 @@
-"""Tests of envs_bullet's JackalNav-v0 and JackalNavReal-v0 (issue 6): API, determinism, LiDAR geometry, cost and
+"""Tests of envs_bullet's JackalNav-v0 and JackalNavReal-v0: API, determinism, LiDAR geometry, cost and
 early termination at a partition, forward-only driving, and the documented sim-to-real perturbations."""
 
 from __future__ import annotations
