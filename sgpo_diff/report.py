@@ -46,6 +46,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from sgpo_diff.rundir import read_progress
+
 COLOURS = {"sgpo": "tab:blue", "cpo": "tab:orange", "rrl": "tab:green", "ppo": "tab:red"}
 OTHER_COLOURS = ["tab:purple", "tab:brown", "tab:pink", "tab:gray", "tab:olive", "tab:cyan", "black"]
 ORDER = ["sgpo", "cpo", "rrl", "ppo"]
@@ -126,7 +128,7 @@ def load_runs(runs_dir: Path) -> list[Run]:
         if not (d / "config.yaml").exists():
             continue
         cfg = yaml.safe_load((d / "config.yaml").read_text())
-        rows = _read_csv(prog)
+        rows, _ = read_progress(prog)  # the complete rows (a row cut by a kill mid-write is left out)
         if not rows:
             continue
         spec = json.loads((d / "sweep.json").read_text()) if (d / "sweep.json").exists() else {}

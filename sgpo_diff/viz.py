@@ -9,7 +9,6 @@
 
 from __future__ import annotations
 
-import csv
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -22,6 +21,8 @@ from matplotlib.cm import ScalarMappable
 from matplotlib.colors import ListedColormap, Normalize, to_rgb
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch
+
+from sgpo_diff.rundir import read_progress as rundir_read_progress
 
 from .nn import gaussian_log_prob
 from .safeguard import project
@@ -248,10 +249,10 @@ SAFEGUARD_PREFIXES = ("sg_", "safeguard")  # safeguard statistics (e.g. the SGPO
 
 
 def read_progress(run_dir: str | Path) -> dict[str, np.ndarray]:
-    """``progress.csv`` of a run directory as ``{column: float array}`` (empty or non-numeric cells -> NaN)."""
+    """``progress.csv`` of a run directory as ``{column: float array}`` (empty or non-numeric cells -> NaN); its
+    complete rows, as ``sgpo_diff.rundir.read_progress`` reads them."""
     path = Path(run_dir) / "progress.csv"
-    with path.open(newline="") as f:
-        rows = list(csv.DictReader(f))
+    rows, _ = rundir_read_progress(path)
     if not rows:
         raise ValueError(f"{path} has no rows")
 
