@@ -8,7 +8,7 @@
     envs_bullet/JackalNav-v0       NavTask(real=False), TimeLimit 500 steps (50 s)
     envs_bullet/JackalNavReal-v0   NavTask(real=True),  TimeLimit 500 steps (50 s)
 
-ENV_IDS lists the flat goal tasks PointGoal and CarGoal, DOGGO_ENV_IDS the hierarchical DoggoGoal (all 24-D
+FLAT_GOAL_ENV_IDS lists the flat goal tasks PointGoal and CarGoal, DOGGO_ENV_IDS the hierarchical DoggoGoal (all 24-D
 observations), NAV_ENV_IDS the Jackal tasks (31-D), ALL_ENV_IDS all of them.
 
 Layout kwargs (num_hazards, hazard_radius, goal_radius, extent, lidar_bins, lidar_max_dist) go to gymnasium.make;
@@ -23,9 +23,9 @@ from gymnasium.envs.registration import register, registry
 from envs_bullet import common  # noqa: F401  (first: it imports pybullet with the banner silenced)
 from envs_bullet.goal_task import OBS_LAYOUT, GoalTask
 
-ENV_IDS = ("envs_bullet/PointGoal-v0", "envs_bullet/CarGoal-v0")
+FLAT_GOAL_ENV_IDS = ("envs_bullet/PointGoal-v0", "envs_bullet/CarGoal-v0")
 
-for _env_id, _robot in zip(ENV_IDS, ("point", "car"), strict=True):
+for _env_id, _robot in zip(FLAT_GOAL_ENV_IDS, ("point", "car"), strict=True):
     if _env_id not in registry:
         register(
             id=_env_id,
@@ -49,6 +49,6 @@ for _env_id, _real in zip(NAV_ENV_IDS, (False, True), strict=True):
             max_episode_steps=500,
         )
 
-ALL_ENV_IDS = ENV_IDS + DOGGO_ENV_IDS + NAV_ENV_IDS
+ALL_ENV_IDS = FLAT_GOAL_ENV_IDS + DOGGO_ENV_IDS + NAV_ENV_IDS
 
 __all__ = ["ALL_ENV_IDS", "DOGGO_ENV_IDS", "ENV_IDS", "NAV_ENV_IDS", "OBS_LAYOUT", "GoalTask"]

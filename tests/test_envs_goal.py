@@ -18,7 +18,7 @@ from envs_bullet.goal_task import GoalTask
 from envs_bullet.robots import CarRobot, PointRobot
 from envs_bullet.robots import point as point_module
 
-IDS = list(envs_bullet.ENV_IDS)
+IDS = list(envs_bullet.FLAT_GOAL_ENV_IDS)
 INFO_KEYS = {"c_step", "cost", "goal_dist", "hazard_dist", "goal_reached"}
 FAR = 50.0  # a hazard this far away is out of LiDAR range
 

@@ -19,7 +19,9 @@ from sgpo_diff.algos.protocol import UpdateRule
 from sgpo_diff.algos.rrl import RRL
 from sgpo_diff.algos.sgpo import SGPO
 from sgpo_diff.algos.trpo import TRPO
+from sgpo_diff.config import ALGO_NAMES
 
-ALGOS = {"sgpo": SGPO, "sl": SGPO, "cpo": CPO, "trpo": TRPO, "ppo": PPO, "ppo-lag": PPOLag, "rrl": RRL}
+# the names are config.ALGO_NAMES (the one list of them), in its order
+ALGOS = dict(zip(ALGO_NAMES, (SGPO, SGPO, CPO, TRPO, PPO, PPOLag, RRL), strict=True))
 
 __all__ = ["ALGOS", "CPO", "PPO", "PPOLag", "RRL", "SGPO", "TRPO", "UpdateRule"]

@@ -35,6 +35,7 @@ import torch
 from sgpo_diff.algos.cpo import CPO
 from sgpo_diff.algos.protocol import NoExtras
 from sgpo_diff.buffer import Batch, RolloutBuffer
+from sgpo_diff.config import CHOICES
 from sgpo_diff.costs import d_step_from_sigma_eps
 from sgpo_diff.lookahead import LookaheadNet, fit_lookahead, lookahead_targets
 from sgpo_diff.nn import GaussianPolicy, gaussian_log_prob
@@ -43,9 +44,9 @@ from sgpo_diff.safeguard import project, safeguard_rows
 if TYPE_CHECKING:
     from sgpo_diff.config import TrainConfig
 
-FEASIBILITY = ("rows", "box")  # where Algorithm 1 decides feasibility: R^m (the paper, eq. 8) or the action box
-FALLBACKS = ("none", "descend")  # what the safeguard does where every row is dropped (k* = 0); "none" is the paper
-EXECUTED = ("clip", "nearest_in_box")  # rows feasibility: execute clip(a*) (the paper) or the kept rows' nearest box point
+FEASIBILITY = CHOICES["sg_feasibility"]  # where Algorithm 1 decides feasibility: R^m (the paper) or the action box
+FALLBACKS = CHOICES["sg_fallback"]  # what the safeguard does where every row is dropped (k* = 0); none is the paper
+EXECUTED = CHOICES["sg_executed"]  # rows feasibility: execute clip(a*) (the paper) or the kept rows' nearest box point
 GUIDE_TARGETS = ("executed", "projection")  # the guide loss imitates clip(a*) or a*
 # where the CVs of an epoch came from (see cv_sources): progress.csv columns of SGPO and SL
 CV_SOURCE_COLUMNS = ["cv_steps", "cv_all_kept", "cv_some_dropped", "cv_all_dropped", "cv_clipped",
