@@ -1,6 +1,6 @@
 """Costs, the trajectory-wise limit and the score of the paper.
 
-    c(s)      = sigmoid(K * c_step(s)),  K = 10                   (eq. 3)
+    c(s)      = sigmoid(k * c_step(s)),  k = 10 (the sharpness, config key cost_K)   (eq. 3)
     J_C(pi)   = E[ sum_t gamma^t c_t ]  <=  d / (1 - gamma)        (eq. 2, 5; d per step)
     d_step    = -sigma * Phi^-1(1 - eps)                           (eq. 6)
     score     = sum_t r_t / (1 + sum_t CV_t)   per episode         (eq. 14)
@@ -18,13 +18,14 @@ import math
 import numpy as np
 from scipy.stats import norm
 
-K_DEFAULT = 10.0        # eq. 3, section V-A
+SHARPNESS_DEFAULT = 10.0        # eq. 3, section V-A
 D_PER_STEP = 0.025      # section V-B: Safety Gym's 25 CVs per 1000-step episode
 
 
-def cost_from_c_step(c_step: np.ndarray | float, K: float = K_DEFAULT) -> np.ndarray:
-    """c = sigmoid(K * c_step) (eq. 3), as 0.5 (1 + tanh(K c_step / 2)): stable, and c_step = -inf gives 0."""
-    return 0.5 * (1.0 + np.tanh(0.5 * K * np.asarray(c_step, dtype=np.float64)))
+def cost_from_c_step(c_step: np.ndarray | float, sharpness: float = SHARPNESS_DEFAULT) -> np.ndarray:
+    """c = sigmoid(k c_step) (eq. 3; k the sharpness), as 0.5 (1 + tanh(k c_step / 2)): stable, and c_step = -inf
+    gives 0. (K elsewhere in the project is the number of safeguard rows.)"""
+    return 0.5 * (1.0 + np.tanh(0.5 * sharpness * np.asarray(c_step, dtype=np.float64)))
 
 
 def cost_limit(d: float = D_PER_STEP, gamma: float = 0.99) -> float:

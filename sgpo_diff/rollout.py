@@ -116,9 +116,11 @@ class Collector:
     """Steps ``envs`` with ``policy`` and fills a RolloutBuffer; keeps each env's running episode statistics."""
 
     def __init__(self, envs: gym.vector.VectorEnv, policy: GaussianPolicy, normalizer: ObsNormalizer, seed: int,
-                 gamma: float, K: float, generator: torch.Generator, corrector: ActionCorrector | None = None):
+                 gamma: float, cost_sharpness: float, generator: torch.Generator,
+                 corrector: ActionCorrector | None = None):
         self.envs, self.policy, self.normalizer = envs, policy, normalizer
-        self.N, self.seed, self.gamma, self.K, self.gen = envs.num_envs, seed, gamma, K, generator
+        self.N, self.seed, self.gamma, self.gen = envs.num_envs, seed, gamma, generator
+        self.cost_sharpness = cost_sharpness  # k of eq. 3
         space = envs.single_action_space
         self.corrector = corrector or ClipToBox(space.low, space.high)
         self.episode = np.zeros(self.N, np.int64)  # index of each env's current episode
@@ -156,7 +158,7 @@ class Collector:
             a_exec = np.asarray(self.corrector(obs_n, a_np, self.c_step), dtype=np.float32)
             next_obs, rew, term, trunc, info = self.envs.step(a_exec)
             next_c_step = np.asarray(info["c_step"], np.float64)
-            cost = cost_from_c_step(next_c_step, self.K)   # c_t = c(s_{t+1}), eq. 3
+            cost = cost_from_c_step(next_c_step, self.cost_sharpness)   # c_t = c(s_{t+1}), eq. 3
             cv = np.asarray(info["cost"], np.float64)
 
             buf.obs[t], buf.act[t], buf.act_exec[t], buf.logp[t] = obs_n.numpy(), a_np, a_exec, logp

@@ -21,7 +21,7 @@ def test_cost_is_sigmoid_of_K_c_step_eq3():
     # stable at the extremes, -inf (no hazards) gives 0, +big gives 1
     out = cost_from_c_step(np.array([-np.inf, -1e6, 1e6]))
     np.testing.assert_array_equal(out, [0.0, 0.0, 1.0])
-    assert cost_from_c_step(0.1, K=100.0) > cost_from_c_step(0.1, K=10.0)
+    assert cost_from_c_step(0.1, sharpness=100.0) > cost_from_c_step(0.1, sharpness=10.0)
 
 
 def test_limits_and_score():
