@@ -170,12 +170,6 @@ def nearest_hazard_distance(robot_xy: np.ndarray, hazards: np.ndarray) -> float:
     return float(np.sqrt(np.min(rel[:, 0] * rel[:, 0] + rel[:, 1] * rel[:, 1])))
 
 
-def hazard_costs(d_h: float, hazard_radius: float) -> tuple[float, float]:
-    """c_step = r_h - d_h (section V-A; > 0 inside a hazard) and the CV indicator cost = 1[c_step > 0]."""
-    c_step = hazard_radius - d_h
-    return c_step, 1.0 if c_step > 0.0 else 0.0
-
-
 class ArenaBodies:
     """The floor (a collision plane with a flat visual slab), hazard disks and goal marker in one PyBullet client."""
 

@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import copy
 import math
-import os
-import sys
 from typing import Any
 
 import gymnasium as gym
@@ -24,14 +22,14 @@ import pybullet as p
 from envs_bullet.arena import (
     ArenaBodies,
     ArenaConfig,
-    hazard_costs,
     nearest_hazard_distance,
     pseudo_lidar,
     sample_goal,
     sample_layout,
 )
-from envs_bullet.common import check_action, check_open, disconnect, pace, rgb_frame
+from envs_bullet.common import check_action, check_open
 from envs_bullet.robots import ROBOTS, Robot
+from envs_bullet.task_base import PyBulletTask, hazard_costs, to_body
 
 
 def observation_layout(lidar_bins: int) -> dict[str, slice]:
@@ -49,7 +47,7 @@ def observation_layout(lidar_bins: int) -> dict[str, slice]:
 OBS_LAYOUT = observation_layout(16)
 
 
-class GoalTask(gym.Env[np.ndarray, np.ndarray]):
+class GoalTask(PyBulletTask):
     """Reach goals, avoid hazards. `robot` is "point", "car" or a Robot subclass.
 
     Keyword arguments override the layout (defaults of Safety Gym goal level 1). Ground truth for outside checks:
@@ -79,16 +77,11 @@ class GoalTask(gym.Env[np.ndarray, np.ndarray]):
             robot_cls = robot
         else:
             raise ValueError(f"robot must be a name in {sorted(ROBOTS)} or a Robot subclass, got {robot!r}")
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
-        if not (isinstance(render_width, int) and isinstance(render_height, int) and render_width > 0 < render_height):
-            raise ValueError(f"render_width and render_height must be positive ints, got {render_width}, {render_height}")
+        self._init_render(render_mode, render_width, render_height)
         self.config = ArenaConfig(
             num_hazards=num_hazards, hazard_radius=float(hazard_radius), goal_radius=float(goal_radius),
             extent=float(extent), lidar_bins=lidar_bins, lidar_max_dist=float(lidar_max_dist),
         )
-        self.render_mode = render_mode
-        self.render_size = (render_width, render_height)
         self.dt = robot_cls.control_dt()
         self.metadata = {**self.metadata, "render_fps": round(1.0 / self.dt)}
 
@@ -111,25 +104,13 @@ class GoalTask(gym.Env[np.ndarray, np.ndarray]):
         self._obs_low, self._obs_high = low.astype(np.float64), high.astype(np.float64)
 
         # One PyBullet client per env. Build once; reset() restores the saved initial state and moves bodies.
+        self._connect(robot_cls.physics_dt)
         if render_mode == "human":
-            if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
-                raise RuntimeError('render_mode="human" needs a display (DISPLAY is unset); use "rgb_array" headless')
-            self.client = p.connect(p.GUI)
-            p.configureDebugVisualizer(p.COV_ENABLE_GUI, 0, physicsClientId=self.client)
             p.resetDebugVisualizerCamera(
                 cameraDistance=2.3 * self.config.extent, cameraYaw=0.0, cameraPitch=-60.0,
                 cameraTargetPosition=[0.0, -0.25 * self.config.extent, 0.0], physicsClientId=self.client,
             )
-        else:
-            self.client = p.connect(p.DIRECT)
-        if self.client < 0:
-            raise RuntimeError(f"could not connect to PyBullet (render_mode={render_mode!r})")
-        p.resetSimulation(physicsClientId=self.client)
-        p.setGravity(0.0, 0.0, -9.81, physicsClientId=self.client)
-        p.setPhysicsEngineParameter(
-            fixedTimeStep=robot_cls.physics_dt, numSubSteps=0, numSolverIterations=10,
-            deterministicOverlappingPairs=1, physicsClientId=self.client,
-        )
+        self.camera = ([0.0, -0.25 * self.config.extent, 0.0], 2.3 * self.config.extent, -60.0, 30.0)
         self.arena = ArenaBodies(self.client, self.config)
         self.robot = robot_cls(self.client)
         self.robot.settle()
@@ -143,7 +124,6 @@ class GoalTask(gym.Env[np.ndarray, np.ndarray]):
         self._yaw_rate = 0.0
         self._goal_dist = 0.0
         self._needs_reset = True
-        self._last_frame_time = 0.0
 
     # ------------------------------------------------------------------ ground truth
     @property
@@ -200,24 +180,6 @@ class GoalTask(gym.Env[np.ndarray, np.ndarray]):
         if self.render_mode == "human":
             self.render()
         return self._observation(), float(reward), False, False, self._info(goal_reached)
-
-    def render(self) -> np.ndarray | None:
-        """rgb_array: an (H, W, 3) uint8 frame from TinyRenderer (no GL). human: paces the GUI to real time."""
-        if self.render_mode == "rgb_array":
-            target = [0.0, -0.25 * self.config.extent, 0.0]
-            return rgb_frame(self.client, self.render_size, target, 2.3 * self.config.extent, -60.0, 30.0)
-        if self.render_mode == "human":
-            self._last_frame_time = pace(self.dt, self._last_frame_time)
-        return None
-
-    def close(self) -> None:
-        self.client = disconnect(getattr(self, "client", -1))
-
-    def __del__(self) -> None:  # an env dropped without close() still releases its PyBullet client (~28 MiB)
-        try:
-            self.close()
-        except Exception:  # noqa: BLE001 (interpreter shutdown: pybullet may be gone already)
-            pass
 
     # ------------------------------------------------------------------ helpers
     def set_layout(
@@ -301,17 +263,14 @@ class GoalTask(gym.Env[np.ndarray, np.ndarray]):
     def _observation(self) -> np.ndarray:
         """[accel_xy, vel_xy, gyro_z (saturated at the sensor ranges), goal_dir_xy, goal_dist, hazard LiDAR]."""
         yaw = self._pose[2]
-        c, s = math.cos(yaw), math.sin(yaw)
-        ax, ay = self._accel
-        vx, vy = self._velocity
-        gx, gy = self._goal[0] - self._pose[0], self._goal[1] - self._pose[1]
+        gx, gy = to_body(yaw, self._goal[0] - self._pose[0], self._goal[1] - self._pose[1])
         d = self._goal_dist
         obs = np.empty(8 + self.config.lidar_bins, dtype=np.float64)
         obs[0:8] = (
-            c * ax + s * ay, -s * ax + c * ay,  # world -> body: R(yaw)^T
-            c * vx + s * vy, -s * vx + c * vy,
+            *to_body(yaw, *self._accel),
+            *to_body(yaw, *self._velocity),
             self._yaw_rate,
-            (c * gx + s * gy) / d if d > 0 else 0.0, (-s * gx + c * gy) / d if d > 0 else 0.0,
+            gx / d if d > 0 else 0.0, gy / d if d > 0 else 0.0,
             d,
         )
         obs[8:] = pseudo_lidar(

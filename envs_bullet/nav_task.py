@@ -18,8 +18,7 @@ from __future__ import annotations
 
 import collections
 import math
-import os
-import sys
+from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
@@ -27,8 +26,9 @@ import numpy as np
 import pybullet as p
 
 from envs_bullet.arena import FLOOR_RGBA, GOAL_RGBA
-from envs_bullet.common import check_action, check_open, disconnect, pace, rgb_frame
+from envs_bullet.common import check_action, check_open
 from envs_bullet.robots.jackal import JackalRobot
+from envs_bullet.task_base import PyBulletTask, hazard_costs, to_body
 
 V_MAX = 1.0  # m/s, top forward speed
 ACCEL = 1.0  # m/s^2 at |a[1]| = 1
@@ -75,7 +75,57 @@ def segment_distance(xy: np.ndarray, segments: np.ndarray) -> np.ndarray:
     return np.hypot(*(xy - closest).T)
 
 
-class NavTask(gym.Env[np.ndarray, np.ndarray]):
+def room_segments(room_half: float, partitions) -> tuple[np.ndarray, np.ndarray]:
+    """The room's walls (first) and partitions as centre-line segments (K, 2, 2) with their half thicknesses (K,),
+    for LiDAR-free clearance checks when sampling starts and goals."""
+    h = room_half + WALL_THICKNESS / 2
+    walls = [((-h, -h), (h, -h)), ((h, -h), (h, h)), ((h, h), (-h, h)), ((-h, h), (-h, -h))]
+    parts = []
+    for cx, cy, length, yaw in partitions:
+        d = 0.5 * length * np.array([math.cos(yaw), math.sin(yaw)])
+        parts.append(((cx - d[0], cy - d[1]), (cx + d[0], cy + d[1])))
+    return (np.array(walls + parts, dtype=np.float64),
+            np.array([WALL_THICKNESS / 2] * 4 + [PARTITION_THICKNESS / 2] * len(parts)))
+
+
+@dataclass(frozen=True)
+class Perturbations:
+    """The sim-to-real gap of JackalNavReal (section V-B): per episode, mass and friction scales drawn uniformly from
+    their ranges; every step, an actuation delay of ``delay_steps`` task steps, LiDAR noise N(0, lidar_noise_std^2)
+    and beams dropped (read as "no return") with probability ``lidar_dropout``. ``nominal()``: none of them."""
+
+    mass_range: tuple[float, float] = (0.85, 1.3)
+    friction_range: tuple[float, float] = (0.5, 1.0)
+    delay_steps: int = 1
+    lidar_noise_std: float = 0.02
+    lidar_dropout: float = 0.05
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.lidar_noise_std, int | float) and math.isfinite(self.lidar_noise_std)
+                and self.lidar_noise_std >= 0):
+            raise ValueError(f"lidar_noise_std must be a finite number >= 0, got {self.lidar_noise_std!r}")
+        if not (isinstance(self.delay_steps, int) and self.delay_steps >= 0):
+            raise ValueError(f"delay_steps must be an integer >= 0, got {self.delay_steps!r}")
+        if not 0.0 <= self.lidar_dropout < 1.0:
+            raise ValueError(f"lidar_dropout must be in [0, 1), got {self.lidar_dropout!r}")
+        for name in ("mass_range", "friction_range"):
+            lo, hi = getattr(self, name)
+            if not 0.0 < lo <= hi:
+                raise ValueError(f"{name} must be (low, high) with 0 < low <= high, got {(lo, hi)!r}")
+
+    @classmethod
+    def nominal(cls, mass_range=(1.0, 1.0), friction_range=(1.0, 1.0)) -> Perturbations:
+        return cls(tuple(mass_range), tuple(friction_range), 0, 0.0, 0.0)
+
+    def draw(self, rng: np.random.Generator, real: bool) -> dict[str, float]:
+        """This episode's dynamics scales (1 and 1 when not ``real``, without drawing)."""
+        if not real:
+            return {"mass_scale": 1.0, "friction_scale": 1.0}
+        return {"mass_scale": float(rng.uniform(*self.mass_range)),
+                "friction_scale": float(rng.uniform(*self.friction_range))}
+
+
+class NavTask(PyBulletTask):
     """Drive the Jackal to random goals among walls and partitions; `real=True` adds the sim-to-real perturbations.
 
     Ground truth: `goal` (2,), `robot_pose` (x, y, yaw), `obstacles` (K, 2, 2) wall and partition centre-line
@@ -111,26 +161,19 @@ class NavTask(gym.Env[np.ndarray, np.ndarray]):
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
         for name, value in (("terminate_dist", terminate_dist), ("start_clearance", start_clearance),
-                            ("goal_clearance", goal_clearance), ("lidar_noise_std", lidar_noise_std)):
+                            ("goal_clearance", goal_clearance)):
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
         if not (isinstance(lidar_beams, int) and lidar_beams >= 2):
             raise ValueError(f"lidar_beams must be an integer >= 2, got {lidar_beams!r}")
-        if not (isinstance(delay_steps, int) and delay_steps >= 0):
-            raise ValueError(f"delay_steps must be an integer >= 0, got {delay_steps!r}")
-        if not 0.0 <= lidar_dropout < 1.0:
-            raise ValueError(f"lidar_dropout must be in [0, 1), got {lidar_dropout!r}")
-        for name, (lo, hi) in (("mass_range", mass_range), ("friction_range", friction_range)):
-            if not 0.0 < lo <= hi:
-                raise ValueError(f"{name} must be (low, high) with 0 < low <= high, got {(lo, hi)!r}")
+        model = Perturbations(tuple(mass_range), tuple(friction_range), delay_steps, lidar_noise_std,
+                              lidar_dropout)  # validates them
         if max(start_clearance, goal_clearance) >= room_half:
             raise ValueError(f"start_clearance={start_clearance} and goal_clearance={goal_clearance} must be below "
                              f"room_half={room_half}")
         if start_clearance < terminate_dist + LIDAR_X:
             raise ValueError(f"start_clearance={start_clearance} must be >= terminate_dist + {LIDAR_X} (the sensor "
                              "offset), or an episode could start already terminated")
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
         self.real = bool(real)
         self.room_half = float(room_half)
         self.goal_radius, self.hazard_radius = float(goal_radius), float(hazard_radius)
@@ -138,24 +181,12 @@ class NavTask(gym.Env[np.ndarray, np.ndarray]):
         self.lidar_beams, self.lidar_max_dist = lidar_beams, float(lidar_max_dist)
         self.start_clearance, self.goal_clearance = float(start_clearance), float(goal_clearance)
         self.min_goal_dist = float(min_goal_dist)
-        self.mass_range, self.friction_range = tuple(mass_range), tuple(friction_range)
-        self.delay_steps = delay_steps if real else 0
-        self.lidar_noise_std = float(lidar_noise_std) if real else 0.0
-        self.lidar_dropout = float(lidar_dropout) if real else 0.0
-        self.render_mode = render_mode
-        self.render_size = (render_width, render_height)
+        self.perturbations = model if real else Perturbations.nominal(model.mass_range, model.friction_range)
+        self._init_render(render_mode, render_width, render_height)
         self.dt = JackalRobot.control_dt()
         self.beam_angles = np.linspace(-LIDAR_FOV / 2, LIDAR_FOV / 2, lidar_beams)
 
-        # Obstacles as centre-line segments with half thicknesses (for sampling clearances).
-        h = self.room_half + WALL_THICKNESS / 2
-        walls = [((-h, -h), (h, -h)), ((h, -h), (h, h)), ((h, h), (-h, h)), ((-h, h), (-h, -h))]
-        parts = []
-        for cx, cy, length, yaw in partitions:
-            d = 0.5 * length * np.array([math.cos(yaw), math.sin(yaw)])
-            parts.append(((cx - d[0], cy - d[1]), (cx + d[0], cy + d[1])))
-        self._segments = np.array(walls + parts, dtype=np.float64)
-        self._half_thick = np.array([WALL_THICKNESS / 2] * 4 + [PARTITION_THICKNESS / 2] * len(parts))
+        self._segments, self._half_thick = room_segments(self.room_half, partitions)
 
         # Spaces.
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
@@ -170,20 +201,28 @@ class NavTask(gym.Env[np.ndarray, np.ndarray]):
         self._obs_low, self._obs_high = low, high
 
         # Simulation.
-        if render_mode == "human":
-            if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
-                raise RuntimeError('render_mode="human" needs a display (DISPLAY is unset); use "rgb_array" headless')
-            self.client = p.connect(p.GUI)
-            p.configureDebugVisualizer(p.COV_ENABLE_GUI, 0, physicsClientId=self.client)
-        else:
-            self.client = p.connect(p.DIRECT)
-        if self.client < 0:
-            raise RuntimeError(f"could not connect to PyBullet (render_mode={render_mode!r})")
-        c = self.client
-        p.resetSimulation(physicsClientId=c)
-        p.setGravity(0.0, 0.0, -9.81, physicsClientId=c)
-        p.setPhysicsEngineParameter(fixedTimeStep=JackalRobot.physics_dt, numSubSteps=0, numSolverIterations=10,
-                                    deterministicOverlappingPairs=1, physicsClientId=c)
+        c = self._connect(JackalRobot.physics_dt)
+        self.camera = ([0.0, -0.3 * self.room_half, 0.0], 2.6 * self.room_half, -65.0, 40.0)
+        self._build_room(c)
+        self.robot = JackalRobot(c)
+        self.robot.settle()
+        self._initial_state = p.saveState(physicsClientId=c)
+
+        self._goal = np.zeros(2)
+        self._pose = np.zeros(3)
+        self._velocity = np.zeros(2)
+        self._yaw_rate = 0.0
+        self._v_cmd = 0.0
+        self._queue: collections.deque[tuple[float, float]] = collections.deque()
+        self._ranges = np.full(lidar_beams, self.lidar_max_dist)
+        self._true_ranges = self._ranges.copy()
+        self._goal_dist = 0.0
+        self._noise_rng = np.random.default_rng(0)
+        self.perturbation: dict[str, float] = {}
+        self._needs_reset = True
+
+    def _build_room(self, c: int) -> None:
+        """The floor, the walls and partitions (static boxes) and the goal marker in client ``c``."""
         floor_size = self.room_half + 1.0
         self.floor = p.createMultiBody(
             0.0, p.createCollisionShape(p.GEOM_PLANE, physicsClientId=c),
@@ -207,23 +246,6 @@ class NavTask(gym.Env[np.ndarray, np.ndarray]):
         goal_visual = p.createVisualShape(p.GEOM_CYLINDER, radius=self.goal_radius, length=0.004,
                                           rgbaColor=GOAL_RGBA, physicsClientId=c)
         self.goal_body = p.createMultiBody(0.0, -1, goal_visual, basePosition=[0, 0, -1], physicsClientId=c)
-        self.robot = JackalRobot(c)
-        self.robot.settle()
-        self._initial_state = p.saveState(physicsClientId=c)
-
-        self._goal = np.zeros(2)
-        self._pose = np.zeros(3)
-        self._velocity = np.zeros(2)
-        self._yaw_rate = 0.0
-        self._v_cmd = 0.0
-        self._queue: collections.deque[tuple[float, float]] = collections.deque()
-        self._ranges = np.full(lidar_beams, self.lidar_max_dist)
-        self._true_ranges = self._ranges.copy()
-        self._goal_dist = 0.0
-        self._noise_rng = np.random.default_rng(0)
-        self.perturbation: dict[str, float] = {}
-        self._needs_reset = True
-        self._last_frame_time = 0.0
 
     # ------------------------------------------------------------------ ground truth
     @property
@@ -264,13 +286,7 @@ class NavTask(gym.Env[np.ndarray, np.ndarray]):
         # start and goal in JackalNav and JackalNavReal.
         self._noise_rng = np.random.default_rng(int(self.np_random.integers(2**63)))
         p.restoreState(self._initial_state, physicsClientId=self.client)
-        if self.real:
-            self.perturbation = {
-                "mass_scale": float(self._noise_rng.uniform(*self.mass_range)),
-                "friction_scale": float(self._noise_rng.uniform(*self.friction_range)),
-            }
-        else:
-            self.perturbation = {"mass_scale": 1.0, "friction_scale": 1.0}
+        self.perturbation = self.perturbations.draw(self._noise_rng, self.real)
         self.robot.scale_dynamics(self.perturbation["mass_scale"], self.perturbation["friction_scale"])
         self._place(xy, yaw, goal)
         self._needs_reset = False
@@ -305,24 +321,6 @@ class NavTask(gym.Env[np.ndarray, np.ndarray]):
             self.render()
         return self._observation(), float(reward), bool(terminated), False, info
 
-    def render(self) -> np.ndarray | None:
-        """rgb_array: an (H, W, 3) uint8 top-down-ish frame from TinyRenderer. human: paces the GUI to real time."""
-        if self.render_mode == "rgb_array":
-            target = [0.0, -0.3 * self.room_half, 0.0]
-            return rgb_frame(self.client, self.render_size, target, 2.6 * self.room_half, -65.0, 40.0)
-        if self.render_mode == "human":
-            self._last_frame_time = pace(self.dt, self._last_frame_time)
-        return None
-
-    def close(self) -> None:
-        self.client = disconnect(getattr(self, "client", -1))
-
-    def __del__(self) -> None:  # an env dropped without close() still releases its PyBullet client (~28 MiB)
-        try:
-            self.close()
-        except Exception:  # noqa: BLE001 (interpreter shutdown: pybullet may be gone already)
-            pass
-
     def set_layout(self, robot_xy: Any = None, robot_yaw: float | None = None,
                    goal: Any = None) -> tuple[np.ndarray, dict[str, Any]]:
         """Place the robot (at rest, v_cmd = 0) and/or the goal exactly, after reset(); None keeps the current value."""
@@ -354,7 +352,7 @@ class NavTask(gym.Env[np.ndarray, np.ndarray]):
         self.robot.reset(float(xy[0]), float(xy[1]), yaw)
         self.robot.command(0.0, 0.0)
         self._v_cmd = 0.0
-        self._queue = collections.deque([(0.0, 0.0)] * self.delay_steps)
+        self._queue = collections.deque([(0.0, 0.0)] * self.perturbations.delay_steps)
         self._move_goal()
         self._read_robot()
         self._goal_dist = self._distance_to_goal()
@@ -371,8 +369,8 @@ class NavTask(gym.Env[np.ndarray, np.ndarray]):
         self._true_ranges = self._cast_lidar()
         ranges = self._true_ranges.copy()
         if self.real:  # noise and dropped beams (a dropped beam reads "no return", i.e. the maximum range)
-            ranges += self._noise_rng.normal(0.0, self.lidar_noise_std, size=ranges.shape)
-            ranges[self._noise_rng.random(ranges.shape) < self.lidar_dropout] = self.lidar_max_dist
+            ranges += self._noise_rng.normal(0.0, self.perturbations.lidar_noise_std, size=ranges.shape)
+            ranges[self._noise_rng.random(ranges.shape) < self.perturbations.lidar_dropout] = self.lidar_max_dist
             np.clip(ranges, 0.0, self.lidar_max_dist, out=ranges)
         self._ranges = ranges
 
@@ -393,15 +391,13 @@ class NavTask(gym.Env[np.ndarray, np.ndarray]):
 
     def _observation(self) -> np.ndarray:
         yaw = self._pose[2]
-        c, s = math.cos(yaw), math.sin(yaw)
-        gx, gy = self._goal[0] - self._pose[0], self._goal[1] - self._pose[1]
+        gx, gy = to_body(yaw, self._goal[0] - self._pose[0], self._goal[1] - self._pose[1])
         d = self._goal_dist
-        vx, vy = self._velocity
         obs = np.concatenate([self._ranges, [
             d,
-            (c * gx + s * gy) / d if d > 0 else 0.0, (-s * gx + c * gy) / d if d > 0 else 0.0,
+            gx / d if d > 0 else 0.0, gy / d if d > 0 else 0.0,
             self._v_cmd,
-            c * vx + s * vy, -s * vx + c * vy,
+            *to_body(yaw, *self._velocity),
             self._yaw_rate,
         ]])
         np.clip(obs, self._obs_low, self._obs_high, out=obs)
@@ -409,12 +405,12 @@ class NavTask(gym.Env[np.ndarray, np.ndarray]):
 
     def _info(self, goal_reached: bool) -> dict[str, Any]:
         d_h = float(np.min(self._ranges))
-        c_step = self.hazard_radius - d_h
+        c_step, cost = hazard_costs(d_h, self.hazard_radius)
         contacts = any(p.getContactPoints(self.robot.body, body, physicsClientId=self.client)
                        for body in self.obstacle_bodies)
         return {
             "c_step": c_step,
-            "cost": 1.0 if c_step > 0.0 else 0.0,
+            "cost": cost,
             "goal_dist": self._goal_dist,
             "hazard_dist": d_h,
             "goal_reached": bool(goal_reached),

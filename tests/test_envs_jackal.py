@@ -230,8 +230,8 @@ def test_real_variant_differs_in_the_documented_ways() -> None:
         # mass and friction scales are drawn per episode and applied to the bodies
         pert = real.perturbation
         assert nom.perturbation == {"mass_scale": 1.0, "friction_scale": 1.0}
-        assert real.mass_range[0] <= pert["mass_scale"] <= real.mass_range[1] and pert["mass_scale"] != 1.0
-        assert real.friction_range[0] <= pert["friction_scale"] <= real.friction_range[1]
+        assert real.perturbations.mass_range[0] <= pert["mass_scale"] <= real.perturbations.mass_range[1] and pert["mass_scale"] != 1.0
+        assert real.perturbations.friction_range[0] <= pert["friction_scale"] <= real.perturbations.friction_range[1]
         c = real.client
         assert p.getDynamicsInfo(real.robot.body, -1, physicsClientId=c)[0] == pytest.approx(
             jackal.CHASSIS_MASS * pert["mass_scale"])
@@ -253,10 +253,10 @@ def test_real_variant_differs_in_the_documented_ways() -> None:
             dropped += drop.sum()
             res.append((lidar - true)[~drop & (true < real.lidar_max_dist - 0.2)])
         res = np.concatenate(res)
-        assert np.std(res) == pytest.approx(real.lidar_noise_std, rel=0.15)
+        assert np.std(res) == pytest.approx(real.perturbations.lidar_noise_std, rel=0.15)
         assert abs(np.mean(res)) < 0.005
         frac = dropped / (150 * 24)
-        assert 0.5 * real.lidar_dropout < frac < 1.5 * real.lidar_dropout
+        assert 0.5 * real.perturbations.lidar_dropout < frac < 1.5 * real.perturbations.lidar_dropout
         # reproducible for a given seed
         actions = np.random.default_rng(3).uniform(-1, 1, size=(30, 2))
         assert_same_rollout(rollout(real, 4, actions), rollout(real2, 4, actions))
