@@ -41,3 +41,17 @@ def test_import_envs_bullet_loads_neither_torch_nor_sgpo_diff():
     code = "import sys, envs_bullet; print('torch' in sys.modules, any(m.startswith('sgpo_diff') for m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
     assert out == "False False", out
+
+
+def test_the_readme_layout_names_every_module():
+    """The module map in the README matches the tree: every module of sgpo_diff/ and envs_bullet/ is named."""
+    layout = (ROOT / "README.md").read_text().split("## Layout", 1)[1]
+    missing = []
+    for pkg in ("sgpo_diff", "envs_bullet"):
+        for path in sorted((ROOT / pkg).rglob("*.py")):
+            if path.name in ("__init__.py", "__main__.py") and path.parent.name in (pkg, "robots", "doggo"):
+                continue
+            name = path.name if path.name not in ("__init__.py", "__main__.py") else path.parent.name + "/"
+            if name not in layout:
+                missing.append(str(path.relative_to(ROOT)))
+    assert not missing, missing

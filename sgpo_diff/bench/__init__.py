@@ -166,9 +166,9 @@ def bench_envs(quick: bool = False) -> str:
 
 
 def bench_train(quick: bool = False) -> str:
-    from sgpo_diff import bench_train
+    from sgpo_diff.bench import train
 
-    return bench_train.run(quick=quick)
+    return train.run(quick=quick)
 
 
 BENCHES = {"safeguard": bench_safeguard, "envs": bench_envs, "train": bench_train}
@@ -184,6 +184,3 @@ def main(argv: list[str] | None = None) -> None:
         print(BENCHES[name](quick=args.quick))
         print()
 
-
-if __name__ == "__main__":
-    main()
