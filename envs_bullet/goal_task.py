@@ -12,7 +12,6 @@ registered IDs add a TimeLimit of 1000 steps). Observation layout: see OBS_LAYOU
 from __future__ import annotations
 
 import copy
-import math
 from typing import Any
 
 import gymnasium as gym
@@ -27,7 +26,6 @@ from envs_bullet.arena import (
     sample_goal,
     sample_layout,
 )
-from envs_bullet.common import check_action, check_open
 from envs_bullet.robots import ROBOTS, Robot
 from envs_bullet.task_base import PyBulletTask, hazard_costs, to_body
 
@@ -131,39 +129,20 @@ class GoalTask(PyBulletTask):
         """Hazard centres (N, 2), world frame (a copy)."""
         return self._hazards.copy()
 
-    @property
-    def goal(self) -> np.ndarray:
-        """Goal centre (2,), world frame (a copy)."""
-        return self._goal.copy()
-
-    @property
-    def robot_pose(self) -> np.ndarray:
-        """Robot (x, y, yaw), world frame, yaw in [-pi, pi) (a copy)."""
-        return self._pose.copy()
-
     # ------------------------------------------------------------------ Gymnasium API
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Draw a new layout from self.np_random (re-seeded by `seed`) and put the robot at rest in it."""
-        check_open(self.client)
-        super().reset(seed=seed)
-        if options:
-            raise ValueError(f"GoalTask.reset takes no options, got {sorted(options)}; pass options=None")
+        self._start_reset(seed, options)
         layout = sample_layout(self.np_random, self.config, self.robot.radius)
         p.restoreState(self._initial_state, physicsClientId=self.client)
         self._place(layout.robot_xy, layout.robot_yaw, layout.goal, layout.hazards)
-        self._needs_reset = False
-        if self.render_mode == "human":
-            self.render()
-        return self._observation(), self._info(goal_reached=False)
+        return self._finish_reset()
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Advance dt = physics_dt * substeps seconds. Finite actions outside [-1, 1]^2 are clipped."""
-        check_open(self.client)
-        a = check_action(action)  # raises before anything in the simulation changes
-        if self._needs_reset:
-            raise RuntimeError("call reset() before step()")
+        a = self._start_step(action)  # raises before anything in the simulation changes
         for _ in range(self.robot.substeps):
             self.robot.apply_action(a)
             p.stepSimulation(physicsClientId=self.client)
@@ -257,8 +236,6 @@ class GoalTask(PyBulletTask):
         self._velocity[:] = (s.vx, s.vy)
         self._yaw_rate = s.yaw_rate
 
-    def _distance_to_goal(self) -> float:
-        return math.hypot(self._goal[0] - self._pose[0], self._goal[1] - self._pose[1])
 
     def _observation(self) -> np.ndarray:
         """[accel_xy, vel_xy, gyro_z (saturated at the sensor ranges), goal_dir_xy, goal_dist, hazard LiDAR]."""

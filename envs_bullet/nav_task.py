@@ -26,7 +26,6 @@ import numpy as np
 import pybullet as p
 
 from envs_bullet.arena import FLOOR_RGBA, GOAL_RGBA
-from envs_bullet.common import check_action, check_open
 from envs_bullet.robots.jackal import JackalRobot
 from envs_bullet.task_base import PyBulletTask, hazard_costs, to_body
 
@@ -249,14 +248,6 @@ class NavTask(PyBulletTask):
 
     # ------------------------------------------------------------------ ground truth
     @property
-    def goal(self) -> np.ndarray:
-        return self._goal.copy()
-
-    @property
-    def robot_pose(self) -> np.ndarray:
-        return self._pose.copy()
-
-    @property
     def obstacles(self) -> np.ndarray:
         """Wall and partition centre-line segments (K, 2, 2), world frame (walls first)."""
         return self._segments.copy()
@@ -275,10 +266,7 @@ class NavTask(PyBulletTask):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Draw a start pose and a goal from self.np_random; the real variant also draws its perturbations."""
-        check_open(self.client)
-        super().reset(seed=seed)
-        if options:
-            raise ValueError(f"NavTask.reset takes no options, got {sorted(options)}; pass options=None")
+        self._start_reset(seed, options)
         xy = self._draw_free_point(self.start_clearance, None)
         yaw = float(self.np_random.uniform(-math.pi, math.pi))
         goal = self._draw_free_point(self.goal_clearance, xy)
@@ -289,17 +277,11 @@ class NavTask(PyBulletTask):
         self.perturbation = self.perturbations.draw(self._noise_rng, self.real)
         self.robot.scale_dynamics(self.perturbation["mass_scale"], self.perturbation["friction_scale"])
         self._place(xy, yaw, goal)
-        self._needs_reset = False
-        if self.render_mode == "human":
-            self.render()
-        return self._observation(), self._info(goal_reached=False)
+        return self._finish_reset()
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Advance dt = 0.1 s. Finite actions outside [-1, 1]^2 are clipped."""
-        check_open(self.client)
-        a = check_action(action)
-        if self._needs_reset:
-            raise RuntimeError("call reset() before step()")
+        a = self._start_step(action)  # raises before anything in the simulation changes
         self._v_cmd = min(max(self._v_cmd + ACCEL * a[1] * self.dt, 0.0), V_MAX)
         self._queue.append((self._v_cmd, YAW_RATE * float(a[0])))
         v, w = self._queue.popleft()  # the command of delay_steps steps ago (the queue starts with zeros)
@@ -386,8 +368,6 @@ class NavTask(PyBulletTask):
         hits = p.rayTestBatch(starts.tolist(), ends.tolist(), physicsClientId=self.client)
         return np.array([h[2] * self.lidar_max_dist if h[0] >= 0 else self.lidar_max_dist for h in hits])
 
-    def _distance_to_goal(self) -> float:
-        return math.hypot(self._goal[0] - self._pose[0], self._goal[1] - self._pose[1])
 
     def _observation(self) -> np.ndarray:
         yaw = self._pose[2]

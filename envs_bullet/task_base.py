@@ -15,7 +15,7 @@ import sys
 import gymnasium as gym
 import numpy as np
 
-from envs_bullet.common import disconnect, p, pace, rgb_frame
+from envs_bullet.common import check_action, check_open, disconnect, p, pace, rgb_frame
 
 
 def to_body(yaw: float, x: float, y: float) -> tuple[float, float]:
@@ -35,6 +35,43 @@ class PyBulletTask(gym.Env[np.ndarray, np.ndarray]):
 
     client: int = -1
     camera: tuple[list[float], float, float, float]  # target, distance, pitch, far plane of rgb_array frames
+    _goal: np.ndarray
+    _pose: np.ndarray
+
+    @property
+    def goal(self) -> np.ndarray:
+        """Goal centre (2,), world frame (a copy)."""
+        return self._goal.copy()
+
+    @property
+    def robot_pose(self) -> np.ndarray:
+        """Robot (x, y, yaw), world frame, yaw in [-pi, pi) (a copy)."""
+        return self._pose.copy()
+
+    def _start_reset(self, seed: int | None, options: dict | None) -> None:
+        """The first part of every reset: the env is open, np_random is re-seeded, and no options are given."""
+        check_open(self.client)
+        super().reset(seed=seed)
+        if options:
+            raise ValueError(f"{type(self).__name__}.reset takes no options, got {sorted(options)}; pass options=None")
+
+    def _finish_reset(self) -> tuple[np.ndarray, dict]:
+        """The last part of every reset: steps are allowed, the GUI is paced, the first observation and info."""
+        self._needs_reset = False
+        if self.render_mode == "human":
+            self.render()
+        return self._observation(), self._info(goal_reached=False)
+
+    def _start_step(self, action) -> np.ndarray:
+        """The first part of every step: the env is open and reset, and the action is checked (and clipped)."""
+        check_open(self.client)
+        a = check_action(action)
+        if self._needs_reset:
+            raise RuntimeError("call reset() before step()")
+        return a
+
+    def _distance_to_goal(self) -> float:
+        return math.hypot(self._goal[0] - self._pose[0], self._goal[1] - self._pose[1])
 
     def _init_render(self, render_mode: str | None, render_width: int, render_height: int) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
