@@ -204,13 +204,16 @@ def log_path(spec: RunSpec) -> Path:
     return d.parents[2] / "logs" / f"{d.parents[1].name}_{d.parent.name}_{d.name}.log"
 
 
+try:  # resolved once here: the child between fork and exec (preexec_fn) only calls it
+    _PRCTL = ctypes.CDLL(None, use_errno=True).prctl if sys.platform.startswith("linux") else None
+except (OSError, AttributeError):
+    _PRCTL = None
+
+
 def _die_with_parent() -> None:
     """In the child before exec (Linux): SIGTERM when the thread that started it dies, so a killed sweep leaves
     no training behind (the training's checkpoint and lock make that safe at any moment)."""
-    try:
-        ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
+    _PRCTL(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
 
 
 def _run_logged(spec: RunSpec, cmd: list[str], nice: int) -> None:
@@ -221,7 +224,7 @@ def _run_logged(spec: RunSpec, cmd: list[str], nice: int) -> None:
     with log_file.open("a") as log:
         log.write(f"\n$ {shlex.join(cmd)}\n")
         log.flush()
-        preexec = _die_with_parent if sys.platform.startswith("linux") else None
+        preexec = _die_with_parent if _PRCTL is not None else None
         rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, preexec_fn=preexec).returncode
     if rc != 0:
         raise RuntimeError(f"{shlex.join(cmd)} exited with {rc}; see {shlex.quote(str(log_file))}")
