@@ -24,8 +24,9 @@ import torch
 import envs_bullet  # noqa: F401
 from sgpo_diff import checkpoint as ckptmod
 from sgpo_diff import config as cfgmod
-from sgpo_diff import evaluate, sweep
+from sgpo_diff import evaluate
 from sgpo_diff import train as trainmod
+from sgpo_diff.experiments import sweep
 from sgpo_diff.rundir import RunDirBusy, RunDirLock, holder
 
 TINY = dict(env="envs_bullet/PointGoal-v0", env_kwargs={"max_episode_steps": 100}, num_envs=2, steps_per_epoch=200,
@@ -94,7 +95,7 @@ def _sweep_args(out: Path, total: int) -> list[str]:
 def test_killing_the_sweep_kills_its_trainings(tmp_path):
     out = tmp_path / "sw"
     run = out / "PointGoal" / "ppo" / "s0"
-    proc = subprocess.Popen([sys.executable, "-m", "sgpo_diff.sweep", *_sweep_args(out, 10_000_000)],
+    proc = subprocess.Popen([sys.executable, "-m", "sgpo_diff.experiments.sweep", *_sweep_args(out, 10_000_000)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         t0 = time.time()

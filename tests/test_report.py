@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from sgpo_diff import report
+from sgpo_diff.experiments import report
 from sgpo_diff.train import COLUMNS
 
 ENV = "envs_bullet/PointGoal-v0"  # max_episode_steps 100 below: CV limit 0.025 * 100 = 2.5

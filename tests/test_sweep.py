@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from sgpo_diff import sweep
+from sgpo_diff.experiments import sweep
 
 TINY = ["--set", "steps_per_epoch=200", "--set", "num_envs=2", "--set", "tensorboard=false",
         "--set", "env_kwargs={max_episode_steps: 50}", "--seeds", "1"]

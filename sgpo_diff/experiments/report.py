@@ -1,4 +1,4 @@
-"""``python -m sgpo_diff.report RUNS_DIR --out DIR``: Figure-5-style plots and Markdown result tables.
+"""``python -m sgpo_diff.experiments.report RUNS_DIR --out DIR``: Figure-5-style plots and Markdown result tables.
 
 Reads every run directory under RUNS_DIR (a directory with ``config.yaml`` and ``progress.csv``, as written by
 ``sgpo_diff.train`` or ``sgpo_diff.sweep``) and groups the runs by env and curve label (the sweep's label from
@@ -109,7 +109,7 @@ def config_differences(cfg: dict) -> dict:
 
 
 def _variant_keys(label: str) -> set[str]:
-    from sgpo_diff.sweep import PRESETS
+    from sgpo_diff.experiments.sweep import PRESETS
 
     return {k for p in PRESETS.values() for v in p["variants"] if v.label == label for k in v.sets}
 
@@ -573,7 +573,7 @@ def report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3,
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m sgpo_diff.report", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m sgpo_diff.experiments.report", description=__doc__.split("\n\n")[0])
     p.add_argument("runs_dir", metavar="RUNS_DIR")
     p.add_argument("--out", required=True, metavar="DIR", help="where the PNGs and results.md go")
     p.add_argument("--final-epochs", type=int, default=3, help="epochs averaged for the final return/score")

@@ -1,8 +1,8 @@
-"""``python -m sgpo_diff.sweep``: many ``sgpo_diff.train`` runs (algorithms x envs x seeds), locally or on Ray.
+"""``python -m sgpo_diff.experiments.sweep``: many ``sgpo_diff.train`` runs (algorithms x envs x seeds), locally or on Ray.
 
 Every run is one ``python -m sgpo_diff.train`` process in ``OUT/<Env>/<label>/s<seed>`` (the run's spec in its
 ``sweep.json``, the process output in ``OUT/logs/<Env>_<label>_s<seed>.log``), so both backends write the same directories and the report
-(``python -m sgpo_diff.report OUT``) reads either. The sweep is resumable: a run whose progress.csv reaches its
+(``python -m sgpo_diff.experiments.report OUT``) reads either. The sweep is resumable: a run whose progress.csv reaches its
 last epoch is skipped, one with a checkpoint is continued with ``train --resume`` (exact, see docs/training.md), and one
 without a checkpoint is started again from scratch.
 
@@ -300,7 +300,7 @@ def append_eval(run_dir: Path, row: dict) -> None:
 
 
 def _evaluate_real_subprocess(spec: RunSpec, nice: int) -> None:
-    cmd = [sys.executable, "-m", "sgpo_diff.sweep", "--evaluate-real", spec.run_dir, "--real-env",
+    cmd = [sys.executable, "-m", "sgpo_diff.experiments.sweep", "--evaluate-real", spec.run_dir, "--real-env",
            spec.real_eval_env, "--real-eval-episodes", str(spec.real_eval_episodes)]
     _run_logged(spec, cmd, nice)
 
@@ -363,7 +363,7 @@ def _report_one(spec: RunSpec, fut, echo, get=None) -> dict:
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m sgpo_diff.sweep", description=__doc__.split("\n\n")[0],
+    p = argparse.ArgumentParser(prog="python -m sgpo_diff.experiments.sweep", description=__doc__.split("\n\n")[0],
                                 epilog="Presets: " + "; ".join(
                                     f"{k}: {', '.join(v.label for v in d['variants'])} on {', '.join(d['envs'])}, "
                                     f"{d['seeds']} seeds, {d['total_steps']} steps" for k, d in PRESETS.items()))
@@ -382,7 +382,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--real-eval-episodes", type=int, default=10)
     p.add_argument("--dry-run", action="store_true", help="list the runs and their status, run nothing")
     p.add_argument("--report", metavar="DIR", help="afterwards (also after a failure, a Ctrl-C or --dry-run), write "
-                   "python -m sgpo_diff.report OUT --figure5 into DIR: the panels so far and what is still missing")
+                   "python -m sgpo_diff.experiments.report OUT --figure5 into DIR: the panels so far and what is still missing")
     p.add_argument("--evaluate-real", metavar="RUN_DIR", help=argparse.SUPPRESS)  # used by the sweep itself
     p.add_argument("--real-env", default="envs_bullet/JackalNavReal-v0", help=argparse.SUPPRESS)
     return p.parse_args(argv)
@@ -472,7 +472,7 @@ def main(argv: list[str] | None = None) -> int:
     failed = [r for r in results if r["was"] == "failed"]
     out = shlex.quote(a.out)
     print(f"sweep finished in {time.perf_counter() - t0:.0f} s: {len(results) - len(failed)} ok, {len(failed)} "
-          f"failed; report: python -m sgpo_diff.report {out} --out {shlex.quote(a.out + '/report')}")
+          f"failed; report: python -m sgpo_diff.experiments.report {out} --out {shlex.quote(a.out + '/report')}")
     _write_report(a)
     return 1 if failed else 0
 
@@ -481,7 +481,7 @@ def _write_report(a: argparse.Namespace) -> None:
     """--report DIR: the Figure 5 report of everything under --out so far (nothing if no run has a row yet)."""
     if not a.report:
         return
-    from sgpo_diff.report import figure5_report
+    from sgpo_diff.experiments.report import figure5_report
 
     try:
         written = figure5_report(a.out, a.report)
