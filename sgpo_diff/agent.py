@@ -14,6 +14,7 @@ box for the other algorithms. One observation (obs_dim,) gives one action (m,); 
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -87,12 +88,11 @@ def _checkpoint_path(run_dir: Path, checkpoint: str | int | Path) -> Path:
     return run_dir / "checkpoints" / f"{name}.pt"
 
 
-def load_agent(run_dir: str | Path, checkpoint: str | int | Path = "last",
-               warn=lambda msg: print(msg)) -> TrainedAgent:
+def load_agent(run_dir: str | Path, checkpoint: str | int | Path = "last", warn=None) -> TrainedAgent:
     """The run in ``run_dir`` (a directory written by ``sgpo_diff.train``) as a :class:`TrainedAgent`.
 
     ``checkpoint``: ``"last"`` (default; falls back to the newest intact ``epoch_NNNN.pt`` if ``last.pt`` is
-    damaged, saying so through ``warn``), an epoch number, an ``"epoch_NNNN"`` name or a path. The checkpoint is
+    damaged, saying so through ``warn``, default: a line on stderr), an epoch number, an ``"epoch_NNNN"`` name or a path. The checkpoint is
     read the safe way (tensors and plain values only; sgpo_diff.checkpoint). ConfigError if the directory or the
     checkpoint cannot be used."""
     import gymnasium as gym
@@ -100,6 +100,7 @@ def load_agent(run_dir: str | Path, checkpoint: str | int | Path = "last",
     import envs_bullet  # noqa: F401
     from sgpo_diff.algos import ALGOS
 
+    warn = warn or (lambda msg: print(msg, file=sys.stderr))
     run_dir = Path(run_dir)
     if not (run_dir / "config.yaml").is_file():
         raise ConfigError(f"{run_dir} has no config.yaml; give a run directory written by python -m sgpo_diff.train")
