@@ -2,7 +2,7 @@
 
 Every run is one ``python -m sgpo_diff.train`` process in ``OUT/<Env>/<label>/s<seed>`` (the run's spec in its
 ``sweep.json``, the process output in ``OUT/logs/<Env>_<label>_s<seed>.log``), so both backends write the same directories and the report
-(``python -m sgpo_diff.experiments.report OUT``) reads either. The sweep is resumable: a run whose progress.csv reaches its
+(``python -m sgpo_diff.experiments.report OUT``) reads either. The sweep is resumable: a run whose checkpoint holds its
 last epoch is skipped, one with a checkpoint is continued with ``train --resume`` (exact, see docs/training.md), and one
 without a checkpoint is started again from scratch.
 
@@ -126,8 +126,7 @@ def checkpoint_steps(spec: RunSpec) -> int:
 
 def target_steps(spec: RunSpec) -> int:
     """total_steps rounded up to whole epochs, as train does."""
-    cfg = cfgmod.resolve(spec.algo, spec.env, None, {"total_steps": spec.total_steps, "seed": spec.seed},
-                         dict(spec.sets))
+    cfg = _spec_config(spec)
     return cfg.epochs * cfg.steps_per_epoch
 
 
@@ -135,13 +134,9 @@ def run_status(spec: RunSpec) -> str:
     """``done`` (the checkpoint holds the last epoch and every real-env evaluation is logged), ``partial`` (a
     checkpoint to resume from) or ``new``. Done is read from the checkpoint, not progress.csv: a kill between an
     epoch's progress row and its checkpoint leaves a run that still needs that epoch."""
-    d = Path(spec.run_dir)
-    last = d / "checkpoints" / "last.pt"
-    if not last.exists():
+    if not (Path(spec.run_dir) / "checkpoints" / "last.pt").exists():
         return "new"
-    cfg = _spec_config(spec)
-    epoch = ckptmod.checkpoint_epoch(last)
-    if epoch is not None and epoch * cfg.steps_per_epoch >= target_steps(spec) and not _missing_evals(spec):
+    if checkpoint_steps(spec) >= target_steps(spec) and not _missing_evals(spec):
         return "done"
     return "partial"
 
@@ -269,9 +264,10 @@ def run_one(spec: RunSpec, nice: int = 0) -> dict:
         if done < stop:
             _train(spec, stop, resume, nice)
             resume = True
-            if checkpoint_steps(spec) < stop:  # train exits 0 after a Ctrl-C with a checkpoint: stop here too
-                raise RuntimeError(f"interrupted at {checkpoint_steps(spec)} of {stop} steps; rerun to resume")
-        if spec.real_eval_env and checkpoint_steps(spec) >= stop and stop in _missing_evals(spec):
+            done = checkpoint_steps(spec)
+            if done < stop:  # train exits 0 after a Ctrl-C with a checkpoint: stop here too
+                raise RuntimeError(f"interrupted at {done} of {stop} steps; rerun to resume")
+        if spec.real_eval_env and done >= stop and stop in _missing_evals(spec):
             _evaluate_real_subprocess(spec, nice)
     return {"run_dir": spec.run_dir, "was": status, "s": time.perf_counter() - t0}
 
