@@ -25,6 +25,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from sgpo_diff.config import one_line
+
 FORMAT = 2  # the "format" entry of every checkpoint written by save()
 _ND = "__ndarray__"
 
@@ -93,9 +95,9 @@ def load(path: Path, mmap: bool = False) -> dict:
                     f"convert {_quote(path)}") from None
             raise CheckpointError(f"checkpoint {path} holds Python objects other than tensors and plain values"
                                   f"{what}; it is refused and nothing in it was run") from None
-        raise CheckpointError(f"checkpoint {path} is damaged ({_short(e)})") from None
+        raise CheckpointError(f"checkpoint {path} is damaged ({one_line(e, 160)})") from None
     except Exception as e:  # noqa: BLE001 (a damaged file raises anything from zip, struct, pickle or torch)
-        raise CheckpointError(f"checkpoint {path} is damaged ({type(e).__name__}: {_short(e)})") from None
+        raise CheckpointError(f"checkpoint {path} is damaged ({one_line(e, 160)})") from None
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise CheckpointError(f"checkpoint {path} is not an sgpo-diff checkpoint of format {FORMAT}")
     state = decode({k: v for k, v in state.items() if k != "format"})
@@ -149,10 +151,6 @@ def checkpoint_epoch(path: Path) -> int | None:
         return int(load(path, mmap=True)["counters"]["epoch"])
     except (CheckpointError, KeyError, TypeError, ValueError):
         return None
-
-
-def _short(e: BaseException) -> str:
-    return str(e).strip().splitlines()[0][:160] if str(e).strip() else type(e).__name__
 
 
 def _quote(path: Path) -> str:

@@ -25,6 +25,12 @@ CHOICES = {"algo": ALGO_NAMES, "vector": ("sync", "async"), "jc_estimator": ("ra
            "sg_executed": ("clip", "nearest_in_box"), "safeguard_method": ("exact", "cvxpylayers")}
 
 
+def one_line(e: BaseException, limit: int = 300) -> str:
+    """``Type: first line of the message``, at most ``limit`` characters: an exception inside a one-line error."""
+    text = str(e).strip().splitlines()
+    return f"{type(e).__name__}: {text[0] if text else ''}"[:limit]
+
+
 class ConfigError(ValueError):
     """A bad configuration: the message names the key and what to do."""
 

@@ -21,7 +21,7 @@ import torch
 
 from sgpo_diff import config as cfgmod
 from sgpo_diff.agent import load_agent
-from sgpo_diff.config import ConfigError
+from sgpo_diff.config import ConfigError, one_line
 from sgpo_diff.costs import score
 
 
@@ -88,7 +88,7 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
         env = gym.make(env_id or cfg.env, render_mode="rgb_array" if video else None, **cfg.env_kwargs)
     except Exception as err:  # noqa: BLE001 (a user's env: reported in one line)
         raise ConfigError(f"cannot make {env_id or cfg.env} with the run's env_kwargs {cfg.env_kwargs}: "
-                          f"{type(err).__name__}: {err}") from None
+                          f"{one_line(err)}") from None
     obs_dim, act_dim = agent.obs_dim, policy.log_std.numel()
     if env.observation_space.shape != (obs_dim,) or env.action_space.shape != (act_dim,):
         env.close()

@@ -28,7 +28,7 @@ from sgpo_diff import config as cfgmod
 from sgpo_diff.algos import ALGOS
 from sgpo_diff.algos.protocol import UpdateRule
 from sgpo_diff.buffer import RolloutBuffer, make_batch
-from sgpo_diff.config import ConfigError, TrainConfig
+from sgpo_diff.config import ConfigError, TrainConfig, one_line
 from sgpo_diff.costs import cost_limit, jc_episode_estimate, jc_rate_estimate
 from sgpo_diff.nn import GaussianPolicy, ObsNormalizer, ValueNet, fit_critic
 from sgpo_diff.rollout import Collector, make_vector_env
@@ -224,7 +224,7 @@ def check_env(cfg: TrainConfig) -> None:
     try:
         env = gym.make(cfg.env, **cfg.env_kwargs)
     except Exception as e:  # noqa: BLE001 (any failure of a user's env is reported, in one line)
-        raise ConfigError(f"{what}: the env cannot be made: {_one_line(e)}") from None
+        raise ConfigError(f"{what}: the env cannot be made: {one_line(e)}") from None
     try:
         obs_space, act_space = env.observation_space, env.action_space
         if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
@@ -241,14 +241,9 @@ def check_env(cfg: TrainConfig) -> None:
     except ConfigError:
         raise
     except Exception as e:  # noqa: BLE001
-        raise ConfigError(f"{what}: resetting or stepping the env failed: {_one_line(e)}") from None
+        raise ConfigError(f"{what}: resetting or stepping the env failed: {one_line(e)}") from None
     finally:
         env.close()
-
-
-def _one_line(e: BaseException) -> str:
-    text = str(e).strip().splitlines()
-    return f"{type(e).__name__}: {text[0] if text else ''}"[:300]
 
 
 def train(cfg: TrainConfig, run_dir: Path, resume: bool = False) -> dict:
