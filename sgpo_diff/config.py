@@ -17,6 +17,8 @@ from typing import Any
 
 import yaml
 
+from sgpo_diff.rundir import atomic_write_text
+
 ALGO_NAMES = ("sgpo", "sl", "cpo", "trpo", "ppo", "ppo-lag", "rrl")
 CHOICES = {"algo": ALGO_NAMES, "vector": ("sync", "async"), "jc_estimator": ("rate", "episode"),
            "cpo_dual": ("casadi", "closed_form"), "guide_grad": ("detach", "through"),
@@ -390,10 +392,7 @@ def provenance() -> dict:
 def save(cfg: TrainConfig, path: str | Path) -> None:
     """Write the config as YAML atomically (a temporary file, then os.replace), with the package version and git
     commit that wrote it (``PROVENANCE_KEYS``; ignored when the config is read back)."""
-    path = Path(path)
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(yaml.safe_dump({**to_dict(cfg), **provenance()}, sort_keys=False))
-    os.replace(tmp, path)
+    atomic_write_text(path, yaml.safe_dump({**to_dict(cfg), **provenance()}, sort_keys=False))
 
 
 def load_run_config(path: str | Path) -> TrainConfig:

@@ -62,6 +62,14 @@ class RunDirLock:
         self.release()
 
 
+def atomic_write_text(path: str | Path, text: str) -> None:
+    """Write ``text`` to a temporary file beside ``path`` (named by pid), then os.replace: never half a file."""
+    path = Path(path)
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
 def holder(run_dir: str | Path) -> int | None:
     """The pid of the live process writing ``run_dir`` (0 if it is locked but the pid is unreadable), or None."""
     path = Path(run_dir) / LOCK_NAME

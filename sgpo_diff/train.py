@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import math
-import os
 import shlex
 import signal
 import sys
@@ -32,7 +32,7 @@ from sgpo_diff.config import ConfigError, TrainConfig, one_line
 from sgpo_diff.costs import cost_limit, jc_episode_estimate, jc_rate_estimate
 from sgpo_diff.nn import GaussianPolicy, ObsNormalizer, ValueNet, fit_critic
 from sgpo_diff.rollout import Collector, make_vector_env
-from sgpo_diff.rundir import RunDirBusy, RunDirLock, read_progress
+from sgpo_diff.rundir import RunDirBusy, RunDirLock, atomic_write_text, read_progress
 
 COLUMNS = ["total_steps", "epoch", "ep_return", "ep_cv", "score", "cost_per_step", "jc", "jc_limit", "kl",
            "entropy", "wall_time", "steps_per_s", "episodes", "ep_length", "jc_episode", "cv_per_step", "value_loss",
@@ -201,12 +201,11 @@ class _Interrupt:
 
 def write_offline_csv(path: Path, row: dict) -> None:
     """The offline phase's one row (steps, CVs, ...: not part of total_steps), written atomically."""
-    tmp = path.with_suffix(".csv.tmp")
-    with tmp.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(row))
-        w.writeheader()
-        w.writerow(row)
-    os.replace(tmp, path)
+    out = io.StringIO()
+    w = csv.DictWriter(out, fieldnames=list(row))
+    w.writeheader()
+    w.writerow(row)
+    atomic_write_text(path, out.getvalue())
 
 
 # ---------------------------------------------------------------- the loop
