@@ -384,7 +384,7 @@ def test_checkpoint_records_the_lookahead_activation():
     without the entry (written before the option existed) is read as tanh."""
     import gymnasium as gym
 
-    from sgpo_diff.algos.sgpo import SGPO, safeguard_from_state
+    from sgpo_diff.algos.sgpo import SGPO
     from sgpo_diff.config import resolve
 
     space = gym.spaces.Box(-1.0, 1.0, (2,))
@@ -398,7 +398,7 @@ def test_checkpoint_records_the_lookahead_activation():
         relu.load_state_dict(state)
     old = {k: v for k, v in state.items() if k != "lookahead_activation"}
     algo.load_state_dict(old)
-    assert safeguard_from_state(cfg, old, policy, space).net.activation == "tanh"
+    assert algo.safeguard.net.activation == "tanh"
 
 
 def test_descend_fallback_acts_only_where_every_row_is_dropped():

@@ -256,15 +256,6 @@ def resolve_d_step(cfg) -> float:
     return float(cfg.d_step)
 
 
-def safeguard_from_state(cfg, algo_state: dict, policy: GaussianPolicy, action_space) -> LookaheadSafeguard:
-    """The safeguard of a saved SGPO/SL run (for evaluation): its look-ahead networks from the checkpoint."""
-    net = LookaheadNet(policy.mu[0].in_features, policy.log_std.numel(), cfg.horizons, tuple(cfg.lookahead_hidden),
-                       algo_state.get("lookahead_activation", "tanh"))  # checkpoints before the option: tanh
-    net.load_state_dict(algo_state["lookahead"])
-    return LookaheadSafeguard(net, resolve_d_step(cfg), action_space.low, action_space.high, cfg.sg_fallback,
-                              cfg.sg_feasibility, cfg.sg_executed, cfg.safeguard_method)
-
-
 class SGPO(NoExtras):
     """Algorithm 2: the safeguard corrects the rollout's actions (``corrector``), the policy takes a CPO step on
     eq. 11 (reward surrogate - eta * L_guide), then the look-ahead networks are fitted on the epoch (``fit_models``).
