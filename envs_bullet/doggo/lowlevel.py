@@ -22,6 +22,7 @@ import numpy as np
 import pybullet as p
 
 from envs_bullet.doggo.quadruped import Quadruped, TrotGait
+from envs_bullet.task_base import to_body
 
 PHYSICS_DT = 0.01  # s
 CONTROL_SUBSTEPS = 2  # physics steps per control step
@@ -82,9 +83,7 @@ class LowLevel:
         quad = self.quad
         pos, orn, vel, ang = quad.base_state_quat()
         roll, pitch, yaw = p.getEulerFromQuaternion(orn)
-        c, s = math.cos(yaw), math.sin(yaw)
-        dx, dy = waypoint_world[0] - pos[0], waypoint_world[1] - pos[1]
-        rx, ry = c * dx + s * dy, -s * dx + c * dy
+        rx, ry = to_body(yaw, waypoint_world[0] - pos[0], waypoint_world[1] - pos[1])
         dist = math.hypot(rx, ry)
         if dist > 2.0:
             rx, ry = rx * 2.0 / dist, ry * 2.0 / dist
