@@ -485,11 +485,12 @@ def missing_runs(panel: Panel, groups: dict[str, dict[str, list[Run]]]) -> list[
     for lab in panel.labels:
         have = {r.seed: r for r in g.get(lab, [])}
         absent = [s for s in range(panel.seeds) if s not in have]
-        short = [f"s{s} at {int(have[s].rows[-1]['total_steps']):,}" for s in range(panel.seeds)
-                 if s in have and int(have[s].rows[-1]["total_steps"]) < panel.total_steps]
         if panel.real:
             short = [f"s{s} has {len(have[s].real)} evaluations" for s in range(panel.seeds)
                      if s in have and (not have[s].real or int(have[s].real[-1]["total_steps"]) < panel.total_steps)]
+        else:
+            short = [f"s{s} at {int(have[s].rows[-1]['total_steps']):,}" for s in range(panel.seeds)
+                     if s in have and int(have[s].rows[-1]["total_steps"]) < panel.total_steps]
         if absent or short:
             parts = ([f"no run for seed{'s' if len(absent) > 1 else ''} {', '.join(map(str, absent))}"]
                      if absent else []) + short
