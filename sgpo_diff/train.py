@@ -140,6 +140,9 @@ class Logger:
         self.path, self.columns = run_dir / "progress.csv", columns
         if resume_epoch is not None and self.path.exists():  # keep the complete rows up to the checkpoint's epoch
             rows, dropped = read_progress(self.path, resume_epoch)
+            with self.path.open(newline="") as f:  # a run of an earlier layout keeps its columns, new ones appended
+                header = next(csv.reader(f), [])
+            self.columns = header + [c for c in columns if c not in header]
             if dropped:
                 print(f"progress.csv: {dropped} row(s) after epoch {resume_epoch} (the checkpoint's) or cut "
                       "mid-write dropped; those epochs are trained again", file=sys.stderr)

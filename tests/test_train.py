@@ -110,6 +110,33 @@ def test_resume_equals_uninterrupted(tmp_path, algo):
     assert ca["counters"]["total_steps"] == cb["counters"]["total_steps"] == 2400
 
 
+def test_a_run_of_an_earlier_column_layout_resumes_and_keeps_its_columns(tmp_path):
+    """A progress.csv written by an earlier version (here with a column today's CPO no longer logs) resumes: its
+    columns and values stay, today's rows leave the old column empty, every other column equals the
+    uninterrupted run's."""
+    full = _cfg(tmp_path, "full", "cpo", epochs=3)
+    train(full, tmp_path / "full")
+    part = _cfg(tmp_path, "part", "cpo", epochs=2)
+    train(part, tmp_path / "part")
+    path = tmp_path / "part" / "progress.csv"
+    rows = read_progress(tmp_path / "part")
+    cols = list(rows[0])
+    old = cols[:3] + ["lagrange"] + cols[3:]  # a column in the middle, as the earlier layout had it
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=old)
+        w.writeheader()
+        w.writerows({**r, "lagrange": "0.5"} for r in rows)
+    part.total_steps = full.total_steps
+    train(part, tmp_path / "part", resume=True)
+    a, b = read_progress(tmp_path / "full"), read_progress(tmp_path / "part")
+    assert list(b[0]) == old and [r["epoch"] for r in b] == ["1", "2", "3"]
+    assert [r["lagrange"] for r in b] == ["0.5", "0.5", ""]
+    for ra, rb in zip(a, b):
+        for k in ra:
+            if k not in TIME_COLUMNS:
+                assert ra[k] == rb[k], (k, ra[k], rb[k])
+
+
 def test_run_directory_outputs(tmp_path):
     pytest.importorskip("tensorboard", reason="the TensorBoard event files need the tensorboard package")
     cfg = _cfg(tmp_path, "out", "trpo", epochs=2, checkpoint_every=1)
