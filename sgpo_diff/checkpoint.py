@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from sgpo_diff.config import one_line
+from sgpo_diff.config import TrainConfig, one_line
 
 FORMAT = 2  # the "format" entry of every checkpoint written by save()
 _ND = "__ndarray__"
@@ -107,7 +107,7 @@ def load(path: Path, mmap: bool = False) -> dict:
     return state
 
 
-def check_matches(state: dict, cfg, path: Path) -> None:
+def check_matches(state: dict, cfg: TrainConfig, path: Path) -> None:
     """The checkpoint was written by a run of ``cfg``'s update rule and env (CheckpointError if not); checkpoints
     that name neither are checked by the update rule's own load_state_dict."""
     meta = state.get("meta", {})

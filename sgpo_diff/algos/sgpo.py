@@ -249,7 +249,7 @@ def guide_loss(
     return -gaussian_log_prob(mu, log_std, target).mean()
 
 
-def resolve_d_step(cfg) -> float:
+def resolve_d_step(cfg: TrainConfig) -> float:
     """``cfg.d_step``, or -sigma * Phi^-1(1 - eps) (eq. 6) when ``cfg.d_step_sigma > 0``."""
     if cfg.d_step_sigma > 0:
         return d_step_from_sigma_eps(cfg.d_step_sigma, cfg.d_step_eps)
