@@ -1,9 +1,9 @@
-"""The shielding toy of section III-B (sgpo_diff/toy.py): dynamics, evaluation, shield, Figure 3 claim."""
+"""The shielding toy of section III-B (sgpo_diff/notebook/toy.py): dynamics, evaluation, shield, Figure 3 claim."""
 
 import numpy as np
 import pytest
 
-from sgpo_diff.toy import (
+from sgpo_diff.notebook.toy import (
     ACCELERATIONS,
     VELOCITIES,
     ToyGrid,

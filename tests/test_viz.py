@@ -1,4 +1,4 @@
-"""sgpo_diff/viz.py: feasible polygons, projection Jacobians, the guide loss, toy and training-curve plots."""
+"""sgpo_diff/notebook/viz.py: feasible polygons, projection Jacobians, the guide loss, toy and training-curve plots."""
 
 import matplotlib
 
@@ -11,8 +11,8 @@ import torch  # noqa: E402
 from matplotlib.colors import to_rgb  # noqa: E402
 
 from sgpo_diff.safeguard import project  # noqa: E402
-from sgpo_diff.toy import ToyGrid, run_toy  # noqa: E402
-from sgpo_diff.viz import (  # noqa: E402
+from sgpo_diff.notebook.toy import ToyGrid, run_toy  # noqa: E402
+from sgpo_diff.notebook.viz import (  # noqa: E402
     feasible_polygon,
     guide_loss,
     plot_cost_values,

@@ -3,7 +3,7 @@
     max_x g^T x  s.t.  c + b^T x <= 0,  0.5 x^T H x <= delta,
     g = grad E[rho A],  b = grad E[rho A_C] / (1 - gamma),  c = J_C(pi_k) - D,  H = Fisher (KL Hessian),
 
-solved by ``sgpo_diff.cpo_dual.cpo_step`` from q, r, s (H^-1 g, H^-1 b by conjugate gradient), then a bounded
+solved by ``sgpo_diff.algos.cpo_dual.cpo_step`` from q, r, s (H^-1 g, H^-1 b by conjugate gradient), then a bounded
 backtracking line search that accepts theta_k + coef^j x only if
     mean KL(pi_k || pi) <= delta,
     cost surrogate change  E[rho A_C] / (1 - gamma) - 0  <= max(-c, 0),
@@ -20,9 +20,9 @@ import torch
 
 from sgpo_diff.algos.protocol import NoExtras
 from sgpo_diff.buffer import Batch
-from sgpo_diff.cpo_dual import CASE_CODE, cpo_step
+from sgpo_diff.algos.cpo_dual import CASE_CODE, cpo_step
 from sgpo_diff.nn import GaussianPolicy, gaussian_kl
-from sgpo_diff.trust_region import (
+from sgpo_diff.algos.trust_region import (
     conjugate_gradient,
     fisher_vector_product,
     flat_grad,

@@ -11,7 +11,7 @@ import torch
 from sgpo_diff.algos.protocol import NoExtras
 from sgpo_diff.buffer import Batch
 from sgpo_diff.nn import GaussianPolicy, gaussian_kl
-from sgpo_diff.trust_region import (
+from sgpo_diff.algos.trust_region import (
     conjugate_gradient,
     fisher_vector_product,
     flat_grad,

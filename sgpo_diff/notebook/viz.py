@@ -24,8 +24,8 @@ from matplotlib.patches import Patch
 
 from sgpo_diff.rundir import read_progress as rundir_read_progress
 
-from .nn import gaussian_log_prob
-from .safeguard import project
+from sgpo_diff.nn import gaussian_log_prob
+from sgpo_diff.safeguard import project
 
 __all__ = [
     "PANELS",
@@ -172,7 +172,7 @@ def guide_loss(mu: torch.Tensor, log_std: torch.Tensor, eps: torch.Tensor, G: to
 
 
 def plot_toy_layout(env, ax: Axes | None = None, path: np.ndarray | None = None) -> Axes:
-    """Figure 2: start area (gray), target (green), hazard zones (blue) of a :class:`sgpo_diff.toy.ToyGrid`,
+    """Figure 2: start area (gray), target (green), hazard zones (blue) of a :class:`sgpo_diff.notebook.toy.ToyGrid`,
     and optionally a path of cells ``(n, 2)`` (x, y), e.g. :meth:`ToyGrid.trajectory`."""
     ax = plt.subplots(figsize=(4, 3))[1] if ax is None else ax
     img = np.ones((env.height, env.width, 3))
@@ -198,7 +198,7 @@ def _grid_lines(ax: Axes, env) -> None:
 
 def plot_cost_values(results: Sequence, source: str = "mc", threshold: float = 0.1,
                      cell_size: float = 1.4, title: str | None = None) -> Figure:
-    """Figure 3: one row per :class:`sgpo_diff.toy.ToyResult`, one column per iteration.
+    """Figure 3: one row per :class:`sgpo_diff.notebook.toy.ToyResult`, one column per iteration.
 
     A cell is red where its cost value is ``>= threshold`` and blue below (darker blue: closer to 0); hazard
     cells are gray, the target is green. ``source="mc"`` plots the Monte Carlo estimates (the paper's),

@@ -1,6 +1,6 @@
 """The CPO step's dual (Achiam et al. 2017): CasADi ``nlpsol`` (IPOPT) or the closed form, and its four cases.
 The trust-region tools it is used with (conjugate gradient, Fisher-vector products, the line search) are in
-``sgpo_diff.trust_region``.
+``sgpo_diff.algos.trust_region``.
 
 The step solves (the linearised eq. 11 around the current policy, x = theta - theta_k):
 
