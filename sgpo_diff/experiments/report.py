@@ -388,6 +388,7 @@ def _draw(ax_s, ax_c, env: str, groups: dict[str, list[Run]], real: bool = False
         ax_c.legend(fontsize=7, frameon=False, handles=[h for h in ax_c.get_lines() if h.get_label().startswith("CV limit")])
     for ax in (ax_s, ax_c):
         ax.grid(alpha=0.3)
+        ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))  # every panel's steps as "x 1eN"
         ax.tick_params(labelsize=8)
 
 
