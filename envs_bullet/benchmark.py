@@ -125,7 +125,7 @@ def run(seconds: float = 2.0) -> str:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0].replace("\n", " "))
     parser.add_argument("--seconds", type=float, default=2.0, help="measuring time per cell (default 2)")
     parser.add_argument("--split", metavar="ENV_ID", help="instead: one env's task step against its physics alone")
     args = parser.parse_args()
