@@ -157,10 +157,12 @@ class Logger:
             self.tb = SummaryWriter(str(run_dir / "tb"), purge_step=purge)
 
     def _write_rows(self, rows: list[dict]) -> None:
-        with self.path.open("w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=self.columns)
-            w.writeheader()
-            w.writerows(rows)
+        """The whole file, written beside it and renamed: a failure (or a kill) leaves the old file as it was."""
+        buf = io.StringIO(newline="")
+        w = csv.DictWriter(buf, fieldnames=self.columns)
+        w.writeheader()
+        w.writerows(rows)
+        atomic_write_text(self.path, buf.getvalue())
 
     def log(self, row: dict) -> None:
         with self.path.open("a", newline="") as f:

@@ -137,6 +137,30 @@ def test_a_run_of_an_earlier_column_layout_resumes_and_keeps_its_columns(tmp_pat
                 assert ra[k] == rb[k], (k, ra[k], rb[k])
 
 
+def test_a_failed_rewrite_of_progress_csv_leaves_the_file_as_it_was(tmp_path, monkeypatch):
+    """Resume rewrites progress.csv (rows up to the checkpoint); if that write fails part-way, the old file stays
+    whole: the rewrite goes to a file beside it and is renamed."""
+    from sgpo_diff.train import Logger
+
+    path = tmp_path / "progress.csv"
+    path.write_text("epoch,total_steps\r\n1,10\r\n2,20\r\n")
+    before = path.read_bytes()
+
+    def broken(self, rows):
+        for i, _ in enumerate(rows):
+            if i == 1:
+                raise OSError("disk full")
+    monkeypatch.setattr(csv.DictWriter, "writerows", broken)
+    with pytest.raises(OSError, match="disk full"):
+        Logger(tmp_path, False, 2, ["epoch", "total_steps"])
+    assert path.read_bytes() == before and not list(tmp_path.glob("*.tmp"))
+    monkeypatch.undo()
+    log = Logger(tmp_path, False, 1, ["epoch", "total_steps"])  # the rewrite itself, byte for byte
+    assert path.read_bytes() == b"epoch,total_steps\r\n1,10\r\n"
+    log.log({"epoch": 2, "total_steps": 20})
+    assert path.read_bytes() == before
+
+
 def test_run_directory_outputs(tmp_path):
     pytest.importorskip("tensorboard", reason="the TensorBoard event files need the tensorboard package")
     cfg = _cfg(tmp_path, "out", "trpo", epochs=2, checkpoint_every=1)
