@@ -47,6 +47,17 @@ def test_dry_run_lists_every_run_of_a_preset(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "12 runs" in out and "PointGoal/sgpo-M9/s1" in out and "PointGoal/sl/s0" in out
     assert not any(tmp_path.iterdir())
+    # --algos picks a preset's variants by their labels (with their settings), beside plain algorithm names
+    assert sweep.main(["--preset", "ablation-horizon", "--algos", "sgpo-M9,sl,ppo", "--seeds", "1", "--out",
+                       str(tmp_path), "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "3 runs" in out and "PointGoal/sgpo-M9/s0" in out and "PointGoal/sl/s0" in out and "PointGoal/ppo/s0" in out
+    a = sweep.parse_args(["--preset", "ablation-horizon", "--algos", "sgpo-M3", "--out", str(tmp_path)])
+    (spec,) = sweep.specs_from_args(a)[:1]
+    assert spec.sets["horizons"] == [1, 6, 11]
+    assert sweep.main(["--preset", "ablation-horizon", "--algos", "sgpo-M4", "--out", str(tmp_path), "--dry-run"]) == 2
+    assert "unknown algorithm 'sgpo-M4'; choose from sgpo-M1, sgpo-M3" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())
 
 
 def test_local_sweep_runs_skips_finished_and_resumes_partial(tmp_path, capsys):

@@ -364,7 +364,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                                     f"{k}: {', '.join(v.label for v in d['variants'])} on {', '.join(d['envs'])}, "
                                     f"{d['seeds']} seeds, {d['total_steps']} steps" for k, d in PRESETS.items()))
     p.add_argument("--preset", choices=sorted(PRESETS), help="the paper's comparison or the horizon ablation")
-    p.add_argument("--algos", help="comma-separated algorithms (overrides the preset's)")
+    p.add_argument("--algos", help="comma-separated algorithms, or a --preset's variants by label (e.g. "
+                                   "sgpo-M9,sl); overrides the preset's")
     p.add_argument("--envs", help="comma-separated envs: PointGoal,CarGoal,DoggoGoal,JackalNav or full IDs")
     p.add_argument("--seeds", help="N (seeds 0..N-1) or a comma-separated list (default 5)")
     p.add_argument("--total-steps", type=int, help="env steps per run (default: the preset's, else 300000)")
@@ -402,10 +403,12 @@ def specs_from_args(a: argparse.Namespace) -> list[RunSpec]:
     preset = PRESETS.get(a.preset, {})
     if a.algos:
         algos = [x.strip() for x in a.algos.split(",") if x.strip()]
+        own = {v.label: v for v in preset.get("variants", [])}  # a preset's variants are chosen by their labels
         for x in algos:
-            if x not in cfgmod.ALGO_NAMES:
-                raise ConfigError(f"--algos: unknown algorithm {x!r}; choose from {', '.join(cfgmod.ALGO_NAMES)}")
-        variants = [Variant(x, x, title=x.upper()) for x in algos]
+            if x not in cfgmod.ALGO_NAMES and x not in own:
+                names = ", ".join([*own, *(n for n in cfgmod.ALGO_NAMES if n not in own)])
+                raise ConfigError(f"--algos: unknown algorithm {x!r}; choose from {names}")
+        variants = [own[x] if x in own else Variant(x, x, title=x.upper()) for x in algos]
     elif preset:
         variants = preset["variants"]
     else:
