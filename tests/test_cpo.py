@@ -11,10 +11,15 @@ import pytest
 import torch
 
 from sgpo_diff.algos.cpo import CPO
-from sgpo_diff.buffer import Batch
 from sgpo_diff.algos.cpo_dual import cpo_step
+from sgpo_diff.algos.trust_region import (
+    conjugate_gradient,
+    fisher_vector_product,
+    flat_params,
+    set_flat_params,
+)
+from sgpo_diff.buffer import Batch
 from sgpo_diff.nn import GaussianPolicy, gaussian_kl
-from sgpo_diff.algos.trust_region import conjugate_gradient, fisher_vector_product, flat_params, set_flat_params
 
 
 def random_instance(seed: int):

@@ -351,8 +351,8 @@ def test_d_step_from_sigma_and_eps():
                                         ("sgpo", {"sg_feasibility": "box", "sg_fallback": "descend"})])
 def test_two_epoch_cli_runs_resume_and_evaluate(tmp_path, algo, extra):
     from sgpo_diff.evaluate import evaluate
-    from sgpo_diff.train import main
     from sgpo_diff.notebook.viz import read_progress
+    from sgpo_diff.train import main
 
     sets = tiny_sets(tmp_path, algo, 1, **extra)
     args = ["--algo", algo] + [x for k, v in sets.items() for x in ("--set", f"{k}={v}")]

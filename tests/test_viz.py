@@ -10,7 +10,6 @@ import pytest  # noqa: E402
 import torch  # noqa: E402
 from matplotlib.colors import to_rgb  # noqa: E402
 
-from sgpo_diff.safeguard import project  # noqa: E402
 from sgpo_diff.notebook.toy import ToyGrid, run_toy  # noqa: E402
 from sgpo_diff.notebook.viz import (  # noqa: E402
     feasible_polygon,
@@ -22,6 +21,7 @@ from sgpo_diff.notebook.viz import (  # noqa: E402
     projection_jacobians,
     read_progress,
 )
+from sgpo_diff.safeguard import project  # noqa: E402
 
 LOW, HIGH = -np.ones(2), np.ones(2)
 G = np.array([[1.0, 0.3], [0.2, 1.0], [-1.0, -1.0]])

@@ -18,10 +18,8 @@ from typing import TYPE_CHECKING
 
 import torch
 
-from sgpo_diff.algos.protocol import NoExtras
-from sgpo_diff.buffer import Batch
 from sgpo_diff.algos.cpo_dual import CASE_CODE, cpo_step
-from sgpo_diff.nn import GaussianPolicy, gaussian_kl
+from sgpo_diff.algos.protocol import NoExtras
 from sgpo_diff.algos.trust_region import (
     conjugate_gradient,
     fisher_vector_product,
@@ -29,6 +27,8 @@ from sgpo_diff.algos.trust_region import (
     flat_params,
     line_search,
 )
+from sgpo_diff.buffer import Batch
+from sgpo_diff.nn import GaussianPolicy, gaussian_kl
 
 if TYPE_CHECKING:
     from sgpo_diff.config import TrainConfig

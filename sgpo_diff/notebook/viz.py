@@ -22,9 +22,8 @@ from matplotlib.colors import ListedColormap, Normalize, to_rgb
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
-from sgpo_diff.rundir import read_progress as rundir_read_progress
-
 from sgpo_diff.nn import gaussian_log_prob
+from sgpo_diff.rundir import read_progress as rundir_read_progress
 from sgpo_diff.safeguard import project
 
 __all__ = [
