@@ -70,6 +70,16 @@ def atomic_write_text(path: str | Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+def atomic_write_csv(path: str | Path, fieldnames: list[str], rows: list[dict]) -> None:
+    """A whole CSV file (the header, then ``rows``) through :func:`atomic_write_text`: a failure part-way, or a
+    kill, leaves the old file as it was."""
+    buf = io.StringIO(newline="")
+    w = csv.DictWriter(buf, fieldnames=fieldnames)
+    w.writeheader()
+    w.writerows(rows)
+    atomic_write_text(path, buf.getvalue())
+
+
 def holder(run_dir: str | Path) -> int | None:
     """The pid of the live process writing ``run_dir`` (0 if it is locked but the pid is unreadable), or None."""
     path = Path(run_dir) / LOCK_NAME

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import io
 import math
 import shlex
 import signal
@@ -32,7 +31,7 @@ from sgpo_diff.config import ConfigError, TrainConfig, one_line
 from sgpo_diff.costs import cost_limit, jc_episode_estimate, jc_rate_estimate
 from sgpo_diff.nn import GaussianPolicy, ObsNormalizer, ValueNet, fit_critic
 from sgpo_diff.rollout import Collector, make_vector_env
-from sgpo_diff.rundir import RunDirBusy, RunDirLock, atomic_write_text, read_progress
+from sgpo_diff.rundir import RunDirBusy, RunDirLock, atomic_write_csv, read_progress
 
 COLUMNS = ["total_steps", "epoch", "ep_return", "ep_cv", "score", "cost_per_step", "jc", "jc_limit", "kl",
            "entropy", "wall_time", "steps_per_s", "episodes", "ep_length", "jc_episode", "cv_per_step", "value_loss",
@@ -157,12 +156,7 @@ class Logger:
             self.tb = SummaryWriter(str(run_dir / "tb"), purge_step=purge)
 
     def _write_rows(self, rows: list[dict]) -> None:
-        """The whole file, written beside it and renamed: a failure (or a kill) leaves the old file as it was."""
-        buf = io.StringIO(newline="")
-        w = csv.DictWriter(buf, fieldnames=self.columns)
-        w.writeheader()
-        w.writerows(rows)
-        atomic_write_text(self.path, buf.getvalue())
+        atomic_write_csv(self.path, self.columns, rows)
 
     def log(self, row: dict) -> None:
         with self.path.open("a", newline="") as f:
@@ -202,15 +196,6 @@ class _Interrupt:
     def __exit__(self, *exc):
         signal.signal(signal.SIGINT, self._old)
         return False
-
-
-def write_offline_csv(path: Path, row: dict) -> None:
-    """The offline phase's one row (steps, CVs, ...: not part of total_steps), written atomically."""
-    out = io.StringIO()
-    w = csv.DictWriter(out, fieldnames=list(row))
-    w.writeheader()
-    w.writerow(row)
-    atomic_write_text(path, out.getvalue())
 
 
 # ---------------------------------------------------------------- the loop
@@ -277,7 +262,7 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool) -> dict:
     else:
         offline = agent.algo.pretrain(agent.normalizer)  # e.g. RRL's offline phase, before the first env step
         if offline is not None:
-            write_offline_csv(run_dir / "offline.csv", offline)
+            atomic_write_csv(run_dir / "offline.csv", list(offline), [offline])  # not part of total_steps
         collector.start()
     logger = Logger(run_dir, cfg.tensorboard, counters["epoch"] if resume else None, COLUMNS + extra_columns,
                     counters["total_steps"])
