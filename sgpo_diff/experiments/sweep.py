@@ -190,7 +190,9 @@ def _logged_evals(run_dir: Path) -> set[int]:
 
 
 def _missing_evals(spec: RunSpec) -> list[int]:
-    return [s for s in _eval_points(spec, target_steps(spec)) if s not in _logged_evals(Path(spec.run_dir))]
+    points = _eval_points(spec, target_steps(spec))
+    logged = _logged_evals(Path(spec.run_dir)) if points else set()  # read once, not once per point
+    return [s for s in points if s not in logged]
 
 
 def log_path(spec: RunSpec) -> Path:
