@@ -159,8 +159,9 @@ def group(runs: list[Run]) -> dict[str, dict[str, list[Run]]]:
     out: dict[str, dict[str, list[Run]]] = {}
     for r in runs:
         out.setdefault(r.env, {}).setdefault(r.label, []).append(r)
+    from sgpo_diff.experiments.sweep import env_short as short
+
     key = lambda lab: (ORDER.index(lab) if lab in ORDER else len(ORDER), lab)  # noqa: E731
-    short = lambda env: env.split("/")[-1].rsplit("-v", 1)[0]  # noqa: E731
     env_key = lambda env: (ENV_ORDER.index(short(env)) if short(env) in ENV_ORDER else len(ENV_ORDER), env)  # noqa: E731
     return {env: {lab: sorted(g[lab], key=lambda r: r.seed) for lab in sorted(g, key=key)}
             for env, g in sorted(out.items(), key=lambda kv: env_key(kv[0]))}
@@ -417,22 +418,25 @@ def _save_small(fig, path: Path, dpi: int = DPI) -> None:
     small.save(path, optimize=True)
 
 
-def plot_env(env: str, groups: dict[str, list[Run]], path: Path, real: bool = False, dpi: int = DPI,
-             smooth: int = 1) -> None:
-    """Figure 5 style: score (upper) and CV per episode (lower) vs env steps, mean +- std/5 over seeds."""
-    plt, fig, axes = _figure(1)
-    _draw(axes[0, 0], axes[1, 0], env, groups, real, smooth=smooth)
+def _plot_row(panels: list[dict], path: Path, dpi: int = DPI, smooth: int = 1) -> None:
+    """One figure of panels side by side, each drawn by :func:`_draw` with the keyword arguments in ``panels``."""
+    plt, fig, axes = _figure(len(panels))
+    for k, kw in enumerate(panels):
+        _draw(axes[0, k], axes[1, k], smooth=smooth, **kw)
     _save_small(fig, path, dpi)
     plt.close(fig)
+
+
+def plot_env(env: str, groups: dict[str, list[Run]], path: Path, real: bool = False, dpi: int = DPI,
+             smooth: int = 1, title: str | None = None) -> None:
+    """Figure 5 style: score (upper) and CV per episode (lower) vs env steps, mean +- std/5 over seeds."""
+    _plot_row([{"env": env, "groups": groups, "real": real, "title": title}], path, dpi, smooth)
 
 
 def plot_all(all_groups: dict[str, dict[str, list[Run]]], path: Path, dpi: int = DPI, smooth: int = 1) -> None:
     """Every env side by side, as the rows of Figure 5."""
-    plt, fig, axes = _figure(len(all_groups))
-    for k, (env, g) in enumerate(all_groups.items()):
-        _draw(axes[0, k], axes[1, k], env, g, legend=k == 0, smooth=smooth)
-    _save_small(fig, path, dpi)
-    plt.close(fig)
+    _plot_row([{"env": env, "groups": g, "legend": k == 0} for k, (env, g) in enumerate(all_groups.items())],
+              path, dpi, smooth)
 
 
 @dataclass(frozen=True)
@@ -514,10 +518,7 @@ def figure5_report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3,
             parts += [f"### {panel.title}", "", "No runs yet.", ""]
             continue
         png = out / f"{panel.name}.png"
-        plt, fig, axes = _figure(1)
-        _draw(axes[0, 0], axes[1, 0], panel.env_id, g, panel.real, title=panel.title, smooth=smooth)
-        _save_small(fig, png)
-        plt.close(fig)
+        plot_env(panel.env_id, g, png, panel.real, smooth=smooth, title=panel.title)
         written[panel.name] = str(png)
         table = real_table(panel.title, g) if panel.real else markdown_table(panel.title, g, final_epochs)
         parts += [table, f"![{panel.title}]({png.name})", "", caption(g, smooth, panel.real), ""]
@@ -526,12 +527,8 @@ def figure5_report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3,
             parts += [sources] if sources else []
         drawn.append((panel, g))
     if drawn:
-        plt, fig, axes = _figure(len(drawn))
-        for k, (panel, g) in enumerate(drawn):
-            _draw(axes[0, k], axes[1, k], panel.env_id, g, panel.real, legend=True, title=panel.title,
-                  smooth=smooth)
-        _save_small(fig, out / "figure5.png")
-        plt.close(fig)
+        _plot_row([{"env": p.env_id, "groups": g, "real": p.real, "title": p.title} for p, g in drawn],
+                  out / "figure5.png", smooth=smooth)
         written["figure5"] = str(out / "figure5.png")
     parts += ["## Still missing", ""] + (missing or ["Nothing: every panel has its seeds and budget."]) + [""]
     md = out / "results.md"
