@@ -62,7 +62,6 @@ if TYPE_CHECKING:
     from sgpo_diff.config import TrainConfig
 
 OFFLINE_SEED_OFFSET = 1_000_003  # the offline envs' reset seeds: episode_seed(seed + offset, env, episode)
-OFFLINE_COLUMNS = ["offline_steps", "offline_cv", "offline_episodes", "offline_qrisk_loss", "offline_s"]
 
 Q_PRIOR_LOGIT = -4.6
 
