@@ -35,6 +35,11 @@ class CheckpointError(Exception):
     """A checkpoint that cannot be used: missing, damaged, of another format, or holding code."""
 
 
+class CheckpointRefused(CheckpointError):
+    """A checkpoint that is not loaded because of what it holds (Python objects, or numpy pickles of the older
+    format), not because it is damaged: nothing falls back from it."""
+
+
 def encode(obj: Any) -> Any:
     """numpy arrays and scalars -> tensors and Python scalars, recursively through dicts, lists and tuples."""
     if isinstance(obj, np.ndarray):
@@ -89,11 +94,11 @@ def load(path: Path, mmap: bool = False) -> dict:
             found = re.search(r"GLOBAL ([\w.]+)", msg)
             what = f" ({found.group(1)})" if found else ""
             if found and found.group(1).startswith("numpy"):
-                raise CheckpointError(
+                raise CheckpointRefused(
                     f"checkpoint {path} was written by an older sgpo-diff (it pickles numpy objects{what}) and is "
                     f"not loaded; if you wrote it yourself, convert it once with: python -m sgpo_diff.checkpoint "
                     f"convert {_quote(path)}") from None
-            raise CheckpointError(f"checkpoint {path} holds Python objects other than tensors and plain values"
+            raise CheckpointRefused(f"checkpoint {path} holds Python objects other than tensors and plain values"
                                   f"{what}; it is refused and nothing in it was run") from None
         raise CheckpointError(f"checkpoint {path} is damaged ({one_line(e, 160)})") from None
     except Exception as e:  # noqa: BLE001 (a damaged file raises anything from zip, struct, pickle or torch)
@@ -131,9 +136,9 @@ def load_with_fallback(last: Path, warn=print) -> tuple[dict, Path]:
     Refusals of unsafe content are never fallen back from: they raise. CheckpointError if none is usable."""
     try:
         return load(last), Path(last)
+    except CheckpointRefused:
+        raise
     except CheckpointError as e:
-        if "refused" in str(e) or "older sgpo-diff" in str(e):
-            raise
         first = e
     for f in epoch_files(Path(last).parent):
         try:
