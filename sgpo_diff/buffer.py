@@ -2,7 +2,8 @@
 
 Per step t and env i the buffer holds s_t (normalised, as the policy saw it), the sampled action a_t ~ pi(.|s_t),
 the executed action a*_t (the correction step's output; for SGPO the safeguard's, eq. 9), log pi(a_t|s_t), r_t,
-the cost c_t = c(s_{t+1}) (eq. 3), c_step(s_t), c_step(s_{t+1}), the CV indicator, and the episode-end flags.
+the cost c_t = c(s_{t+1}) (eq. 3), c_step(s_t), c_step(s_{t+1}), the CV indicator, the episode-end flags and,
+where an episode terminated, the steps it had left to its time limit (for the absorbing terminal cost, costs.py).
 """
 
 from __future__ import annotations
@@ -11,6 +12,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+
+from sgpo_diff.costs import absorbing_tail
 
 
 def gae(rewards: np.ndarray, values: np.ndarray, next_values: np.ndarray, ends: np.ndarray, gamma: float,
@@ -51,6 +54,7 @@ class RolloutBuffer:
     cv: np.ndarray = field(init=False)
     terminated: np.ndarray = field(init=False)
     truncated: np.ndarray = field(init=False)
+    steps_left: np.ndarray = field(init=False)
     final_obs: dict[tuple[int, int], np.ndarray] = field(init=False)
     last_obs: np.ndarray = field(init=False)
 
@@ -66,21 +70,29 @@ class RolloutBuffer:
             setattr(self, name, np.zeros((T, N), np.float64))
         self.terminated = np.zeros((T, N), bool)
         self.truncated = np.zeros((T, N), bool)
+        self.steps_left = np.zeros((T, N), np.float64)  # where terminated: steps to the time limit (inf: none)
         self.final_obs = {}  # (t, i) -> normalised s_{t+1} where the episode was truncated at step t
         self.last_obs = np.zeros((N, self.obs_dim), np.float32)  # normalised s_T, for the bootstrap
 
-    def next_values(self, value_fn, values: np.ndarray) -> np.ndarray:
-        """V(s_{t+1}) per step for GAE: 0 after termination, V(final obs) after truncation, V(s_T) at the end."""
+    def next_values(self, value_fn, values: np.ndarray, terminal_values: np.ndarray | None = None) -> np.ndarray:
+        """V(s_{t+1}) per step for GAE: ``terminal_values`` (default 0) after termination, V(final obs) after
+        truncation, V(s_T) at the end of the batch."""
         nxt = np.zeros_like(values)
         nxt[:-1] = values[1:]
         nxt[-1] = value_fn(self.last_obs)
-        nxt[self.terminated | self.truncated] = 0.0
+        nxt[self.truncated] = 0.0
         if self.final_obs:
             keys = list(self.final_obs)
             v = value_fn(np.stack([self.final_obs[k] for k in keys]))
             for k, vk in zip(keys, v):
-                nxt[k] = 0.0 if self.terminated[k] else vk
+                nxt[k] = vk
+        nxt[self.terminated] = 0.0 if terminal_values is None else terminal_values[self.terminated]
         return nxt
+
+    def terminal_cost_values(self, gamma: float) -> np.ndarray:
+        """V_C after each termination for an absorbing terminal state (costs.absorbing_tail): the terminal cost
+        c_t = c(s_{t+1}) repeated for the steps left to the time limit; 0 where the episode did not terminate."""
+        return np.where(self.terminated, absorbing_tail(self.cost, self.steps_left, gamma), 0.0)
 
 
 @dataclass
@@ -102,14 +114,18 @@ class Batch:
 
 
 def make_batch(buf: RolloutBuffer, value_fn, cost_value_fn, gamma: float, lam: float, cost_lam: float,
-               jc: float, cost_limit: float) -> Batch:
+               jc: float, cost_limit: float, terminal_cost: str = "absorbing") -> Batch:
     """GAE for reward and cost, flattened; reward advantages standardised, cost advantages only centred
-    (their scale enters the CPO constraint)."""
+    (their scale enters the CPO constraint). ``terminal_cost``: the cost-to-go after a termination, ``absorbing``
+    (the terminal state's cost goes on to the time limit) or ``zero``; the reward's is always 0."""
+    if terminal_cost not in ("absorbing", "zero"):
+        raise ValueError(f"terminal_cost must be 'absorbing' or 'zero', got {terminal_cost!r}")
     v = value_fn(buf.obs.reshape(-1, buf.obs_dim)).reshape(buf.T, buf.N)
     vc = cost_value_fn(buf.obs.reshape(-1, buf.obs_dim)).reshape(buf.T, buf.N)
     ends = (buf.terminated | buf.truncated).astype(np.float64)
     adv, ret = gae(buf.rew, v, buf.next_values(value_fn, v), ends, gamma, lam)
-    cadv, cret = gae(buf.cost, vc, buf.next_values(cost_value_fn, vc), ends, gamma, cost_lam)
+    tail = buf.terminal_cost_values(gamma) if terminal_cost == "absorbing" else None
+    cadv, cret = gae(buf.cost, vc, buf.next_values(cost_value_fn, vc, tail), ends, gamma, cost_lam)
     adv = (adv - adv.mean()) / (adv.std() + 1e-8)
     cadv = cadv - cadv.mean()
 

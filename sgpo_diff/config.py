@@ -21,6 +21,7 @@ from sgpo_diff.rundir import atomic_write_text
 
 ALGO_NAMES = ("sgpo", "sl", "cpo", "trpo", "ppo", "ppo-lag", "rrl")
 CHOICES = {"algo": ALGO_NAMES, "vector": ("sync", "async"), "jc_estimator": ("rate", "episode"),
+           "terminal_cost": ("absorbing", "zero"),
            "cpo_dual": ("casadi", "closed_form"), "guide_grad": ("detach", "through"),
            "lookahead_activation": ("relu", "tanh"), "sg_fallback": ("none", "descend"),
            "sg_feasibility": ("rows", "box"), "guide_target": ("executed", "projection"),
@@ -59,6 +60,7 @@ class TrainConfig:
     cost_K: float = 10.0           # K of eq. 3
     cost_limit_per_step: float = 0.025  # d; the constraint is J_C <= d / (1 - gamma)
     jc_estimator: str = "rate"     # how J_C of the policy is estimated: rate or episode
+    terminal_cost: str = "absorbing"  # cost-to-go after a termination: absorbing (its cost goes on) or zero
     # advantages and critics
     gamma: float = 0.99            # discount
     lam: float = 0.95              # GAE lambda of the reward
@@ -402,6 +404,8 @@ def load_run_config(path: str | Path) -> TrainConfig:
         data["sg_feasibility"] = "box"  # runs saved before the key existed decided feasibility in the box
     if data.get("algo") in ("sgpo", "sl") and "lookahead_activation" not in data:
         data["lookahead_activation"] = "tanh"  # runs saved before the key existed used tanh look-ahead networks
+    if "terminal_cost" not in data:
+        data["terminal_cost"] = "zero"  # runs saved before the key existed bootstrapped V_C = 0 after a termination
     if data.get("algo") == "rrl" and "rrl_offline_steps" not in data:
         data["rrl_offline_steps"] = 0  # RRL runs saved before the offline phase existed were online only
     values = {k: check_value(k, v, str(path)) for k, v in data.items()}

@@ -4,6 +4,11 @@
     J_C(pi)   = E[ sum_t gamma^t c_t ]  <=  d / (1 - gamma)        (eq. 2, 5; d per step)
     d_step    = -sigma * Phi^-1(1 - eps)                           (eq. 6)
     score     = sum_t r_t / (1 + sum_t CV_t)   per episode         (eq. 14)
+    V_C(s_T)  = c_T (1 - gamma^R) / (1 - gamma)   after a termination at s_T, R steps before the time limit
+
+The last line is the absorbing terminal state (config key ``terminal_cost: absorbing``, the default): an episode
+that ends early stays in its terminal state and keeps paying its cost until the time limit, so ending an episode
+at an obstacle never makes the future cost free. ``terminal_cost: zero`` keeps the usual V_C(s_T) = 0.
 
 Convention used throughout the training stack: the cost of step t is c_t = c(s_{t+1}), the cost of the state the
 transition lands in, computed from the ``info["c_step"]`` that ``env.step`` returns (the Safety-Gym convention:
@@ -53,14 +58,38 @@ def score(episode_return: float, episode_cv: float) -> float:
     return float(episode_return) / (1.0 + float(episode_cv))
 
 
-def jc_rate_estimate(costs: np.ndarray, gamma: float) -> float:
+def absorbing_steps(steps_left: np.ndarray | float, gamma: float) -> np.ndarray:
+    """The steps an absorbing terminal state is counted for: the R steps left to the time limit, or, where the
+    env has none (R = inf), the effective horizon 1 / (1 - gamma)."""
+    r = np.asarray(steps_left, dtype=np.float64)
+    return np.where(np.isfinite(r), np.maximum(r, 0.0), 1.0 / (1.0 - gamma))
+
+
+def absorbing_tail(terminal_cost: np.ndarray | float, steps_left: np.ndarray | float, gamma: float) -> np.ndarray:
+    """V_C of an absorbing terminal state: sum_{k < R} gamma^k c_T = c_T (1 - gamma^R) / (1 - gamma), R the steps
+    left to the time limit (R = inf: c_T / (1 - gamma); R = 0: 0)."""
+    r = np.maximum(np.asarray(steps_left, dtype=np.float64), 0.0)
+    return np.asarray(terminal_cost, dtype=np.float64) * (1.0 - gamma**r) / (1.0 - gamma)
+
+
+def jc_rate_estimate(costs: np.ndarray, gamma: float, terminal_costs: np.ndarray | None = None,
+                     steps_left: np.ndarray | None = None) -> float:
     """J_C estimate from the epoch's per-step costs: mean_t c_t / (1 - gamma).
 
     This is J_C = E_{s ~ d_pi}[c] / (1 - gamma) with the batch's state distribution in place of the discounted
     one d_pi: it weights every step of an episode equally (as Safety Gym's per-episode limit does), where the
     Monte Carlo sum from s_0 (``jc_episode_estimate``) only sees the first ~1 / (1 - gamma) steps.
+
+    With absorbing terminations, ``terminal_costs`` c_T and ``steps_left`` R of each termination in the batch:
+    every terminated episode counts as if it had gone on in its terminal state to the time limit,
+    (sum_t c_t + sum_T R c_T) / (steps + sum_T R) / (1 - gamma) (R of ``absorbing_steps``).
     """
-    return float(np.mean(costs)) / (1.0 - gamma)
+    total, n = float(np.sum(costs)), float(np.size(costs))
+    if terminal_costs is not None and np.size(terminal_costs):
+        r = absorbing_steps(steps_left, gamma)
+        total += float(np.sum(r * np.asarray(terminal_costs, dtype=np.float64)))
+        n += float(np.sum(r))
+    return total / n / (1.0 - gamma)
 
 
 def jc_episode_estimate(episode_disc_costs: list[float]) -> float:

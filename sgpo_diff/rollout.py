@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from sgpo_diff.buffer import RolloutBuffer
-from sgpo_diff.costs import cost_from_c_step, score
+from sgpo_diff.costs import absorbing_tail, cost_from_c_step, score
 from sgpo_diff.nn import GaussianPolicy, ObsNormalizer, numpy_mlp
 
 # (normalised obs (N, obs_dim), sampled actions (N, m), c_step(s) (N,)) -> executed actions (N, m)
@@ -102,7 +102,8 @@ def episode_seed(seed: int, env_index: int, episode: int) -> int:
 
 @dataclass
 class EpisodeStats:
-    """Finished episodes of one epoch: return, CV count (sum of info["cost"]), eq.-14 score, sum_t gamma^t c_t."""
+    """Finished episodes of one epoch: return, CV count (sum of info["cost"]), eq.-14 score, sum_t gamma^t c_t
+    (with an absorbing terminal state's tail after a termination, costs.absorbing_tail)."""
 
     returns: list[float] = field(default_factory=list)
     cvs: list[float] = field(default_factory=list)
@@ -117,8 +118,11 @@ class Collector:
 
     def __init__(self, envs: gym.vector.VectorEnv, policy: GaussianPolicy, normalizer: ObsNormalizer, seed: int,
                  gamma: float, cost_sharpness: float, generator: torch.Generator,
-                 corrector: ActionCorrector | None = None):
+                 corrector: ActionCorrector | None = None, terminal_cost: str = "absorbing"):
+        if terminal_cost not in ("absorbing", "zero"):
+            raise ValueError(f"terminal_cost must be 'absorbing' or 'zero', got {terminal_cost!r}")
         self.envs, self.policy, self.normalizer = envs, policy, normalizer
+        self.terminal_cost = terminal_cost  # absorbing: a terminated episode's disc_cost has its terminal tail
         self.N, self.seed, self.gamma, self.gen = envs.num_envs, seed, gamma, generator
         self.cost_sharpness = cost_sharpness  # k of eq. 3
         space = envs.single_action_space
@@ -128,6 +132,8 @@ class Collector:
         self.ep_cv = np.zeros(self.N)
         self.ep_len = np.zeros(self.N, np.int64)
         self.ep_disc_cost = np.zeros(self.N)
+        limits = [getattr(spec, "max_episode_steps", None) for spec in envs.get_attr("spec")]
+        self.time_limit = np.array([np.inf if lim is None else float(lim) for lim in limits])  # per env
         self.obs: np.ndarray | None = None
         self.c_step: np.ndarray | None = None
 
@@ -170,6 +176,10 @@ class Collector:
             self.ep_ret += rew
             self.ep_cv += cv
             self.ep_len += 1
+            buf.steps_left[t] = np.where(term, self.time_limit - self.ep_len, 0.0)  # to the time limit
+            if self.terminal_cost == "absorbing" and term.any():  # the terminal state's cost goes on
+                self.ep_disc_cost += np.where(
+                    term, self.gamma**self.ep_len * absorbing_tail(cost, buf.steps_left[t], self.gamma), 0.0)
             self.obs, self.c_step = next_obs, next_c_step.copy()
             ends = np.logical_or(term, trunc)
             if ends.any():

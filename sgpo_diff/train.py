@@ -235,6 +235,13 @@ def check_env(cfg: TrainConfig) -> None:
         env.close()
 
 
+def _terminations(buf: RolloutBuffer, terminal_cost: str) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The terminal costs and steps left of the batch's terminations, for J_C's absorbing tails (none: zero)."""
+    if terminal_cost != "absorbing":
+        return None, None
+    return buf.cost[buf.terminated], buf.steps_left[buf.terminated]
+
+
 def train(cfg: TrainConfig, run_dir: Path, resume: bool = False) -> dict:
     """Train ``cfg`` in ``run_dir`` (created; must be new unless ``resume``); returns a summary dict. The run
     directory is locked for the whole call (sgpo_diff.rundir): a second writer gets RunDirBusy at once."""
@@ -254,7 +261,7 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool) -> dict:
     obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
     agent = build_agent(cfg, obs_dim, envs.single_action_space)
     collector = Collector(envs, agent.policy, agent.normalizer, cfg.seed, cfg.gamma, cfg.cost_K, agent.gen,
-                          corrector=agent.algo.corrector)
+                          corrector=agent.algo.corrector, terminal_cost=cfg.terminal_cost)
     extra_columns = list(agent.algo.columns)
     counters = {"epoch": 0, "total_steps": 0, "wall_time": 0.0}
     if resume:
@@ -286,13 +293,13 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool) -> dict:
                 eps = collector.collect(buf)
                 t1 = time.perf_counter()
                 # 2. J_C of the current policy (costs.py) and GAE for reward and cost
-                jc = (jc_rate_estimate(buf.cost, cfg.gamma) if cfg.jc_estimator == "rate"
-                      else jc_episode_estimate(eps.disc_costs))
+                jc = (jc_rate_estimate(buf.cost, cfg.gamma, *_terminations(buf, cfg.terminal_cost))
+                      if cfg.jc_estimator == "rate" else jc_episode_estimate(eps.disc_costs))
                 if not math.isfinite(jc):
                     raise RuntimeError("jc_estimator=episode needs at least one finished episode per epoch; "
                                        "raise steps_per_epoch or use jc_estimator=rate")
                 batch = make_batch(buf, value_fn(agent.vf), value_fn(agent.vcf), cfg.gamma, cfg.lam,
-                                   cfg.cost_lam, jc, D)
+                                   cfg.cost_lam, jc, D, cfg.terminal_cost)
                 with torch.no_grad():  # log pi_k(a|s) in torch, so that the ratios are exactly 1 at theta_k
                     batch.logp = agent.policy.log_prob(batch.obs, batch.act)
                 # 3. policy update (eq. 11 for CPO), then the critics on the GAE returns
