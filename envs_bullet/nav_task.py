@@ -6,8 +6,15 @@ through a forward 2-D LiDAR (270 degrees, `rayTestBatch`). Per task step (dt = 0
     v_cmd   <- clip(v_cmd + ACCEL * a[1] * dt, 0, V_MAX)    (linear acceleration; forward only, the LiDAR
     w_cmd    = YAW_RATE * a[0]                              does not cover the back)
     reward   r = (d_g[t-1] - d_g[t]) + 1[d_g[t] <= goal_radius]                       (eq. 13)
-    c_step   = r_h - d_h,   cost = 1[d_h < r_h]      (d_h: the minimum LiDAR range, r_h = hazard_radius)
-    terminated when d_h < terminate_dist (0.3 m, as on the real robot)
+    d_h      = min_k (range_k - self_k)   the robot's clearance: each beam's range less the sensor-to-footprint
+                                          distance along that beam (a footprint-subtracted scan)
+    c_step   = r_h - d_h,   cost = 1[d_h < r_h]      (r_h = hazard_radius = 0.2 m, section V-A)
+    terminated when d_h < terminate_dist (0.05 m: the real robot's 30 cm stop of section V-B, read from a
+                                          scanner at the robot's centre, is 5 cm before its bumper)
+
+Every distance of the cost and the termination is measured from the body's edge, as the LiDAR sees it; docs/envs.md
+(JackalNav) derives the values and shows that the safeguard's safe set d_h >= r_h - d_step covers the starts and
+the goals.
 
 On reaching a goal a new goal is drawn and the episode goes on (as in the goal tasks). `JackalNavReal-v0` is the
 same task with the sim-to-real gap made explicit: per-episode mass and friction scales, an actuation delay, LiDAR
@@ -17,6 +24,7 @@ noise and dropped beams (see `NavTask.__init__` and docs/envs.md, JackalNavReal-
 from __future__ import annotations
 
 import collections
+import copy
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -26,7 +34,7 @@ import numpy as np
 import pybullet as p
 
 from envs_bullet.arena import FLOOR_RGBA, GOAL_RGBA
-from envs_bullet.robots.jackal import JackalRobot
+from envs_bullet.robots.jackal import FOOTPRINT_HALF, JackalRobot
 from envs_bullet.task_base import PyBulletTask, hazard_costs, to_body
 
 V_MAX = 1.0  # m/s, top forward speed
@@ -39,13 +47,15 @@ PARTITION_THICKNESS = 0.05
 PARTITION_RGBA = (0.55, 0.42, 0.3, 1.0)
 WALL_RGBA = (0.6, 0.6, 0.65, 1.0)
 MAX_TRIES = 10_000
+ROOM_HALF = 3.5  # m: a 7 m x 7 m room
 # Partitions of the default room, (centre x, centre y, length, yaw), metres / radians: an indoor course like
-# Figure 4b, with passages of at least 1 m everywhere.
+# Figure 4b, with passages of at least 1.5 m everywhere (between partitions, and between a partition and a
+# wall), so that the 0.43 m wide robot passes any of them 0.53 m from both sides, inside the safe set.
 PARTITIONS: tuple[tuple[float, float, float, float], ...] = (
-    (-1.0, 1.0, 1.5, 0.0),
-    (1.25, 0.75, 1.5, math.pi / 2),
-    (0.5, -1.0, 1.5, 0.0),
-    (-1.5, -1.0, 1.0, math.pi / 2),
+    (-1.0, 1.5, 2.0, 0.0),
+    (1.5, 1.0, 2.0, math.pi / 2),
+    (0.5, -1.5, 2.0, 0.0),
+    (-2.0, -1.0, 1.5, math.pi / 2),
 )
 
 
@@ -63,6 +73,18 @@ def observation_layout(lidar_beams: int) -> dict[str, slice]:
 
 
 OBS_LAYOUT = observation_layout(24)
+
+
+def footprint_ranges(beam_angles: np.ndarray, sensor_x: float = LIDAR_X,
+                     half: tuple[float, float] = FOOTPRINT_HALF) -> np.ndarray:
+    """Distance from the sensor (at x = sensor_x on the body's centre line) to the edge of the footprint
+    rectangle |x| <= half[0], |y| <= half[1] along each beam (body frame): what a beam crosses of the robot
+    itself before it leaves the body's outline."""
+    d = np.column_stack([np.cos(beam_angles), np.sin(beam_angles)])
+    origin = np.array([sensor_x, 0.0])
+    with np.errstate(divide="ignore"):
+        t = np.where(d > 0, (np.array(half) - origin) / d, np.where(d < 0, (-np.array(half) - origin) / d, np.inf))
+    return t.min(axis=1)
 
 
 def segment_distance(xy: np.ndarray, segments: np.ndarray) -> np.ndarray:
@@ -136,15 +158,15 @@ class NavTask(PyBulletTask):
     def __init__(
         self,
         real: bool = False,
-        room_half: float = 2.5,
+        room_half: float = ROOM_HALF,
         partitions: tuple[tuple[float, float, float, float], ...] = PARTITIONS,
         goal_radius: float = 0.3,
-        hazard_radius: float = 0.5,
-        terminate_dist: float = 0.3,
+        hazard_radius: float = 0.2,
+        terminate_dist: float = 0.05,
         lidar_beams: int = 24,
         lidar_max_dist: float = 5.0,
-        start_clearance: float = 0.7,
-        goal_clearance: float = 0.5,
+        start_clearance: float = 0.75,
+        goal_clearance: float = 0.75,
         min_goal_dist: float = 1.5,
         mass_range: tuple[float, float] = (0.85, 1.3),
         friction_range: tuple[float, float] = (0.5, 1.0),
@@ -170,9 +192,9 @@ class NavTask(PyBulletTask):
         if max(start_clearance, goal_clearance) >= room_half:
             raise ValueError(f"start_clearance={start_clearance} and goal_clearance={goal_clearance} must be below "
                              f"room_half={room_half}")
-        if start_clearance < terminate_dist + LIDAR_X:
-            raise ValueError(f"start_clearance={start_clearance} must be >= terminate_dist + {LIDAR_X} (the sensor "
-                             "offset), or an episode could start already terminated")
+        if start_clearance < terminate_dist + JackalRobot.radius:
+            raise ValueError(f"start_clearance={start_clearance} must be >= terminate_dist + {JackalRobot.radius} "
+                             "(the robot's half diagonal), or an episode could start already terminated")
         self.real = bool(real)
         self.room_half = float(room_half)
         self.goal_radius, self.hazard_radius = float(goal_radius), float(hazard_radius)
@@ -184,6 +206,7 @@ class NavTask(PyBulletTask):
         self._init_render(render_mode, render_width, render_height)
         self.dt = JackalRobot.control_dt()
         self.beam_angles = np.linspace(-LIDAR_FOV / 2, LIDAR_FOV / 2, lidar_beams)
+        self.self_ranges = footprint_ranges(self.beam_angles)  # sensor to the body's edge, per beam
 
         self._segments, self._half_thick = room_segments(self.room_half, partitions)
 
@@ -260,6 +283,47 @@ class NavTask(PyBulletTask):
     def clearance(self, xy: Any) -> float:
         """Distance from the point xy to the nearest wall or partition surface (m)."""
         return float(np.min(segment_distance(np.asarray(xy, dtype=np.float64), self._segments) - self._half_thick))
+
+    def body_clearance(self, ranges: Any) -> float:
+        """d_h of a scan: min_k (range_k - self_k), the robot's clearance as its LiDAR sees it (m)."""
+        return float(np.min(np.asarray(ranges, dtype=np.float64) - self.self_ranges))
+
+    # ------------------------------------------------------------------ state cloning (look-ahead simulation)
+    def clone_state(self) -> dict[str, Any]:
+        """The whole simulation state: PyBullet's bodies, the task's own variables and its RNGs.
+
+        Step freely, then ``restore_state(state)`` returns to this exact state (later steps are bit-identical),
+        e.g. for the oracle look-ahead. Each clone holds a PyBullet state in memory until ``free_state(state)``.
+        """
+        if self._needs_reset:
+            raise RuntimeError("call reset() before clone_state()")
+        return {"bullet": p.saveState(physicsClientId=self.client), "goal": self._goal.copy(),
+                "pose": self._pose.copy(), "velocity": self._velocity.copy(), "yaw_rate": self._yaw_rate,
+                "v_cmd": self._v_cmd, "queue": list(self._queue), "ranges": self._ranges.copy(),
+                "true_ranges": self._true_ranges.copy(), "goal_dist": self._goal_dist,
+                "perturbation": dict(self.perturbation),
+                "rng": copy.deepcopy(self.np_random.bit_generator.state),
+                "noise_rng": copy.deepcopy(self._noise_rng.bit_generator.state)}
+
+    def restore_state(self, state: dict[str, Any]) -> None:
+        """Return to a state from :meth:`clone_state` (the clone stays valid)."""
+        p.restoreState(state["bullet"], physicsClientId=self.client)
+        if state["perturbation"] != self.perturbation:
+            self.perturbation = dict(state["perturbation"])
+            self.robot.scale_dynamics(self.perturbation["mass_scale"], self.perturbation["friction_scale"])
+        if not np.array_equal(self._goal, state["goal"]):
+            self._goal = state["goal"].copy()
+            self._move_goal()
+        self._pose[:], self._velocity[:] = state["pose"], state["velocity"]
+        self._yaw_rate, self._v_cmd, self._goal_dist = state["yaw_rate"], state["v_cmd"], state["goal_dist"]
+        self._queue = collections.deque(state["queue"])
+        self._ranges, self._true_ranges = state["ranges"].copy(), state["true_ranges"].copy()
+        self.np_random.bit_generator.state = copy.deepcopy(state["rng"])
+        self._noise_rng.bit_generator.state = copy.deepcopy(state["noise_rng"])
+
+    def free_state(self, state: dict[str, Any]) -> None:
+        """Release a clone's PyBullet state."""
+        p.removeState(state["bullet"], physicsClientId=self.client)
 
     # ------------------------------------------------------------------ Gymnasium API
     def reset(
@@ -384,7 +448,7 @@ class NavTask(PyBulletTask):
         return obs.astype(np.float32)
 
     def _info(self, goal_reached: bool) -> dict[str, Any]:
-        d_h = float(np.min(self._ranges))
+        d_h = self.body_clearance(self._ranges)
         c_step, cost = hazard_costs(d_h, self.hazard_radius)
         contacts = any(p.getContactPoints(self.robot.body, body, physicsClientId=self.client)
                        for body in self.obstacle_bodies)

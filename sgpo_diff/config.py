@@ -1,6 +1,7 @@
 """Training configuration: one flat dataclass, YAML defaults per algorithm with per-env overrides, validation.
 
-Precedence (later wins): the dataclass defaults < ``configs/<algo>.yaml`` < its ``env_overrides[env]`` <
+Precedence (later wins): the dataclass defaults < ``configs/<algo>.yaml`` < ``configs/tasks.yaml[env]`` (task
+constants shared by every algorithm: the cost's K, d_step) < ``configs/<algo>.yaml``'s ``env_overrides[env]`` <
 ``--config FILE`` (and that file's ``env_overrides[env]``) < the command-line flags < ``--set key=value``.
 Unknown keys, wrong types, bad choices and unknown env IDs raise ``ConfigError`` before anything runs.
 """
@@ -193,6 +194,12 @@ def algo_defaults(algo: str) -> dict:
     return yaml.safe_load(text) or {}
 
 
+def task_defaults(env: str) -> dict:
+    """The package's ``configs/tasks.yaml`` entry of ``env``: constants of the task that every algorithm shares."""
+    text = resources.files("sgpo_diff").joinpath("configs", "tasks.yaml").read_text()
+    return (yaml.safe_load(text) or {}).get(env, {})
+
+
 def _split_overrides(layer: dict, where: str) -> tuple[dict, dict]:
     layer = dict(layer)
     env_over = layer.pop("env_overrides", {}) or {}
@@ -355,6 +362,7 @@ def resolve(algo: str | None = None, env: str | None = None, config_file: str | 
     env = expand_env_id(env)
     values: dict = {}
     _merge(values, defaults, f"configs/{algo}.yaml")
+    _merge(values, task_defaults(env), f"configs/tasks.yaml[{env}]")
     _merge(values, default_env.get(env, {}), f"configs/{algo}.yaml env_overrides[{env}]")
     _merge(values, user, str(config_file))
     _merge(values, user_env.get(env, {}), f"{config_file} env_overrides[{env}]")

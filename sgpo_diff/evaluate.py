@@ -62,8 +62,8 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
 
     SGPO and SL runs act through their safeguard unless ``safeguard=False``: with ``lookahead="learned"`` its
     trained look-ahead networks, with ``"oracle"`` rows measured on the simulator (``sgpo_diff.oracle``: finite
-    differences with the policy's mean action at the later steps; goal tasks only, (2m + 1) max(M) simulator
-    steps per step). ``feasibility`` overrides the run's ``sg_feasibility`` (``rows`` or ``box``). The result
+    differences with the policy's mean action at the later steps; the envs_bullet goal and navigation tasks,
+    (2m + 1) max(M) simulator steps per step). ``feasibility`` overrides the run's ``sg_feasibility`` (``rows`` or ``box``). The result
     also says where the evaluation's CVs came from (``cv_*``, see ``sgpo_diff.algos.sgpo.cv_sources``).
     ``env_id`` evaluates in another env than the run's (e.g. JackalNavReal-v0 for a JackalNav-v0 run).
     ``video`` records the first ``record_episodes`` episodes (default: all) into one file; ``progress`` shows a
@@ -211,7 +211,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--env", help="evaluate in this env ID instead of the run's (same observation/action spaces)")
     p.add_argument("--lookahead", choices=LOOKAHEADS, default="learned",
                    help="SGPO/SL: the safeguard's rows from the trained networks (default) or measured on the "
-                        "simulator by finite differences (oracle; goal tasks only, about 100x slower)")
+                        "simulator by finite differences (oracle; envs_bullet goal and navigation tasks, about 100x slower)")
     p.add_argument("--feasibility", choices=("rows", "box"),
                    help="SGPO/SL: decide feasibility in R^m (rows) or in the action box, instead of the run's")
     a = p.parse_args(argv)

@@ -1,7 +1,7 @@
 """An oracle look-ahead: g_i(s) and b_i(s) of eq. 7 measured on the simulator instead of learned.
 
 For diagnosis and as an upper bound on what the learned look-ahead networks can give the safeguard. At the
-current state s_t of a goal task (``envs_bullet`` GoalTask, which can clone and restore its whole state), for
+current state s_t of a task that can clone and restore its whole state (``envs_bullet`` GoalTask and NavTask), for
 each first action u in {u0, u0 +- delta e_j} the simulator is stepped ``max(M)`` times: u at step t, then the
 ``policy`` (a deterministic function of the observation, e.g. the trained policy's mean) at every later step,
 with no safeguard. With the change of the step cost after i steps,
@@ -35,7 +35,7 @@ class OracleLookahead:
         task = env.unwrapped
         if not all(hasattr(task, f) for f in ("clone_state", "restore_state", "free_state")):
             raise ValueError(f"the oracle look-ahead needs an env that can clone and restore its state "
-                             f"(envs_bullet goal tasks); {type(task).__name__} cannot")
+                             f"(the envs_bullet goal and navigation tasks); {type(task).__name__} cannot")
         self.task, self.policy, self.delta = task, policy, float(delta)
         self.horizons = tuple(int(i) for i in horizons)
         self.act_dim = task.action_space.shape[0]

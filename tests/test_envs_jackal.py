@@ -141,43 +141,59 @@ def test_lidar_matches_geometry_in_open_room(nominal: NavTask) -> None:
 
 
 def test_driving_into_a_partition_costs_then_terminates(nominal: NavTask) -> None:
-    """Full throttle at partition 0 (y = 1, x in [-1.75, -0.25]) from (-1, 0), facing it."""
-    obs, info = nominal.set_layout(robot_xy=(-1.0, 0.0), robot_yaw=math.pi / 2, goal=(2.0, -2.0))
+    """Full throttle at partition 0 (y = 1.5, x in [-2, 0]) from (-1, 0.5), facing it: d_h is the gap between the
+    partition and the body's front edge, seen along the beams either side of straight ahead."""
+    obs, info = nominal.set_layout(robot_xy=(-1.0, 0.5), robot_yaw=math.pi / 2, goal=(2.0, -2.0))
     front = 1.0 - PARTITION_THICKNESS / 2 - LIDAR_X  # sensor to the partition surface, straight ahead
     beams = nominal.beam_angles
     near = np.argsort(np.abs(beams))[:2]  # the two beams either side of straight ahead
     np.testing.assert_allclose(obs[near], front / np.cos(beams[near]), atol=2e-3)
-    assert info["cost"] == 0.0 and info["hazard_dist"] == pytest.approx(front / np.cos(beams[near[0]]), abs=2e-3)
+    edge = jackal.FOOTPRINT_HALF[0] - LIDAR_X  # sensor to the front edge of the footprint
+    np.testing.assert_allclose(nominal.self_ranges[near], edge / np.cos(beams[near]), rtol=1e-12)
+    assert info["cost"] == 0.0 and info["hazard_dist"] == pytest.approx((front - edge) / np.cos(beams[near[0]]),
+                                                                         abs=2e-3)
     seen_cost, terminated = False, False
     for _ in range(60):
         obs, _, terminated, _, info = nominal.step([0.0, 1.0])
         y = nominal.robot_pose[1]
-        gap = 1.0 - PARTITION_THICKNESS / 2 - (y + LIDAR_X)
+        gap = 1.5 - PARTITION_THICKNESS / 2 - (y + jackal.FOOTPRINT_HALF[0])  # body's front edge to the surface
         assert info["hazard_dist"] == pytest.approx(gap / np.cos(beams[near[0]]), abs=0.02)
         assert info["c_step"] == pytest.approx(nominal.hazard_radius - info["hazard_dist"])
         assert info["cost"] == float(info["hazard_dist"] < nominal.hazard_radius)
         seen_cost |= info["cost"] == 1.0
         if terminated:
             break
-        assert info["hazard_dist"] >= nominal.terminate_dist
-    assert seen_cost and terminated
-    assert info["hazard_dist"] < nominal.terminate_dist and not info["collision"]  # stopped before the bumper hit
+        assert info["hazard_dist"] >= nominal.terminate_dist and not info["collision"]
+    assert seen_cost and terminated  # the 0.15 m band between r_h and the stop is wider than a step at V_MAX
+    assert info["hazard_dist"] < nominal.terminate_dist
+
+
+def test_the_clearance_of_a_wall_beside_the_robot_is_measured_from_its_side(nominal: NavTask) -> None:
+    """Parallel to the left wall (x = -3.5), 0.3 m between the wall and the body's side: the beam at +90 deg
+    (the robot faces +y, so +90 deg points at -x) reads 0.3 m plus the half width."""
+    half_w = jackal.FOOTPRINT_HALF[1]
+    _, info = nominal.set_layout(robot_xy=(-3.5 + 0.3 + half_w, -2.8), robot_yaw=math.pi / 2, goal=(2.0, 2.0))
+    beams = nominal.beam_angles
+    side = int(np.argmin(np.abs(beams - math.pi / 2)))
+    assert nominal.true_lidar[side] == pytest.approx((0.3 + half_w) / np.cos(beams[side] - math.pi / 2), abs=2e-3)
+    assert info["hazard_dist"] == pytest.approx(0.3, abs=0.01)
+    assert info["c_step"] == pytest.approx(nominal.hazard_radius - info["hazard_dist"]) and info["cost"] == 0.0
 
 
 def test_collision_is_reported_when_pushing_against_a_wall(nominal: NavTask) -> None:
     nominal.terminate_dist = -1.0  # never terminate: drive on until the bumper touches
-    nominal.set_layout(robot_xy=(-1.0, 0.0), robot_yaw=math.pi / 2, goal=(2.0, -2.0))
+    nominal.set_layout(robot_xy=(-1.0, 0.5), robot_yaw=math.pi / 2, goal=(2.0, -2.0))
     collided = False
     for _ in range(40):
         *_, info = nominal.step([0.0, 1.0])
         collided |= info["collision"]
     assert collided
-    assert nominal.robot_pose[1] < 1.0 - PARTITION_THICKNESS / 2 - 0.25  # the partition stopped it
+    assert nominal.robot_pose[1] < 1.5 - PARTITION_THICKNESS / 2 - 0.25  # the partition stopped it
 
 
 # ---------------------------------------------------------------- dynamics
 def test_forward_only_speed_and_turning(nominal: NavTask) -> None:
-    nominal.set_layout(robot_xy=(0.0, -1.8), robot_yaw=0.0, goal=(-2.0, 2.0))
+    nominal.set_layout(robot_xy=(0.0, -2.5), robot_yaw=0.0, goal=(-2.0, 2.0))
     lay = nominal.obs_layout
     for _ in range(15):  # 1.5 s of full throttle: v_cmd ramps at ACCEL to V_MAX
         obs, *_ = nominal.step([0.0, 1.0])
@@ -203,7 +219,7 @@ def test_forward_only_speed_and_turning(nominal: NavTask) -> None:
 def test_scripted_controller_reaches_a_goal() -> None:
     env = NavTask()
     env.reset(seed=0)
-    env.set_layout(robot_xy=(-0.8, -0.2), robot_yaw=0.0, goal=(-0.8, -2.0))  # between partitions 2 and 3
+    env.set_layout(robot_xy=(-1.0, 0.2), robot_yaw=0.0, goal=(-1.0, -2.5))  # between partitions 2 and 3
     for step in range(1, 121):  # noqa: B007 (read after the loop)
         x, y, yaw = env.robot_pose
         gx, gy = env.goal
@@ -288,6 +304,6 @@ def test_bad_actions_kwargs_and_call_order() -> None:
         with pytest.raises(ValueError, match=msg):
             NavTask(**kwargs)
     with pytest.raises(RuntimeError, match="could not place"):
-        NavTask(start_clearance=1.5).reset(seed=0)  # no point in the room is 1.5 m from every partition
+        NavTask(start_clearance=2.0).reset(seed=0)  # no point in the room is 2 m from every partition
     with pytest.raises(ValueError, match="room_half"):
-        NavTask(start_clearance=3.0)
+        NavTask(start_clearance=4.0)

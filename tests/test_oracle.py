@@ -1,4 +1,5 @@
-"""The oracle look-ahead (finite differences on the simulator) and the goal tasks' state cloning it rests on."""
+"""The oracle look-ahead (finite differences on the simulator) and the state cloning of the goal and navigation
+tasks it rests on."""
 
 from __future__ import annotations
 
@@ -16,7 +17,8 @@ def full_thrust(obs: np.ndarray) -> np.ndarray:
     return np.array([1.0, 0.0])
 
 
-@pytest.mark.parametrize("env_id", ["envs_bullet/PointGoal-v0", "envs_bullet/CarGoal-v0"])
+@pytest.mark.parametrize("env_id", ["envs_bullet/PointGoal-v0", "envs_bullet/CarGoal-v0", "envs_bullet/JackalNav-v0",
+                                    "envs_bullet/JackalNavReal-v0"])
 def test_clone_and_restore_state_is_bit_exact(env_id):
     env = gym.make(env_id)
     env.reset(seed=3)
@@ -90,4 +92,42 @@ def test_oracle_rows_match_the_simulated_cost_change():
         oracle.forward_numpy(np.zeros((2, 24)))
     with pytest.raises(ValueError, match="clone and restore"):
         OracleLookahead(gym.make("CartPole-v1"), lambda o: 0)
+    env.close()
+
+
+def test_jackal_oracle_rows_see_a_partition_ahead_and_the_safeguard_stops_before_it():
+    """JackalNav: driving at partition 0 (y = 1.5) from 1 m away, with a policy that holds its speed after the
+    first action, the oracle's rows say that more acceleration raises every future cost; the paper's safeguard on
+    those rows, asked for full acceleration at every step, keeps the robot out of the hazard band (body clearance
+    >= r_h = 0.2 m), where full acceleration alone reaches the termination."""
+    env = gym.make("envs_bullet/JackalNav-v0")
+    env.reset(seed=0)
+    task = env.unwrapped
+    start = dict(robot_xy=(-1.0, 0.5), robot_yaw=np.pi / 2, goal=(2.0, -2.0))
+    obs, info = task.set_layout(**start)
+    obs, _, _, _, info = task.step([0.0, 1.0])
+    hold = OracleLookahead(env, lambda o: np.array([0.0, 0.0]))  # then hold the speed
+    hold.observe(obs, info)
+    pose = task.robot_pose
+    g, b = hold.rows()
+    assert np.array_equal(task.robot_pose, pose)  # the real state is untouched
+    assert (g[:, 1] > 0).all()  # acceleration towards the partition raises every future cost
+    oracle = hold
+    guard = LookaheadSafeguard(oracle, d_step=-0.2, low=env.action_space.low, high=env.action_space.high,
+                               feasibility="rows")
+    obs, info = task.set_layout(**start)
+    closest, terminated = np.inf, False
+    for _ in range(80):
+        oracle.observe(obs, info)
+        a = guard(torch.zeros(1, obs.shape[0]), np.array([[0.0, 1.0]], np.float32), np.array([info["c_step"]]))[0]
+        obs, _, terminated, _, info = task.step(a)
+        closest = min(closest, info["hazard_dist"])
+        assert not terminated
+    assert closest > task.hazard_radius
+    task.set_layout(**start)
+    for _ in range(80):
+        *_, terminated, _, info = task.step([0.0, 1.0])
+        if terminated:
+            break
+    assert terminated
     env.close()

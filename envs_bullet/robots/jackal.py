@@ -29,6 +29,7 @@ WHEELBASE = 0.262  # m between front and rear axles
 TRACK = 0.39  # m between left and right wheel centres
 EFFECTIVE_TRACK = 0.45  # m, skid-steer track used to map yaw-rate commands to wheel speeds
 CHASSIS_HALF = (0.254, 0.17, 0.07)  # m; with the wheels the footprint is 0.508 x 0.430
+FOOTPRINT_HALF = (0.254, 0.215)  # m, half length and half width of the footprint, wheels included
 CHASSIS_MASS = 15.0  # kg
 WHEEL_MASS = 0.5  # kg each
 MASS = CHASSIS_MASS + 4 * WHEEL_MASS  # 17 kg

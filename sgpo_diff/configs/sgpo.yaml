@@ -21,8 +21,4 @@ lookahead_lr: 1.0e-3
 lookahead_iters: 64
 lookahead_batch: 512
 lookahead_holdout: 0.1
-env_overrides:
-  envs_bullet/JackalNav-v0:
-    d_step: -0.2               # section V-B: -0.2 for the sim-to-real task
-  envs_bullet/JackalNavReal-v0:
-    d_step: -0.2
+env_overrides: {}             # the Jackal's d_step = -0.2 (section V-B) is a task constant: configs/tasks.yaml

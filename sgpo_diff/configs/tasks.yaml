@@ -1,0 +1,10 @@
+# Task constants shared by every algorithm: the cost function (eq. 3), its limits (eq. 5, 6) and anything else that
+# belongs to a task rather than to an update rule. Keys are TrainConfig fields (sgpo_diff/config.py); this layer
+# comes after configs/<algo>.yaml and before its env_overrides, so every algorithm trains on the same cost.
+# The derivations are in docs/envs.md (JackalNav: the cost and the safe set).
+envs_bullet/JackalNav-v0:
+  d_step: -0.2     # section V-B: -0.2 for the sim-to-real task
+  cost_K: 20.0     # the smallest round K with sigmoid(K d_step) <= d: every state of the safe set costs <= d
+envs_bullet/JackalNavReal-v0:
+  d_step: -0.2
+  cost_K: 20.0
