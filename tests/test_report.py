@@ -18,7 +18,7 @@ ENV = "envs_bullet/PointGoal-v0"  # max_episode_steps 100 below: CV limit 0.025 
 
 
 def write_run(d: Path, algo: str, seed: int, ep_cv, ep_return, cv_per_step, wall=10.0, label=None, env=ENV,
-              extra=None):
+              extra=None, jc=None):
     d.mkdir(parents=True)
     (d / "config.yaml").write_text(f"algo: {algo}\nenv: {env}\nseed: {seed}\nsteps_per_epoch: 1000\n"
                                    "cost_limit_per_step: 0.025\nenv_kwargs: {max_episode_steps: 100}\n")
@@ -32,16 +32,17 @@ def write_run(d: Path, algo: str, seed: int, ep_cv, ep_return, cv_per_step, wall
             w.writerow({**{c: "nan" for c in COLUMNS}, "total_steps": 1000 * (i + 1), "epoch": i + 1, "ep_cv": cv,
                         "ep_return": ret, "score": ret / (1 + cv) if not math.isnan(cv) else "nan",
                         "cv_per_step": cv_per_step, "wall_time": wall * (i + 1) / len(ep_cv),
+                        "jc": jc[i] if jc else "nan", "jc_limit": 2.5,
                         **{k: v[i] for k, v in extra.items()}})
 
 
 @pytest.fixture
 def runs(tmp_path):
     r = tmp_path / "runs"
-    write_run(r / "a", "cpo", 0, [10, 4, 2, 3, 1], [1, 2, 3, 4, 5], 0.01, wall=10)
-    write_run(r / "b", "cpo", 1, [8, 2, 4, float("nan"), 1], [2, 3, 4, 5, 6], 0.02, wall=20)
-    write_run(r / "c", "ppo", 0, [10] * 5, [9] * 5, 0.1)
-    write_run(r / "d", "sgpo", 0, [0] * 5, [3] * 5, 0.0, label="sgpo-M3")
+    write_run(r / "a", "cpo", 0, [10, 4, 2, 3, 1], [1, 2, 3, 4, 5], 0.01, wall=10, jc=[5, 3, 2, 2, 1])
+    write_run(r / "b", "cpo", 1, [8, 2, 4, float("nan"), 1], [2, 3, 4, 5, 6], 0.02, wall=20, jc=[4, 3, 3, 2, 2])
+    write_run(r / "c", "ppo", 0, [10] * 5, [9] * 5, 0.1, jc=[10] * 5)
+    write_run(r / "d", "sgpo", 0, [0] * 5, [3] * 5, 0.0, label="sgpo-M3", jc=[0.5] * 5)
     return r
 
 
@@ -55,8 +56,13 @@ def test_table_values_by_hand(runs):
     assert cpo["train_cvs"] == pytest.approx([50, 100])           # 5 epochs x 1000 steps x cv_per_step
     assert cpo["final_return"] == pytest.approx([4, 5])             # mean of the last 3 epochs
     assert cpo["final_cv"] == pytest.approx([2, (2 + 4 + 1) / 3])    # the last 3 epochs with episodes
+    assert cpo["final_cv_per_1000"] == pytest.approx([10, 20])      # 1000 x cv_per_step
+    # the constraint CPO optimises: mean J_C [4.5, 3, 2.5, 2, 1.5] vs its limit 2.5 holds from the third epoch on
+    assert cpo["jc_limit"] == 2.5 and cpo["steps_to_jc_limit"] == 2000
+    assert cpo["final_jc"] == pytest.approx([5 / 3, 7 / 3])
     assert cpo["wall_time"] == pytest.approx([10, 20]) and cpo["seeds"] == [0, 1]
     assert math.isnan(report.summarise(g["ppo"])["steps_to_constraint"])
+    assert math.isnan(report.summarise(g["ppo"])["steps_to_jc_limit"])
     assert report.summarise(g["sgpo-M3"])["steps_to_constraint"] == 0
 
 
@@ -72,9 +78,10 @@ def test_report_writes_the_markdown_and_the_plots(runs, tmp_path, capsys):
     out = tmp_path / "out"
     assert report.main([str(runs), "--out", str(out)]) == 0
     md = (out / "results.md").read_text()
-    assert "| CPO | 4,000 | 75 ± 25 | 4.50 ± 0.50 |" in md
-    assert "| PPO | not reached | 500 | 9.00 |" in md
-    assert "| SGPO-M3 | 0 |" in md and "![PointGoal-v0](PointGoal-v0.png)" in md
+    assert "J_C limit: 2.5;" in md
+    assert "| CPO | 4,000 | 2,000 | 75 ± 25 | 4.50 ± 0.50 | 1.550 ± 0.050 | 2.2 ± 0.2 | 15.0 ± 5.0 | 2.00 ± 0.33 |" in md
+    assert "| PPO | not reached | not reached | 500 | 9.00 |" in md
+    assert "| SGPO-M3 | 0 | 0 |" in md and "![PointGoal-v0](PointGoal-v0.png)" in md
     with Image.open(out / "PointGoal-v0.png") as im:
         assert im.size[0] > 200 and im.size[1] > 200
     assert (out / "PointGoal-v0.png").stat().st_size < 150_000

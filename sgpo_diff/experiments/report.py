@@ -10,11 +10,14 @@ green, PPO red. ``results.md`` holds one table per env (rows: curves) with
 * steps to constraint: the env steps after which the mean-over-seeds CV per episode stays <= the limit for every
   later logged epoch (the start of the first epoch of that tail: 0 means from the start; "not reached" if the last
   epoch is above the limit);
+* steps to J_C limit: the same for the constraint the update rules optimise, the mean-over-seeds ``jc`` (the
+  J_C estimate of each epoch) against its limit D = d / (1 - gamma);
 * training CVs: the total number of constraint violations over all training steps, sum_epochs cv_per_step x
   steps_per_epoch (mean +- std over seeds);
-* final return / final score / final CV / final episode length: mean over the last ``--final-epochs`` epochs that
-  finished episodes, then mean +- std over seeds (the length shows where a low CV per episode comes from episodes
-  that end early, e.g. JackalNav's termination near an obstacle);
+* final return / final score / final CV per episode / final CVs per 1000 steps / final J_C / final episode length:
+  mean over the last ``--final-epochs`` epochs (that finished episodes, for the per-episode ones), then mean +- std
+  over seeds (the length and the CVs per 1000 steps show where a low CV per episode comes from episodes that end
+  early, e.g. at a crash);
 * wall time: training seconds (progress.csv ``wall_time``), mean over seeds, and per env step relative to the
   CPO curve of the same env (n/a without one; a ratio is only fair for runs trained on the same machine at the
   same load); seeds: how many runs;
@@ -213,12 +216,19 @@ def summarise(runs: list[Run], final_epochs: int = 3) -> dict:
         v = v[np.isfinite(v)]
         return float(np.mean(v[-final_epochs:])) if len(v) else math.nan
 
+    jc_steps, jc_m, _ = mean_curve(runs, "jc", keep_empty=True)
+    jc_limit = float(runs[0].rows[-1].get("jc_limit", math.nan) or math.nan)
     return {
         "steps_to_constraint": steps_to_constraint(steps, cv_m, limit, runs[0].steps_per_epoch),
+        "steps_to_jc_limit": (steps_to_constraint(jc_steps, jc_m, jc_limit, runs[0].steps_per_epoch)
+                              if len(jc_steps) and math.isfinite(jc_limit) else math.nan),
         "train_cvs": [float(np.nansum(r.col("cv_per_step")) * r.steps_per_epoch) for r in runs],
         "final_return": [final(r, "ep_return") for r in runs],
         "final_score": [final(r, "score") for r in runs],
         "final_cv": [final(r, "ep_cv") for r in runs],
+        "final_cv_per_1000": [1000.0 * final(r, "cv_per_step") for r in runs],
+        "final_jc": [final(r, "jc") for r in runs],
+        "jc_limit": jc_limit,
         "final_length": [final(r, "ep_length") for r in runs],
         "wall_time": [float(r.col("wall_time")[-1]) for r in runs],
         "total_steps": [int(r.rows[-1]["total_steps"]) for r in runs],
@@ -233,26 +243,34 @@ def _ratio(x: float, y: float) -> str:
 
 def markdown_table(env: str, groups: dict[str, list[Run]], final_epochs: int = 3) -> str:
     offline = any(r.offline for runs in groups.values() for r in runs)
+    first = next(iter(groups.values()))
+    jc_limit = summarise(first, final_epochs)["jc_limit"]
     lines = [f"### {env}", "",
-             f"CV limit per episode: {next(iter(groups.values()))[0].cv_limit:g}; final = mean of the last "
+             f"CV limit per episode: {first[0].cv_limit:g}; J_C limit: {jc_limit:g}; final = mean of the last "
              f"{final_epochs} epochs; mean ± std over seeds." + (
                  " Offline: the steps and CVs of RRL's offline phase, before training and not among the env "
                  "steps or the training CVs." if offline else ""), "",
-             "| algorithm | steps to constraint | training CVs | final return | final score | final CV/episode | "
-             "final episode length | env steps | wall time (s) | wall time per step / CPO's | seeds |" + (
-                 " offline steps (CVs) |" if offline else ""),
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|" + ("---:|" if offline else "")]
+             "| algorithm | steps to constraint | steps to J_C limit | training CVs | final return | final score | "
+             "final CV/episode | final CVs/1000 steps | final J_C | final episode length | env steps | wall time (s) "
+             "| wall time per step / CPO's | seeds |" + (" offline steps (CVs) |" if offline else ""),
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|" + ("---:|" if offline else "")]
     per_step = lambda runs: np.mean([r.col("wall_time")[-1] / float(r.rows[-1]["total_steps"]) for r in runs])  # noqa: E731
     cpo = per_step(groups["cpo"]) if "cpo" in groups else math.nan
     for runs in groups.values():
         s = summarise(runs, final_epochs)
-        stc = "not reached" if math.isnan(s["steps_to_constraint"]) else f"{s['steps_to_constraint']:,.0f}"
+        stc, stj = (_steps_cell(s["steps_to_constraint"]), _steps_cell(s["steps_to_jc_limit"]))
         steps = sorted(set(s["total_steps"]))
-        lines.append(f"| {runs[0].title} | {stc} | {_ms(s['train_cvs'], ',.0f')} | {_ms(s['final_return'], '.2f')} "
-                     f"| {_ms(s['final_score'], '.3f')} | {_ms(s['final_cv'], '.1f')} | {_ms(s['final_length'], '.0f')} | "
+        lines.append(f"| {runs[0].title} | {stc} | {stj} | {_ms(s['train_cvs'], ',.0f')} | "
+                     f"{_ms(s['final_return'], '.2f')} | {_ms(s['final_score'], '.3f')} | {_ms(s['final_cv'], '.1f')} | "
+                     f"{_ms(s['final_cv_per_1000'], '.1f')} | {_ms(s['final_jc'], '.2f')} | "
+                     f"{_ms(s['final_length'], '.0f')} | "
                      f"{'/'.join(f'{x:,}' for x in steps)} | {np.mean(s['wall_time']):.0f} | "
                      f"{_ratio(per_step(runs), cpo)} | {len(runs)} |" + (f" {_offline_cell(runs)} |" if offline else ""))
     return "\n".join(lines) + "\n"
+
+
+def _steps_cell(steps: float) -> str:
+    return "not reached" if math.isnan(steps) else f"{steps:,.0f}"
 
 
 def _offline_cell(runs: list[Run]) -> str:
