@@ -1,7 +1,9 @@
 """``python -m sgpo_diff.evaluate RUN_DIR [RUN_DIR ...] [--episodes N] [--lookahead oracle] [--csv out.csv]``.
 
 Runs the run's last checkpoint (policy and frozen observation normaliser) for N episodes in a fresh env and prints
-the mean return, CV count (sum of info["cost"]) and score (eq. 14) per episode. Evaluation seeds are
+the mean return, CV count (sum of info["cost"]) and score (eq. 14) per episode, the episode length and the share
+of episodes that ended in a termination, and the mean executed action beside the policy's own mean action mu(s)
+over the visited states (what the policy has learned to command, safeguard or not). Evaluation seeds are
 ``--seed + i`` (default 1_000_000 + i), disjoint from the training seeds' episode streams. ``--video`` records the
 episodes (``--record-episodes N``: the first N) from ``render_mode="rgb_array"``: a ``.gif`` with Pillow, an
 ``.mp4`` with the ffmpeg binary of the imageio-ffmpeg package (no system ffmpeg needed).
@@ -114,6 +116,7 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
             guard.net = oracle = OracleLookahead(env, mean_action, cfg.horizons)  # the run's safeguard, measured rows
     gen = torch.Generator().manual_seed(seed)
     rets, cvs, scores, frames, step_cv, step_next_c = [], [], [], [], [], []
+    lengths, ends_in_termination, executed, policy_mean = [], [], [], []
     n_record = episodes if record_episodes is None else min(record_episodes, episodes)
     bar = None
     if progress:
@@ -123,19 +126,23 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
     for ep in range(episodes):
         obs, info = env.reset(seed=seed + ep)
         ret = cv = 0.0
-        done = False
+        done, length, term = False, 0, False
         while not done:
             if oracle is not None:
                 oracle.observe(obs, info)
+            policy_mean.append(agent.act(obs, deterministic=True, safeguard=False))  # mu(s), clipped to the box
             act = agent.act(obs, info, deterministic, safeguard, gen)  # the run's correction step, as in training
+            executed.append(act)
             obs, r, term, trunc, info = env.step(act)
-            ret, cv, done = ret + r, cv + info["cost"], term or trunc
+            ret, cv, done, length = ret + r, cv + info["cost"], term or trunc, length + 1
             step_cv.append(info["cost"])
             step_next_c.append(info["c_step"])
             if video and ep < n_record:
                 frames.append(env.render())
         rets.append(ret)
         cvs.append(cv)
+        lengths.append(length)
+        ends_in_termination.append(bool(term))
         scores.append(score(ret, cv))
         if bar is not None:
             bar.update(1)
@@ -156,14 +163,17 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
            "feasibility": guard.feasibility if guard is not None else None,
            **stats, **sources,
            "return_mean": float(np.mean(rets)), "return_std": float(np.std(rets)), "cv_mean": float(np.mean(cvs)),
-           "cv_std": float(np.std(cvs)), "score_mean": float(np.mean(scores)), "score_std": float(np.std(scores))}
+           "cv_std": float(np.std(cvs)), "score_mean": float(np.mean(scores)), "score_std": float(np.std(scores)),
+           "length_mean": float(np.mean(lengths)), "terminated": float(np.mean(ends_in_termination)),
+           "action_mean": np.mean(executed, axis=0).tolist(), "policy_action_mean": np.mean(policy_mean, axis=0).tolist()}
     if video:
         out["video"] = write_video(frames, Path(video))
     return out
 
 
 CSV_COLUMNS = ["run_dir", "env", "episodes", "deterministic", "safeguard", "lookahead", "feasibility", "return_mean",
-               "return_std", "cv_mean", "cv_std", "score_mean", "score_std", "sg_intervention", "sg_clipped",
+               "return_std", "cv_mean", "cv_std", "score_mean", "score_std", "length_mean", "terminated",
+               "action_mean", "policy_action_mean", "sg_intervention", "sg_clipped",
                "sg_correction", "sg_outside_box", "sg_kept_rows", "cv_steps", "cv_all_kept", "cv_some_dropped",
                "cv_all_dropped", "cv_clipped", "cv_pred_cost", "cv_real_cost"]
 
@@ -176,7 +186,12 @@ def append_csv(path: Path, row: dict) -> None:
         w = csv.DictWriter(f, fieldnames=CSV_COLUMNS, extrasaction="ignore")
         if new:
             w.writeheader()
-        w.writerow({k: row.get(k, "") for k in CSV_COLUMNS})
+        w.writerow({k: " ".join(f"{v:.6g}" for v in row[k]) if isinstance(row.get(k), list) else row.get(k, "")
+                    for k in CSV_COLUMNS})
+
+
+def _vec(x: list[float]) -> str:
+    return "(" + ", ".join(f"{v:+.3f}" for v in x) + ")"
 
 
 def _print(res: dict, deterministic: bool) -> None:
@@ -186,7 +201,10 @@ def _print(res: dict, deterministic: bool) -> None:
                  f"{res['sg_intervention']:.1%} of actions corrected, {res['sg_clipped']:.1%} clipped")
     print(f"{res['run_dir']}: {res['env']}, {res['episodes']} episodes ({mode}): return {res['return_mean']:.2f} ± "
           f"{res['return_std']:.2f}, CV {res['cv_mean']:.1f} ± {res['cv_std']:.1f}, score "
-          f"{res['score_mean']:.3f} ± {res['score_std']:.3f}")
+          f"{res['score_mean']:.3f} ± {res['score_std']:.3f}, length {res['length_mean']:.0f} "
+          f"({res['terminated']:.0%} terminated)")
+    print(f"  mean action executed {_vec(res['action_mean'])}, the policy's mean action mu(s) "
+          f"{_vec(res['policy_action_mean'])}")
     if res.get("cv_steps"):
         print(f"  CV steps: {res['cv_steps']:.0f}; every row kept {res['cv_all_kept']:.0%}, some dropped "
               f"{res['cv_some_dropped']:.0%}, all dropped {res['cv_all_dropped']:.0%}, a* clipped "

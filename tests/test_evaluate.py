@@ -29,6 +29,31 @@ def test_evaluate_is_reproducible_and_consistent(run_dir):
     for r in (a, s1):
         assert np.isfinite(r["return_mean"]) and r["cv_mean"] >= 0 and r["episodes"] == 3
         assert r["env"] == "envs_bullet/PointGoal-v0"
+        assert r["length_mean"] == 100 and r["terminated"] == 0.0  # the goal tasks only end at the time limit
+    # deterministic without a safeguard: the executed action is the policy's mean action, clipped to the box
+    assert a["action_mean"] == pytest.approx(a["policy_action_mean"])
+    assert s1["action_mean"] != pytest.approx(s1["policy_action_mean"])  # sampled
+    assert all(-1 <= v <= 1 for v in a["policy_action_mean"]) and len(a["action_mean"]) == 2
+
+
+def test_episode_length_and_terminations_are_counted(monkeypatch):
+    """A Jackal agent that never brakes ends every episode at a wall: evaluate counts them as terminated."""
+    from sgpo_diff import evaluate as ev
+    from sgpo_diff.nn import GaussianPolicy, ObsNormalizer
+
+    class FullAhead:
+        cfg = cfgmod.resolve("ppo", "envs_bullet/JackalNav-v0")
+        total_steps, obs_dim, safeguard = 0, 31, None
+        policy, normalizer = GaussianPolicy(31, 2), ObsNormalizer(31)
+        algo = type("NoCorrection", (), {"corrector": None})()
+
+        def act(self, obs, info=None, deterministic=True, safeguard=True, generator=None):
+            return np.array([0.0, 1.0])
+
+    monkeypatch.setattr(ev, "load_agent", lambda run_dir, warn=None: FullAhead())
+    res = ev.evaluate("unused", episodes=2)
+    assert res["terminated"] == 1.0 and res["length_mean"] < 500  # the time limit is 500 steps
+    assert res["action_mean"] == [0.0, 1.0] and res["policy_action_mean"] == [0.0, 1.0]
 
 
 def test_cli_prints_results_and_writes_gif(run_dir, tmp_path, capsys):
