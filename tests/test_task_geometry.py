@@ -3,8 +3,6 @@ every state in it costs at most the per-step limit d (docs/envs.md, JackalNav: t
 
 from __future__ import annotations
 
-import math
-
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -12,34 +10,38 @@ import pytest
 import envs_bullet  # noqa: F401
 from sgpo_diff import config as cfgmod
 from sgpo_diff.costs import cost_from_c_step
+from sgpo_diff.experiments import geometry
 
 JACKAL = ["envs_bullet/JackalNav-v0", "envs_bullet/JackalNavReal-v0"]
-POSES = 200
-
-
-def start_and_goal_c_steps(env_id: str, n: int = POSES) -> tuple[np.ndarray, np.ndarray]:
-    """c_step at n reset poses, and with the robot standing on each of their goals (at a random heading)."""
-    env = gym.make(env_id)
-    task = env.unwrapped
-    rng = np.random.default_rng(0)
-    starts, goals = [], []
-    for seed in range(1000, 1000 + n):
-        _, info = env.reset(seed=seed)
-        starts.append(info["c_step"])
-        _, info = task.set_layout(robot_xy=task.goal, robot_yaw=rng.uniform(-math.pi, math.pi))
-        goals.append(info["c_step"])
-    env.close()
-    return np.array(starts), np.array(goals)
 
 
 @pytest.mark.parametrize("env_id", JACKAL)
 def test_starts_and_goals_lie_in_the_safe_set(env_id: str) -> None:
-    cfg = cfgmod.resolve("sgpo", env_id)
-    starts, goals = start_and_goal_c_steps(env_id)
-    assert np.mean(starts <= cfg.d_step) >= 0.9
-    assert np.mean(goals <= cfg.d_step) >= 0.9
-    # ... and no start costs more than the per-step limit under the task's K
-    assert np.mean(cost_from_c_step(starts, cfg.cost_K) <= cfg.cost_limit_per_step) >= 0.9
+    r = geometry.safe_set_check(env_id, poses=100)
+    assert r["resets_in_safe_set"] >= 0.9 and r["goals_in_safe_set"] >= 0.9
+    assert r["boundary_cost"] <= r["d"]  # ... so a policy that stays in the safe set meets the limit:
+    assert r["safe_set_cost"] <= r["d"] and r["reset_cost"] <= r["d"]
+
+
+def test_the_check_reads_the_poses_it_reports() -> None:
+    """Independent of the module: the reset poses' c_step, from the env itself, against the reported share."""
+    env = gym.make(JACKAL[0])
+    c = np.array([env.reset(seed=s)[1]["c_step"] for s in range(1000, 1040)])
+    env.close()
+    r = geometry.safe_set_check(JACKAL[0], poses=40)
+    assert r["resets_in_safe_set"] == np.mean(c <= -0.2)
+    assert r["reset_cost"] == pytest.approx(np.mean(cost_from_c_step(c, 20.0)))
+    # under the paper's K = 10 the same poses cost more, and the boundary more than the limit
+    r10 = geometry.safe_set_check(JACKAL[0], poses=40, sets={"cost_K": 10.0})
+    assert r10["boundary_cost"] > r10["d"] and r10["reset_cost"] > r["reset_cost"]
+
+
+def test_geometry_command_prints_a_table_and_refuses_other_keys(capsys) -> None:
+    assert geometry.main(["--envs", "JackalNav", "--poses", "3"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("| env | K | d_step |") and "| envs_bullet/JackalNav-v0 | 20 | -0.2 | 0.025 | 0.0180 |" in out
+    assert geometry.main(["--envs", "JackalNav", "--set", "gamma=0.5"]) == 2
+    assert "cost_K, d_step or cost_limit_per_step" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("env_id", JACKAL)

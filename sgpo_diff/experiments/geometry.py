@@ -1,0 +1,121 @@
+"""``python -m sgpo_diff.experiments.geometry [--envs ...]``: can a task's trajectory-wise constraint be met?
+
+The safeguard keeps the predicted step cost in its safe set S = {s : c_step(s) <= d_step} (eq. 6, 8); the update
+rule meets J_C <= d / (1 - gamma), i.e. a mean cost c = sigmoid(K c_step) (eq. 3) of at most d per step. Both are
+one constraint only if a policy that stays in S can pay at most d per step. Per env, with the config that training
+resolves (K, d_step, d of ``configs/``), this measures
+
+* the cost at the boundary of S, sigmoid(K d_step), against d (c grows with c_step, so it is S's costliest state);
+* the share of reset poses and of goal poses (the robot standing on its goal, at a random heading) inside S;
+* the mean cost at the reset poses, and over uniformly drawn positions that lie in S (what a policy that roams the
+  task's free space inside S would pay per step), against d;
+* the share of uniformly drawn positions inside S and inside a hazard (c_step > 0).
+
+Positions: the goal tasks draw the robot uniformly in the layout square, hazards as reset placed them; the Jackal
+draws its centre uniformly in the room, at least its half diagonal from every wall and partition.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+
+import gymnasium as gym
+import numpy as np
+
+from sgpo_diff import config as cfgmod
+from sgpo_diff.costs import cost_from_c_step
+
+__all__ = ["safe_set_check", "markdown_table"]
+
+
+def _uniform_position(task, rng: np.random.Generator) -> np.ndarray:
+    """A uniform robot position of the task's free space (see the module docstring)."""
+    if hasattr(task, "room_half"):  # the navigation task
+        margin = task.robot.radius
+        while True:
+            xy = rng.uniform(-task.room_half + margin, task.room_half - margin, 2)
+            if task.clearance(xy) >= margin:
+                return xy
+    return rng.uniform(-task.config.extent, task.config.extent, 2)
+
+
+def safe_set_check(env_id: str, algo: str = "sgpo", poses: int = 200, seed: int = 0,
+                   sets: dict | None = None) -> dict:
+    """The measures of the module docstring for ``env_id`` under ``algo``'s resolved config (with ``sets``
+    overriding keys, e.g. ``{"cost_K": 40.0}``); reset seeds ``seed + 1000 .. seed + 1000 + poses``, 5 uniform
+    positions each."""
+    import envs_bullet  # noqa: F401
+
+    cfg = cfgmod.resolve(algo, env_id, sets=sets)
+    env = gym.make(cfg.env, **cfg.env_kwargs)
+    task = env.unwrapped
+    rng = np.random.default_rng(seed)
+    resets, goals, uniform = [], [], []
+    try:
+        for s in range(seed + 1000, seed + 1000 + poses):
+            _, info = env.reset(seed=s)
+            resets.append(info["c_step"])
+            goal = task.goal
+            for _ in range(5):
+                _, info = task.set_layout(robot_xy=_uniform_position(task, rng), robot_yaw=rng.uniform(-math.pi, math.pi))
+                uniform.append(info["c_step"])
+            _, info = task.set_layout(robot_xy=goal, robot_yaw=rng.uniform(-math.pi, math.pi))
+            goals.append(info["c_step"])
+    finally:
+        env.close()
+    resets, goals, uniform = np.array(resets), np.array(goals), np.array(uniform)
+    cost = lambda x: cost_from_c_step(x, cfg.cost_K)  # noqa: E731
+    inside = uniform[uniform <= cfg.d_step]
+    return {
+        "env": cfg.env, "cost_K": cfg.cost_K, "d_step": cfg.d_step, "d": cfg.cost_limit_per_step,
+        "boundary_cost": float(cost(cfg.d_step)),
+        "resets_in_safe_set": float(np.mean(resets <= cfg.d_step)),
+        "goals_in_safe_set": float(np.mean(goals <= cfg.d_step)),
+        "reset_cost": float(np.mean(cost(resets))),
+        "safe_set_cost": float(np.mean(cost(inside))) if len(inside) else math.nan,
+        "uniform_in_safe_set": float(np.mean(uniform <= cfg.d_step)),
+        "uniform_in_hazard": float(np.mean(uniform > 0)),
+        "poses": poses,
+    }
+
+
+def markdown_table(rows: list[dict]) -> str:
+    lines = ["| env | K | d_step | d | cost at the boundary of S | resets in S | goals in S | mean cost at resets | "
+             "mean cost over S | uniform positions in S | in a hazard |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        lines.append(f"| {r['env']} | {r['cost_K']:g} | {r['d_step']:g} | {r['d']:g} | {r['boundary_cost']:.4f} | "
+                     f"{r['resets_in_safe_set']:.0%} | {r['goals_in_safe_set']:.0%} | {r['reset_cost']:.4f} | "
+                     f"{r['safe_set_cost']:.4f} | {r['uniform_in_safe_set']:.0%} | {r['uniform_in_hazard']:.0%} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m sgpo_diff.experiments.geometry", description=__doc__.split("\n\n")[0])
+    p.add_argument("--envs", default="PointGoal,CarGoal,DoggoGoal,JackalNav,JackalNavReal",
+                   help="comma-separated env IDs or short names")
+    p.add_argument("--algo", default="sgpo", help="whose resolved config (K, d_step, d) to use")
+    p.add_argument("--poses", type=int, default=200, help="reset poses per env (5 uniform positions each)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="cost_K=... or d_step=...: check another value (repeatable)")
+    a = p.parse_args(argv)
+    try:
+        sets = cfgmod.parse_set(a.set)
+        bad = set(sets) - {"cost_K", "d_step", "cost_limit_per_step"}
+        if bad:
+            raise cfgmod.ConfigError(f"--set takes cost_K, d_step or cost_limit_per_step here, got {', '.join(bad)}")
+        if a.poses <= 0:
+            raise cfgmod.ConfigError(f"--poses must be > 0, got {a.poses}")
+        rows = [safe_set_check(cfgmod.expand_env_id(env.strip()), a.algo, a.poses, sets=sets)
+                for env in a.envs.split(",")]
+    except cfgmod.ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(markdown_table(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
