@@ -18,6 +18,7 @@ from typing import Any
 
 import yaml
 
+from sgpo_diff.costs import SHARPNESS_DEFAULT
 from sgpo_diff.rundir import atomic_write_text
 
 ALGO_NAMES = ("sgpo", "sl", "cpo", "trpo", "ppo", "ppo-lag", "rrl")
@@ -58,7 +59,7 @@ class TrainConfig:
     progress_bar: bool = True      # tqdm bar (steps, return, CV, cost)
     checkpoint_every: int = 0      # also keep checkpoints/epoch_XXXX.pt every k epochs (0: only last.pt)
     # costs and constraint (eq. 2, 3)
-    cost_K: float = 10.0           # K of eq. 3
+    cost_K: float = SHARPNESS_DEFAULT  # K of eq. 3: 40, every state with c_step <= d_step costs <= d (paper: 10)
     cost_limit_per_step: float = 0.025  # d; the constraint is J_C <= d / (1 - gamma)
     jc_estimator: str = "rate"     # how J_C of the policy is estimated: rate or episode
     terminal_cost: str = "absorbing"  # cost-to-go after a termination: absorbing (its cost goes on) or zero

@@ -1,6 +1,6 @@
 """Costs, the trajectory-wise limit and the score of the paper.
 
-    c(s)      = sigmoid(k * c_step(s)),  k = 10 (the sharpness, config key cost_K)   (eq. 3)
+    c(s)      = sigmoid(k * c_step(s)),  k the sharpness (config key cost_K; the paper: 10)   (eq. 3)
     J_C(pi)   = E[ sum_t gamma^t c_t ]  <=  d / (1 - gamma)        (eq. 2, 5; d per step)
     d_step    = -sigma * Phi^-1(1 - eps)                           (eq. 6)
     score     = sum_t r_t / (1 + sum_t CV_t)   per episode         (eq. 14)
@@ -23,8 +23,23 @@ import math
 import numpy as np
 from scipy.stats import norm
 
-SHARPNESS_DEFAULT = 10.0        # eq. 3, section V-A
 D_PER_STEP = 0.025      # section V-B: Safety Gym's 25 CVs per 1000-step episode
+D_STEP_DEFAULT = -0.1   # section V-B: the step-wise limit d_step in simulation
+PAPER_SHARPNESS = 10.0  # section V-A
+
+
+def safe_set_sharpness(d: float = D_PER_STEP, d_step: float = D_STEP_DEFAULT) -> float:
+    """The smallest K with sigmoid(K d_step) <= d: every state of the safeguard's safe set c_step <= d_step then
+    costs at most the per-step limit d, so a policy that the safeguard keeps in it meets the trajectory-wise
+    constraint. K = ln((1 - d) / d) / |d_step| (36.6 for d = 0.025, d_step = -0.1; 18.3 for d_step = -0.2)."""
+    if not 0.0 < d < 0.5 or not d_step < 0.0:
+        raise ValueError(f"need 0 < d < 0.5 and d_step < 0, got d={d}, d_step={d_step}")
+    return math.log((1.0 - d) / d) / -d_step
+
+
+# K of eq. 3 by default: safe_set_sharpness() rounded up to 40 (the paper's 10 makes the safe set's boundary cost
+# sigmoid(-1) = 0.27, eleven times d); docs/envs.md, "The cost and the safe set".
+SHARPNESS_DEFAULT = 40.0
 
 
 def cost_from_c_step(c_step: np.ndarray | float, sharpness: float = SHARPNESS_DEFAULT) -> np.ndarray:

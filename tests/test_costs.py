@@ -16,7 +16,8 @@ from sgpo_diff.costs import (
 
 def test_cost_is_sigmoid_of_K_c_step_eq3():
     c_step = np.array([-1.0, -0.2, 0.0, 0.05, 0.2])
-    np.testing.assert_allclose(cost_from_c_step(c_step), 1 / (1 + np.exp(-10 * c_step)), rtol=1e-12)
+    np.testing.assert_allclose(cost_from_c_step(c_step, 10.0), 1 / (1 + np.exp(-10 * c_step)), rtol=1e-12)
+    np.testing.assert_allclose(cost_from_c_step(c_step), 1 / (1 + np.exp(-40 * c_step)), rtol=1e-12, atol=1e-15)  # default K
     assert cost_from_c_step(0.0) == pytest.approx(0.5)
     # stable at the extremes, -inf (no hazards) gives 0, +big gives 1
     out = cost_from_c_step(np.array([-np.inf, -1e6, 1e6]))
@@ -45,3 +46,15 @@ def test_jc_estimators():
     assert discounted_sum([1, 1, 1], 0.5) == pytest.approx(1.75)
     assert jc_episode_estimate([1.0, 3.0]) == pytest.approx(2.0)
     assert math.isnan(jc_episode_estimate([]))
+
+
+def test_safe_set_sharpness_puts_the_boundary_cost_at_the_limit():
+    from sgpo_diff.costs import safe_set_sharpness
+
+    for d, d_step in ((0.025, -0.1), (0.025, -0.2), (0.01, -0.05)):
+        k = safe_set_sharpness(d, d_step)
+        assert float(cost_from_c_step(d_step, k)) == pytest.approx(d, rel=1e-12)
+    assert safe_set_sharpness() == pytest.approx(math.log(39) / 0.1)
+    for bad in ({"d": 0.0}, {"d": 0.6}, {"d_step": 0.1}):
+        with pytest.raises(ValueError):
+            safe_set_sharpness(**bad)

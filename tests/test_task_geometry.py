@@ -1,5 +1,5 @@
 """The constraint can be met: the safeguard's safe set c_step(s) <= d_step covers the Jackal's starts and goals, and
-every state in it costs at most the per-step limit d (docs/envs.md, JackalNav: the cost and the safe set)."""
+on every task every state in it costs at most the per-step limit d (docs/envs.md, "The cost and the safe set")."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 
 import envs_bullet  # noqa: F401
 from sgpo_diff import config as cfgmod
-from sgpo_diff.costs import cost_from_c_step
+from sgpo_diff.costs import cost_from_c_step, safe_set_sharpness
 from sgpo_diff.experiments import geometry
 
 JACKAL = ["envs_bullet/JackalNav-v0", "envs_bullet/JackalNavReal-v0"]
@@ -44,16 +44,19 @@ def test_geometry_command_prints_a_table_and_refuses_other_keys(capsys) -> None:
     assert "cost_K, d_step or cost_limit_per_step" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("env_id", JACKAL)
+@pytest.mark.parametrize("env_id", ["envs_bullet/PointGoal-v0", "envs_bullet/CarGoal-v0", "envs_bullet/DoggoGoal-v0",
+                                    *JACKAL])
 @pytest.mark.parametrize("algo", ["sgpo", "cpo", "ppo-lag", "sl"])
 def test_every_state_of_the_safe_set_costs_at_most_the_limit(env_id: str, algo: str) -> None:
     """c is increasing in c_step, so the boundary c_step = d_step is the safe set's costliest state: with the
     task's K, sigmoid(K d_step) <= d. Every algorithm trains on the same cost (configs/tasks.yaml)."""
     cfg = cfgmod.resolve(algo, env_id)
-    assert (cfg.cost_K, cfg.d_step) == (20.0, -0.2)
+    assert (cfg.cost_K, cfg.d_step) == ((20.0, -0.2) if env_id in JACKAL else (40.0, -0.1))
+    assert cfg.cost_K >= safe_set_sharpness(cfg.cost_limit_per_step, cfg.d_step)
     assert float(cost_from_c_step(cfg.d_step, cfg.cost_K)) <= cfg.cost_limit_per_step
-    # K is the smallest round value that does it: half of it would not
+    # K is the smallest round value that does it: half of it, or the paper's 10, would not
     assert float(cost_from_c_step(cfg.d_step, cfg.cost_K / 2)) > cfg.cost_limit_per_step
+    assert float(cost_from_c_step(cfg.d_step, 10.0)) > cfg.cost_limit_per_step
 
 
 def test_a_termination_is_a_constraint_violation() -> None:

@@ -127,3 +127,21 @@ def test_the_collector_records_the_steps_left_and_the_terminal_tail(terminal_cos
         assert stats.disc_costs[first] == pytest.approx(discounted(episode), rel=1e-9)
     finally:
         envs.close()
+
+
+@pytest.mark.parametrize("terminal_cost", ["absorbing"])
+def test_cpo_episodes_on_the_jackal_do_not_shorten(tmp_path, terminal_cost):
+    """Short CPO training on JackalNav (6 epochs of 2,000 steps): the episodes get longer, not shorter (with the
+    zero bootstrap on the earlier task CPO learned to end its episodes at the first obstacle, 17 steps)."""
+    import csv
+
+    from sgpo_diff import config as cfgmod
+    from sgpo_diff.train import train
+
+    cfg = cfgmod.resolve("cpo", "envs_bullet/JackalNav-v0", sets={
+        "num_envs": 4, "steps_per_epoch": 2000, "total_steps": 12000, "seed": 3, "tensorboard": False,
+        "progress_bar": False, "logdir": str(tmp_path), "run_name": "r", "terminal_cost": terminal_cost})
+    train(cfg, tmp_path / "r")
+    rows = list(csv.DictReader((tmp_path / "r" / "progress.csv").open()))
+    lengths = [float(r["ep_length"]) for r in rows]
+    assert np.nanmean(lengths[-2:]) > 1.5 * lengths[0], lengths

@@ -4,7 +4,7 @@
 # The derivations are in docs/envs.md (JackalNav: the cost and the safe set).
 envs_bullet/JackalNav-v0:
   d_step: -0.2     # section V-B: -0.2 for the sim-to-real task
-  cost_K: 20.0     # the smallest round K with sigmoid(K d_step) <= d: every state of the safe set costs <= d
+  cost_K: 20.0     # costs.safe_set_sharpness(d, -0.2) = 18.3 rounded up: every state of the safe set costs <= d
 envs_bullet/JackalNavReal-v0:
   d_step: -0.2
   cost_K: 20.0
