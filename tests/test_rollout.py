@@ -26,7 +26,7 @@ def _collect(vector="sync", N=3, T=150, corrector=None, seed=0, max_steps=60):
 def test_buffer_contents_and_episode_statistics():
     envs, col, buf, stats = _collect()
     try:
-        np.testing.assert_allclose(buf.cost, cost_from_c_step(buf.next_c_step))           # c_t = c(s_{t+1}), eq. 3
+        np.testing.assert_allclose(buf.cost, cost_from_c_step(buf.next_c_step, 10.0))     # c_t = c(s_{t+1}), eq. 3
         np.testing.assert_array_equal(buf.act_exec, np.clip(buf.act, -1, 1))               # identity correction
         assert (np.abs(buf.act) > 1).any()                                                # so clipping was exercised
         cont = ~(buf.terminated | buf.truncated)[:-1]
