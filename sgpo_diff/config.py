@@ -259,6 +259,18 @@ def check_env_id(env_id: str) -> None:
                           f"{', '.join(k for k in gym.registry if k.startswith('envs_bullet/'))}")
 
 
+def episode_length(env: str, env_kwargs: dict) -> int:
+    """The episode length T of ``env`` (its TimeLimit, or ``max_episode_steps`` of ``env_kwargs``): the CV limit
+    per episode is d T."""
+    if "max_episode_steps" in env_kwargs:
+        return int(env_kwargs["max_episode_steps"])
+    import gymnasium as gym
+
+    import envs_bullet  # noqa: F401
+
+    return int(gym.spec(env).max_episode_steps)
+
+
 def validate(cfg: TrainConfig) -> TrainConfig:
     """Cross-field checks; raises ConfigError."""
     positive = ("total_steps", "num_envs", "steps_per_epoch", "torch_threads", "critic_epochs",

@@ -406,12 +406,18 @@ def _resolve_from_args(a: argparse.Namespace) -> tuple[TrainConfig, Path, bool]:
 def print_summary(cfg: TrainConfig, s: dict) -> None:
     last = s["last"]
     steps_per_s = s["session_steps"] / s["session_s"] if s["session_s"] > 0 else math.nan
-    print(f"\n{cfg.algo} on {cfg.env}, seed {cfg.seed}: {s['epochs']} epochs, {s['total_steps']} env steps, "
+    rounded = (f" (--total-steps {cfg.total_steps} rounded up to whole epochs of {cfg.steps_per_epoch})"
+               if s["total_steps"] == cfg.epochs * cfg.steps_per_epoch != cfg.total_steps else "")
+    print(f"\n{cfg.algo} on {cfg.env}, seed {cfg.seed}: {s['epochs']} epochs, {s['total_steps']} env steps{rounded}, "
           f"{s['wall_time']:.0f} s training time ({steps_per_s:.0f} env steps/s end to end in this process)")
     if last:
-        print(f"  last epoch: return {last['ep_return']:.2f}, CV/episode {last['ep_cv']:.1f}, score "
-              f"{last['score']:.3f}, cost/step {last['cost_per_step']:.4f}, J_C {last['jc']:.3f} "
-              f"(limit {last['jc_limit']:.3f}), KL {last['kl']:.4f}")
+        try:
+            cv_limit = f"{cfg.cost_limit_per_step * cfgmod.episode_length(cfg.env, cfg.env_kwargs):g}"
+        except Exception:  # noqa: BLE001 (an env without a time limit has no per-episode limit)
+            cv_limit = "none without a time limit"
+        print(f"  last epoch: return {last['ep_return']:.2f}, score {last['score']:.3f}, CVs per episode "
+              f"{last['ep_cv']:.1f} (limit {cv_limit}), J_C {last['jc']:.3f} (the constraint the update keeps: limit "
+              f"{last['jc_limit']:.3f}), cost/step {last['cost_per_step']:.4f}, KL {last['kl']:.4f}")
     if s["interrupted"] or s["aborted"]:
         what = "stopped by Ctrl-C" if s["interrupted"] else "aborted (checkpoint holds the last finished epoch)"
         print(f"  {what}; continue with: python -m sgpo_diff.train --resume {shlex.quote(s['run_dir'])}")

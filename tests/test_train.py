@@ -198,13 +198,17 @@ def test_cli_resume_and_fresh_run_refuses_existing_dir(tmp_path, capsys):
     args = ["--algo", "ppo", "--total-steps", "600", "--num-envs", "2", "--logdir", str(tmp_path), "--set",
             "steps_per_epoch=600", "--set", "run_name=r", "--set", "progress_bar=false", "--set", "tensorboard=false"]
     assert main(args) == 0
-    assert "ppo on envs_bullet/PointGoal-v0, seed 0: 1 epochs" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "ppo on envs_bullet/PointGoal-v0, seed 0: 1 epochs" in out
+    # the summary names both constraints: CVs per episode against d T = 0.025 x 1000, J_C against d / (1 - gamma)
+    assert "(limit 25)" in out and "J_C" in out and "limit 2.500)" in out and "rounded up" not in out
     assert main(args) == 2
     assert "already exists" in capsys.readouterr().err
     assert main(["--resume", str(tmp_path / "r"), "--seed", "3"]) == 2
     assert "only --total-steps" in capsys.readouterr().err
-    assert main(["--resume", str(tmp_path / "r"), "--total-steps", "1200"]) == 0
+    assert main(["--resume", str(tmp_path / "r"), "--total-steps", "1000"]) == 0
     assert [r["epoch"] for r in read_progress(tmp_path / "r")] == ["1", "2"]
+    assert "1200 env steps (--total-steps 1000 rounded up to whole epochs of 600)" in capsys.readouterr().out
 
 
 def test_ctrl_c_writes_checkpoint_and_exits_cleanly(tmp_path):

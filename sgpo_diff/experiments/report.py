@@ -49,6 +49,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from sgpo_diff.config import episode_length
 from sgpo_diff.rundir import read_progress
 
 COLOURS = {"sgpo": "tab:blue", "cpo": "tab:orange", "rrl": "tab:green", "ppo": "tab:red"}
@@ -84,16 +85,6 @@ def _float(x) -> float:
 def _read_csv(path: Path) -> list[dict]:
     with path.open() as f:
         return list(csv.DictReader(f))
-
-
-def episode_length(env: str, env_kwargs: dict) -> int:
-    if "max_episode_steps" in env_kwargs:
-        return int(env_kwargs["max_episode_steps"])
-    import gymnasium as gym
-
-    import envs_bullet  # noqa: F401
-
-    return int(gym.spec(env).max_episode_steps)
 
 
 RUN_KEYS = ("seed", "total_steps", "logdir", "run_name", "progress_bar", "tensorboard", "checkpoint_every",
