@@ -86,9 +86,13 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
         raise ConfigError(f"--seed must be in [0, 2**63 - 1e7), got {seed}")
     if env_id is not None:
         cfgmod.check_env_id(env_id)
+    kwargs = {**cfg.env_kwargs, **({"render_mode": "rgb_array"} if video else {})}  # render_mode only to render
     try:
-        env = gym.make(env_id or cfg.env, render_mode="rgb_array" if video else None, **cfg.env_kwargs)
+        env = gym.make(env_id or cfg.env, **kwargs)
     except Exception as err:  # noqa: BLE001 (a user's env: reported in one line)
+        if video and "render_mode" in str(err):
+            raise ConfigError(f"--video needs an env that takes render_mode='rgb_array' and returns RGB frames "
+                              f"from render(); {env_id or cfg.env} does not: {one_line(err)}") from None
         raise ConfigError(f"cannot make {env_id or cfg.env} with the run's env_kwargs {cfg.env_kwargs}: "
                           f"{one_line(err)}") from None
     obs_dim, act_dim = agent.obs_dim, policy.log_std.numel()

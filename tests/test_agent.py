@@ -153,6 +153,15 @@ def test_a_custom_env_trains_through_the_cli_and_runs_under_the_safeguard(tmp_pa
             break
     assert trainmod.main(["--env", "line_env:NoSuch-v0", "--logdir", str(tmp_path / "x")]) == 2
     assert "registered no env 'NoSuch-v0'" in capsys.readouterr().err
+    # evaluate passes render_mode only to render: the line world's constructor takes none
+    from sgpo_diff import evaluate as evalmod
+
+    assert evalmod.main([str(tmp_path / "line"), "--episodes", "2"]) == 0
+    assert "LineWorld-v0, 2 episodes" in capsys.readouterr().out
+    assert evalmod.main([str(tmp_path / "line"), "--episodes", "1", "--video", str(tmp_path / "v.gif")]) == 2
+    err = capsys.readouterr().err
+    assert "--video needs an env that takes render_mode='rgb_array'" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "v.gif").exists()
 
 
 def test_env_short_names_work_in_train_as_in_sweep():
