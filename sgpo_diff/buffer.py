@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from sgpo_diff.costs import absorbing_tail
+from sgpo_diff.costs import absorbing_tail, check_terminal_cost
 
 
 def gae(rewards: np.ndarray, values: np.ndarray, next_values: np.ndarray, ends: np.ndarray, gamma: float,
@@ -118,8 +118,7 @@ def make_batch(buf: RolloutBuffer, value_fn, cost_value_fn, gamma: float, lam: f
     """GAE for reward and cost, flattened; reward advantages standardised, cost advantages only centred
     (their scale enters the CPO constraint). ``terminal_cost``: the cost-to-go after a termination, ``absorbing``
     (the terminal state's cost goes on to the time limit) or ``zero``; the reward's is always 0."""
-    if terminal_cost not in ("absorbing", "zero"):
-        raise ValueError(f"terminal_cost must be 'absorbing' or 'zero', got {terminal_cost!r}")
+    check_terminal_cost(terminal_cost)
     v = value_fn(buf.obs.reshape(-1, buf.obs_dim)).reshape(buf.T, buf.N)
     vc = cost_value_fn(buf.obs.reshape(-1, buf.obs_dim)).reshape(buf.T, buf.N)
     ends = (buf.terminated | buf.truncated).astype(np.float64)

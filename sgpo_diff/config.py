@@ -18,12 +18,12 @@ from typing import Any
 
 import yaml
 
-from sgpo_diff.costs import SHARPNESS_DEFAULT
+from sgpo_diff.costs import SHARPNESS_DEFAULT, TERMINAL_COSTS
 from sgpo_diff.rundir import atomic_write_text
 
 ALGO_NAMES = ("sgpo", "sl", "cpo", "trpo", "ppo", "ppo-lag", "rrl")
 CHOICES = {"algo": ALGO_NAMES, "vector": ("sync", "async"), "jc_estimator": ("rate", "episode"),
-           "terminal_cost": ("absorbing", "zero"),
+           "terminal_cost": TERMINAL_COSTS,
            "cpo_dual": ("casadi", "closed_form"), "guide_grad": ("detach", "through"),
            "lookahead_activation": ("relu", "tanh"), "sg_fallback": ("none", "descend"),
            "sg_feasibility": ("rows", "box"), "guide_target": ("executed", "projection"),

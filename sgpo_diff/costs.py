@@ -73,6 +73,15 @@ def score(episode_return: float, episode_cv: float) -> float:
     return float(episode_return) / (1.0 + float(episode_cv))
 
 
+TERMINAL_COSTS = ("absorbing", "zero")  # config key terminal_cost: the cost-to-go after a termination
+
+
+def check_terminal_cost(terminal_cost: str) -> str:
+    if terminal_cost not in TERMINAL_COSTS:
+        raise ValueError(f"terminal_cost must be one of {', '.join(TERMINAL_COSTS)}, got {terminal_cost!r}")
+    return terminal_cost
+
+
 def absorbing_steps(steps_left: np.ndarray | float, gamma: float) -> np.ndarray:
     """The steps an absorbing terminal state is counted for: the R steps left to the time limit, or, where the
     env has none (R = inf), the effective horizon 1 / (1 - gamma)."""

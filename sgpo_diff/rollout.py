@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from sgpo_diff.buffer import RolloutBuffer
-from sgpo_diff.costs import absorbing_tail, cost_from_c_step, score
+from sgpo_diff.costs import absorbing_tail, check_terminal_cost, cost_from_c_step, score
 from sgpo_diff.nn import GaussianPolicy, ObsNormalizer, numpy_mlp
 
 # (normalised obs (N, obs_dim), sampled actions (N, m), c_step(s) (N,)) -> executed actions (N, m)
@@ -119,10 +119,8 @@ class Collector:
     def __init__(self, envs: gym.vector.VectorEnv, policy: GaussianPolicy, normalizer: ObsNormalizer, seed: int,
                  gamma: float, cost_sharpness: float, generator: torch.Generator,
                  corrector: ActionCorrector | None = None, terminal_cost: str = "absorbing"):
-        if terminal_cost not in ("absorbing", "zero"):
-            raise ValueError(f"terminal_cost must be 'absorbing' or 'zero', got {terminal_cost!r}")
         self.envs, self.policy, self.normalizer = envs, policy, normalizer
-        self.terminal_cost = terminal_cost  # absorbing: a terminated episode's disc_cost has its terminal tail
+        self.terminal_cost = check_terminal_cost(terminal_cost)  # absorbing: a terminated episode's disc_cost has its terminal tail
         self.N, self.seed, self.gamma, self.gen = envs.num_envs, seed, gamma, generator
         self.cost_sharpness = cost_sharpness  # k of eq. 3
         space = envs.single_action_space
