@@ -65,8 +65,8 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
     SGPO and SL runs act through their safeguard unless ``safeguard=False``: with ``lookahead="learned"`` its
     trained look-ahead networks, with ``"oracle"`` rows measured on the simulator (``sgpo_diff.oracle``: finite
     differences with the policy's mean action at the later steps; the envs_bullet goal and navigation tasks,
-    (2m + 1) max(M) simulator steps per step). ``feasibility`` overrides the run's ``sg_feasibility`` (``rows`` or ``box``). The result
-    also says where the evaluation's CVs came from (``cv_*``, see ``sgpo_diff.algos.sgpo.cv_sources``).
+    (2m + 1) max(M) simulator steps per step). ``feasibility`` overrides the run's ``sg_feasibility`` (``rows``
+    or ``box``). The result also says where the evaluation's CVs came from (``cv_*``, see ``sgpo_diff.algos.sgpo.cv_sources``).
     ``env_id`` evaluates in another env than the run's (e.g. JackalNavReal-v0 for a JackalNav-v0 run).
     ``video`` records the first ``record_episodes`` episodes (default: all) into one file; ``progress`` shows a
     bar over the episodes.
