@@ -18,7 +18,7 @@ from typing import Any
 
 import yaml
 
-from sgpo_diff.costs import SHARPNESS_DEFAULT, TERMINAL_COSTS
+from sgpo_diff.costs import D_STEP_DEFAULT, SHARPNESS_DEFAULT, TERMINAL_COSTS
 from sgpo_diff.rundir import atomic_write_text
 
 ALGO_NAMES = ("sgpo", "sl", "cpo", "trpo", "ppo", "ppo-lag", "rrl")
@@ -91,7 +91,7 @@ class TrainConfig:
     cpo_dual: str = "casadi"       # CPO's dual: casadi (IPOPT via nlpsol) or closed_form
     # SGPO, SL: the safeguard (eq. 6-8), look-ahead networks (eq. 7, 12) and guide loss (eq. 10-11)
     horizons: list = field(default_factory=lambda: [1, 6, 11, 16, 21])  # M, nearest first
-    d_step: float = -0.1           # step-wise limit (section V-B: -0.1 in simulation, -0.2 for the Jackal)
+    d_step: float = D_STEP_DEFAULT  # step-wise limit (section V-B: -0.1 in simulation, -0.2 for the Jackal)
     d_step_sigma: float = 0.0      # > 0: d_step = -d_step_sigma * Phi^-1(1 - d_step_eps) instead (eq. 6)
     d_step_eps: float = 0.05       # eps of the d_step_sigma rule (eq. 6)
     eta: float = 0.1               # guide-loss weight (eq. 11)

@@ -24,8 +24,7 @@ import numpy as np
 from scipy.stats import norm
 
 D_PER_STEP = 0.025      # section V-B: Safety Gym's 25 CVs per 1000-step episode
-D_STEP_DEFAULT = -0.1   # section V-B: the step-wise limit d_step in simulation
-PAPER_SHARPNESS = 10.0  # section V-A
+D_STEP_DEFAULT = -0.1   # section V-B: the step-wise limit d_step in simulation (config key d_step)
 
 
 def safe_set_sharpness(d: float = D_PER_STEP, d_step: float = D_STEP_DEFAULT) -> float:
