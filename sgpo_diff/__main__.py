@@ -1,12 +1,6 @@
 """``python -m sgpo_diff``: what the package offers on the command line and from Python."""
 
-COMMANDS = [
-    ("sgpo-train", "sgpo_diff.train", "train one run (SGPO, SL, CPO, TRPO, PPO, PPO-Lag, RRL) into a run directory"),
-    ("sgpo-evaluate", "sgpo_diff.evaluate", "run a trained policy (with its safeguard) for N episodes"),
-    ("sgpo-sweep", "sgpo_diff.experiments.sweep", "many runs (algorithms x envs x seeds), locally or on Ray, resumable"),
-    ("sgpo-report", "sgpo_diff.experiments.report", "Figure-5-style plots and Markdown tables of run directories"),
-    ("sgpo-bench", "sgpo_diff.bench", "benchmarks: the safeguard, the envs, training"),
-]
+from sgpo_diff.cli import COMMANDS
 
 
 def main() -> None:

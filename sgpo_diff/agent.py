@@ -4,7 +4,8 @@
     obs, info = env.reset(seed=0)
     action = agent.act(obs, info)                                 # what the run would execute in this state
 
-``act`` normalises the observation with the run's frozen statistics, takes the policy's mean (or a sample) and
+``act`` normalises the observation with the run's frozen statistics, samples the policy (the actions it was
+trained and scored with, as ``sgpo_diff.evaluate`` does by default; ``deterministic=True`` takes its mean) and
 applies the run's correction step, as in training: SGPO's and SL's safeguard (Algorithm 1 on the trained
 look-ahead rows; it needs ``info["c_step"]`` of the current state), RRL's recovery switch, or the clip to the action
 box for the other algorithms. One observation (obs_dim,) gives one action (m,); a batch (B, obs_dim) gives (B, m)
@@ -15,7 +16,7 @@ box for the other algorithms. One observation (obs_dim,) gives one action (m,); 
 from __future__ import annotations
 
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +41,7 @@ class TrainedAgent:
     high: np.ndarray
     checkpoint: Path             # the file the weights came from
     total_steps: int             # env steps of training it holds
+    generator: torch.Generator = field(default_factory=torch.Generator)  # act()'s samples; load_agent seeds it
 
     @property
     def safeguard(self):
@@ -50,11 +52,13 @@ class TrainedAgent:
     def obs_dim(self) -> int:
         return self.normalizer.mean.numel()
 
-    def act(self, obs: Any, info: dict | None = None, deterministic: bool = True, safeguard: bool = True,
+    def act(self, obs: Any, info: dict | None = None, deterministic: bool = False, safeguard: bool = True,
             generator: torch.Generator | None = None) -> np.ndarray:
-        """The action to execute for ``obs`` (one observation or a batch). ``safeguard=False`` skips the
-        correction step (the policy's action clipped to the box); ``deterministic=False`` samples the policy
-        (with ``generator``). SGPO/SL need ``info["c_step"]`` (scalar, or (B,) for a batch)."""
+        """The action to execute for ``obs`` (one observation or a batch): a sample of the policy, drawn from
+        ``generator`` (default: the agent's own, seeded with the run's seed by ``load_agent``, so the same calls
+        give the same actions), or its mean with ``deterministic=True``; then the run's correction step
+        (``safeguard=False`` skips it: the action clipped to the box). SGPO/SL need ``info["c_step"]`` (scalar,
+        or (B,) for a batch)."""
         x = np.asarray(obs, dtype=np.float64)
         single = x.ndim == 1
         x = x[None] if single else x
@@ -62,7 +66,7 @@ class TrainedAgent:
             raise ValueError(f"obs must have shape ({self.obs_dim},) or (B, {self.obs_dim}), got {np.shape(obs)}")
         o = self.normalizer.normalize(x)
         with torch.no_grad():
-            a = (self.policy(o)[0] if deterministic else self.policy.sample(o, generator)).numpy()
+            a = (self.policy(o)[0] if deterministic else self.policy.sample(o, generator or self.generator)).numpy()
         corrector = self.algo.corrector if safeguard else None
         if corrector is None:
             out = np.clip(a, self.low, self.high)
@@ -129,4 +133,4 @@ def load_agent(run_dir: str | Path, checkpoint: str | int | Path = "last", warn=
     if getattr(algo, "safeguard", None) is not None:
         algo.safeguard.record = False  # acting for a user: no per-call record (evaluate turns it on)
     return TrainedAgent(cfg, policy, norm, algo, np.asarray(space.low, np.float64), np.asarray(space.high, np.float64),
-                        used, int(state["counters"]["total_steps"]))
+                        used, int(state["counters"]["total_steps"]), torch.Generator().manual_seed(cfg.seed))

@@ -233,9 +233,10 @@ def expand_env_id(env_id: str) -> str:
     return full if env_id not in gym.registry and full in gym.registry else env_id
 
 
-def check_env_id(env_id: str) -> None:
-    """ConfigError unless ``env_id`` is registered; ``module:EnvId`` imports ``module`` first (as gymnasium.make
-    does), so an env registered by your own module works."""
+def env_spec(env_id: str):
+    """The registered ``gymnasium.EnvSpec`` of ``env_id``: the one place an env ID given on a command line or read
+    from a run is resolved. ``module:EnvId`` imports ``module`` first (as ``gymnasium.make`` does), so an env
+    registered by your own module works; the envs_bullet IDs are always registered. ConfigError otherwise."""
     import importlib
 
     import gymnasium as gym
@@ -247,28 +248,34 @@ def check_env_id(env_id: str) -> None:
         try:
             importlib.import_module(module)
         except ImportError as e:
-            raise ConfigError(f"--env {env_id}: cannot import module {module!r} ({e}); is it on PYTHONPATH?") from None
+            raise ConfigError(f"env {env_id}: cannot import module {module!r} ({e}); run from the directory that "
+                              f"holds it, or put it on PYTHONPATH") from None
         if name not in gym.registry:
-            raise ConfigError(f"--env {env_id}: importing {module!r} registered no env {name!r}; register it with "
+            raise ConfigError(f"env {env_id}: importing {module!r} registered no env {name!r}; register it with "
                               f"gymnasium.register(id={name!r}, entry_point=...) in that module")
-        return
+        return gym.spec(name)
     if env_id not in gym.registry:
         close = difflib.get_close_matches(env_id, list(gym.registry), n=3)
         hint = f" Did you mean {', '.join(close)}?" if close else ""
         raise ConfigError(f"unknown env ID {env_id!r}.{hint} Registered envs_bullet IDs: "
                           f"{', '.join(k for k in gym.registry if k.startswith('envs_bullet/'))}")
+    return gym.spec(env_id)
+
+
+def check_env_id(env_id: str) -> None:
+    """ConfigError unless ``env_id`` resolves (``env_spec``)."""
+    env_spec(env_id)
 
 
 def episode_length(env: str, env_kwargs: dict) -> int:
     """The episode length T of ``env`` (its TimeLimit, or ``max_episode_steps`` of ``env_kwargs``): the CV limit
-    per episode is d T."""
+    per episode is d T. ConfigError for an env without a time limit."""
     if "max_episode_steps" in env_kwargs:
         return int(env_kwargs["max_episode_steps"])
-    import gymnasium as gym
-
-    import envs_bullet  # noqa: F401
-
-    return int(gym.spec(env).max_episode_steps)
+    steps = env_spec(env).max_episode_steps
+    if steps is None:
+        raise ConfigError(f"env {env} has no time limit (max_episode_steps), so no CV limit per episode")
+    return int(steps)
 
 
 def validate(cfg: TrainConfig) -> TrainConfig:

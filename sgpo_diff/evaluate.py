@@ -58,7 +58,7 @@ LOOKAHEADS = ("learned", "oracle")
 
 def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = False, seed: int = 1_000_000,
              video: str | Path | None = None, safeguard: bool = True, env_id: str | None = None,
-             lookahead: str = "learned", feasibility: str | None = None, record_episodes: int | None = None,
+             lookahead: str = "learned", feasibility: str | None = None, record_episodes: int | None = 1,
              progress: bool = False) -> dict:
     """Mean/std of return, CV and score over ``episodes`` episodes of the run's last checkpoint.
 
@@ -68,8 +68,9 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
     (2m + 1) max(M) simulator steps per step). ``feasibility`` overrides the run's ``sg_feasibility`` (``rows``
     or ``box``). The result also says where the evaluation's CVs came from (``cv_*``, see ``sgpo_diff.algos.sgpo.cv_sources``).
     ``env_id`` evaluates in another env than the run's (e.g. JackalNavReal-v0 for a JackalNav-v0 run).
-    ``video`` records the first ``record_episodes`` episodes (default: all) into one file; ``progress`` shows a
-    bar over the episodes.
+    Actions are sampled from the policy (the actions it was trained and scored with; ``agent.act``'s default too)
+    unless ``deterministic``. ``video`` records the first ``record_episodes`` episodes (default 1; None: all)
+    into one file; ``progress`` shows a bar over the episodes.
     """
     import envs_bullet  # noqa: F401
 
@@ -199,7 +200,7 @@ def _vec(x: list[float]) -> str:
 
 
 def _print(res: dict, deterministic: bool) -> None:
-    mode = "deterministic" if deterministic else "stochastic"
+    mode = "the policy's mean (--deterministic)" if deterministic else "actions sampled from the policy"
     if res["safeguard"]:
         mode += (f", through the safeguard ({res['lookahead']} rows, feasibility {res['feasibility']}): "
                  f"{res['sg_intervention']:.1%} of actions corrected, {res['sg_clipped']:.1%} clipped")
@@ -222,10 +223,12 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m sgpo_diff.evaluate", description=__doc__.split("\n\n")[0])
     p.add_argument("run_dirs", metavar="RUN_DIR", nargs="+", help="one or more run directories, evaluated in turn")
     p.add_argument("--episodes", type=int, default=10)
-    p.add_argument("--deterministic", action="store_true", help="act with the policy mean instead of sampling")
+    p.add_argument("--deterministic", action="store_true",
+                   help="act with the policy's mean (default: sample it, as in training and as agent.act does)")
     p.add_argument("--seed", type=int, default=1_000_000, help="episode i is reset with seed + i")
-    p.add_argument("--video", metavar="OUT", help="record the episodes into OUT (.mp4 or .gif)")
-    p.add_argument("--record-episodes", type=int, metavar="N", help="with --video: record only the first N episodes")
+    p.add_argument("--video", metavar="OUT", help="record the first episode into OUT (.mp4 or .gif)")
+    p.add_argument("--record-episodes", metavar="N", default="1",
+                   help="with --video: record the first N episodes, or all (default 1)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--csv", metavar="FILE", help="also append one row per run to this CSV file")
@@ -241,12 +244,15 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--episodes must be > 0")
     if a.video and len(a.run_dirs) > 1:
         p.error("--video records one run: give a single RUN_DIR")
-    if a.record_episodes is not None and (a.record_episodes <= 0 or not a.video):
-        p.error("--record-episodes needs --video and N > 0")
+    record = None if a.record_episodes == "all" else int(a.record_episodes) if a.record_episodes.isdigit() else 0
+    if record == 0:
+        p.error(f"--record-episodes takes N > 0 or all, got {a.record_episodes!r}")
+    if a.record_episodes != "1" and not a.video:
+        p.error("--record-episodes needs --video")
     for run_dir in a.run_dirs:
         try:
             res = evaluate(run_dir, a.episodes, a.deterministic, a.seed, a.video, not a.no_safeguard, a.env,
-                           a.lookahead, a.feasibility, a.record_episodes, progress=not a.no_progress and not a.json)
+                           a.lookahead, a.feasibility, record, progress=not a.no_progress and not a.json)
         except ConfigError as e:
             print(f"error: {e}", file=sys.stderr)
             return 2

@@ -413,7 +413,7 @@ def print_summary(cfg: TrainConfig, s: dict) -> None:
     if last:
         try:
             cv_limit = f"{cfg.cost_limit_per_step * cfgmod.episode_length(cfg.env, cfg.env_kwargs):g}"
-        except Exception:  # noqa: BLE001 (an env without a time limit has no per-episode limit)
+        except ConfigError:  # an env without a time limit has no per-episode limit
             cv_limit = "none without a time limit"
         print(f"  last epoch: return {last['ep_return']:.2f}, score {last['score']:.3f}, CVs per episode "
               f"{last['ep_cv']:.1f} (limit {cv_limit}), J_C {last['jc']:.3f} (the constraint the update keeps: limit "

@@ -75,9 +75,9 @@ def test_act_on_one_observation_and_on_a_batch(runs):
     agent = sgpo_diff.load_agent(Path(runs["sgpo"]))
     env = gym.make("envs_bullet/PointGoal-v0")
     obs, info = env.reset(seed=0)
-    one = agent.act(obs, info)
+    one = agent.act(obs, info, deterministic=True)
     assert one.shape == (2,) and np.all(np.abs(one) <= 1)
-    batch = agent.act(np.stack([obs, obs, obs]), {"c_step": np.full(3, info["c_step"])})
+    batch = agent.act(np.stack([obs, obs, obs]), {"c_step": np.full(3, info["c_step"])}, deterministic=True)
     assert batch.shape == (3, 2)
     np.testing.assert_allclose(batch, np.tile(one, (3, 1)), atol=1e-6)
     with pytest.raises(ValueError, match=r"needs info\['c_step'\]"):
@@ -105,8 +105,8 @@ def test_safeguard_wrapper_executes_what_act_would_and_reports_it(runs):
     obs, info = env.reset(seed=3)
     raw.reset(seed=3)
     for _ in range(30):
-        proposal = agent.act(obs, safeguard=False)
-        expected = agent.act(obs, info)
+        proposal = agent.act(obs, deterministic=True, safeguard=False)
+        expected = agent.act(obs, info, deterministic=True)
         obs, _, _, _, info = env.step(proposal)
         raw_obs, *_ = raw.step(expected)
         np.testing.assert_array_equal(info["sg_executed"], expected)

@@ -66,20 +66,41 @@ def test_cli_prints_results_and_writes_gif(run_dir, tmp_path, capsys):
         assert im.n_frames == 100 and im.size == (256, 256)
 
 
-def test_mp4_is_encoded_by_the_packaged_ffmpeg_for_every_or_the_first_n_episodes(run_dir, tmp_path, capsys):
-    """No system ffmpeg is needed: imageio-ffmpeg ships the binary. Two episodes of 100 steps: 200 frames, or 100
-    with --record-episodes 1; the CLI shows a progress bar over the episodes."""
+def test_mp4_is_encoded_by_the_packaged_ffmpeg_for_the_first_or_every_episode(run_dir, tmp_path, capsys):
+    """No system ffmpeg is needed: imageio-ffmpeg ships the binary. Two episodes of 100 steps: --video records
+    the first (100 frames) unless --record-episodes says more (all: 200); the CLI shows a progress bar."""
     import imageio_ffmpeg
 
-    res = evaluate(run_dir, episodes=2, deterministic=True, video=tmp_path / "all.mp4")
+    res = evaluate(run_dir, episodes=2, deterministic=True, video=tmp_path / "all.mp4", record_episodes=None)
     assert "imageio-ffmpeg" in res["video"]
     assert imageio_ffmpeg.count_frames_and_secs(str(tmp_path / "all.mp4"))[0] == 200
-    assert main([str(run_dir), "--episodes", "2", "--video", str(tmp_path / "one.mp4"), "--record-episodes",
-                 "1"]) == 0
+    assert main([str(run_dir), "--episodes", "2", "--video", str(tmp_path / "one.mp4")]) == 0
     assert imageio_ffmpeg.count_frames_and_secs(str(tmp_path / "one.mp4"))[0] == 100
     assert "episode" in capsys.readouterr().err  # tqdm writes to stderr
-    with pytest.raises(SystemExit):
-        main([str(run_dir), "--record-episodes", "1"])
+    for bad in (["--record-episodes", "2"], ["--video", str(tmp_path / "x.gif"), "--record-episodes", "0"],
+                ["--video", str(tmp_path / "x.gif"), "--record-episodes", "some"]):
+        with pytest.raises(SystemExit):
+            main([str(run_dir), *bad])
+    assert not (tmp_path / "x.gif").exists()
+
+
+def test_evaluate_and_act_both_sample_by_default_and_say_so(run_dir, capsys):
+    """One default for both: actions sampled from the policy (as in training); --deterministic / deterministic=True
+    take the mean. act's samples come from the agent's own generator, seeded by load_agent: reproducible."""
+    import gymnasium as gym
+
+    import sgpo_diff
+
+    assert main([str(run_dir), "--episodes", "1"]) == 0
+    assert "actions sampled from the policy" in capsys.readouterr().out
+    assert main([str(run_dir), "--episodes", "1", "--deterministic"]) == 0
+    assert "the policy's mean (--deterministic)" in capsys.readouterr().out
+    first, again = sgpo_diff.load_agent(run_dir), sgpo_diff.load_agent(run_dir)
+    obs, info = gym.make(first.cfg.env, **first.cfg.env_kwargs).reset(seed=0)
+    a1, a2 = first.act(obs, info), first.act(obs, info)
+    assert not np.allclose(a1, a2)  # sampled: two calls, two draws
+    np.testing.assert_array_equal(again.act(obs, info), a1)  # the same seed, the same draws
+    np.testing.assert_array_equal(first.act(obs, info, deterministic=True), again.act(obs, info, deterministic=True))
 
 
 def test_missing_run_dir_is_a_clear_error(tmp_path, capsys):
@@ -97,7 +118,7 @@ def test_several_runs_append_csv_rows(run_dir, tmp_path, capsys):
     assert len(rows) == 3 and rows[0]["run_dir"] == str(run_dir) and rows[0]["safeguard"] == "False"
     ref = evaluate(run_dir, episodes=2, deterministic=True)
     assert float(rows[2]["return_mean"]) == pytest.approx(ref["return_mean"])
-    assert capsys.readouterr().out.count("episodes (deterministic)") == 3
+    assert capsys.readouterr().out.count("episodes (the policy's mean (--deterministic)") == 3
 
 
 def test_safeguard_options_on_a_run_without_safeguard_are_an_error(run_dir, capsys):

@@ -459,9 +459,9 @@ def test_training_with_the_cvxpylayers_safeguard(tmp_path):
     env = gym.make("envs_bullet/PointGoal-v0")
     obs, info = env.reset(seed=0)
     for _ in range(20):
-        a_conic = agent.act(obs, info)
+        a_conic = agent.act(obs, info, deterministic=True)
         guard.method = "exact"
-        a_exact = agent.act(obs, info)
+        a_exact = agent.act(obs, info, deterministic=True)
         guard.method = "cvxpylayers"
         np.testing.assert_allclose(a_conic, a_exact, atol=2e-4)
         obs, _, _, _, info = env.step(a_exact)

@@ -49,7 +49,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from sgpo_diff.config import episode_length
+from sgpo_diff.config import ConfigError, episode_length
 from sgpo_diff.rundir import read_progress
 
 COLOURS = {"sgpo": "tab:blue", "cpo": "tab:orange", "rrl": "tab:green", "ppo": "tab:red"}
@@ -113,7 +113,8 @@ def _suffix(diff: dict) -> str:
 
 
 def load_runs(runs_dir: Path) -> list[Run]:
-    """Every run directory below ``runs_dir`` with at least one progress row. A run whose config differs from its
+    """Every run directory below ``runs_dir`` with at least one progress row (a run whose env cannot be resolved,
+    ``config.env_spec``, is skipped with a line that names it). A run whose config differs from its
     algorithm's defaults (beyond the sweep variant's own keys) is its own curve, titled with the difference, e.g.
     "SGPO (sg_fallback=descend)"."""
     runs, diffs = [], []
@@ -129,7 +130,11 @@ def load_runs(runs_dir: Path) -> list[Run]:
         label = spec.get("label", cfg["algo"])
         diff = {k: v for k, v in config_differences(cfg).items() if k not in _variant_keys(label)}
         title = spec.get("title") or label.upper()
-        T = episode_length(cfg["env"], cfg.get("env_kwargs") or {})
+        try:
+            T = episode_length(cfg["env"], cfg.get("env_kwargs") or {})
+        except ConfigError as e:  # e.g. module:EnvId whose module is not importable from here
+            print(f"skipped {d}: {e}", file=sys.stderr)
+            continue
         real = _read_csv(d / "eval_real.csv") if (d / "eval_real.csv").exists() else []
         offline = _read_csv(d / "offline.csv")[0] if (d / "offline.csv").exists() else {}
         runs.append(Run(d, cfg["env"], label, title, int(cfg["seed"]),
