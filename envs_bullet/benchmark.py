@@ -124,11 +124,16 @@ def run(seconds: float = 2.0) -> str:
     return "\n".join(lines)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0].replace("\n", " "))
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m envs_bullet.benchmark",
+                                     description=__doc__.split("\n\n")[0].replace("\n", " "))
     parser.add_argument("--seconds", type=float, default=2.0, help="measuring time per cell (default 2)")
     parser.add_argument("--split", metavar="ENV_ID", help="instead: one env's task step against its physics alone")
-    args = parser.parse_args()
+    return parser
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = build_parser().parse_args(argv)
     if args.split:
         r = split(args.split)
         print(f"{args.split}: task step {r['step_s'] * 1e3:.3f} ms, of which stepSimulation {r['physics_s'] * 1e3:.3f} "

@@ -219,7 +219,7 @@ def _print(res: dict, deterministic: bool) -> None:
         print(res["video"])
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m sgpo_diff.evaluate", description=__doc__.split("\n\n")[0])
     p.add_argument("run_dirs", metavar="RUN_DIR", nargs="+", help="one or more run directories, evaluated in turn")
     p.add_argument("--episodes", type=int, default=10)
@@ -239,6 +239,11 @@ def main(argv: list[str] | None = None) -> int:
                         "simulator by finite differences (oracle; envs_bullet goal and navigation tasks, about 100x slower)")
     p.add_argument("--feasibility", choices=("rows", "box"),
                    help="SGPO/SL: decide feasibility in R^m (rows) or in the action box, instead of the run's")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = build_parser()
     a = p.parse_args(argv)
     if a.episodes <= 0:
         p.error("--episodes must be > 0")

@@ -352,7 +352,7 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool) -> dict:
 # ---------------------------------------------------------------- command line
 
 
-def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+def build_parser() -> argparse.ArgumentParser:
     keys = "\n".join(f"  {k} = {v!r}: {meaning}" for k, (v, meaning) in cfgmod.describe().items())
     p = argparse.ArgumentParser(
         prog="python -m sgpo_diff.train", description=__doc__.split("\n\n")[0],
@@ -368,7 +368,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override one config key")
     p.add_argument("--logdir", help="parent directory of the run directory (default: runs)")
     p.add_argument("--resume", metavar="RUN_DIR", help="continue RUN_DIR from its last checkpoint")
-    return p.parse_args(argv)
+    return p
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    return build_parser().parse_args(argv)
 
 
 def _resolve_from_args(a: argparse.Namespace) -> tuple[TrainConfig, Path, bool]:

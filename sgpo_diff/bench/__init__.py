@@ -174,11 +174,15 @@ def bench_train(quick: bool = False) -> str:
 BENCHES = {"safeguard": bench_safeguard, "envs": bench_envs, "train": bench_train}
 
 
-def main(argv: list[str] | None = None) -> None:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m sgpo_diff.bench", description=__doc__.splitlines()[0])
     parser.add_argument("which", choices=[*BENCHES, "all"], help="what to benchmark")
     parser.add_argument("--quick", action="store_true", help="shorter timings (noisier), for smoke runs")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = build_parser().parse_args(argv)
     for name in BENCHES if args.which == "all" else [args.which]:
         print(f"## {name}\n")
         print(BENCHES[name](quick=args.quick))

@@ -585,7 +585,7 @@ def report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3,
     return written
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m sgpo_diff.experiments.report", description=__doc__.split("\n\n")[0])
     p.add_argument("runs_dir", metavar="RUNS_DIR")
     p.add_argument("--out", required=True, metavar="DIR", help="where the PNGs and results.md go")
@@ -596,7 +596,11 @@ def main(argv: list[str] | None = None) -> int:
                    help="draw the curves as a trailing mean over K epochs (tables are not smoothed; default 1: off)")
     p.add_argument("--figure5", action="store_true",
                    help="the paper's Figure 5 layout: panels a-f, their budgets, and what is still missing")
-    a = p.parse_args(argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
     if a.final_epochs <= 0 or a.smooth <= 0:
         print("error: --final-epochs and --smooth must be > 0", file=sys.stderr)
         return 2

@@ -360,7 +360,7 @@ def _report_one(spec: RunSpec, fut, echo, get=None) -> dict:
 # ---------------------------------------------------------------- command line
 
 
-def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m sgpo_diff.experiments.sweep", description=__doc__.split("\n\n")[0],
                                 epilog="Presets: " + "; ".join(
                                     f"{k}: {', '.join(v.label for v in d['variants'])} on {', '.join(d['envs'])}, "
@@ -384,7 +384,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    "python -m sgpo_diff.experiments.report OUT --figure5 into DIR: the panels so far and what is still missing")
     p.add_argument("--evaluate-real", metavar="RUN_DIR", help=argparse.SUPPRESS)  # used by the sweep itself
     p.add_argument("--real-env", default="envs_bullet/JackalNavReal-v0", help=argparse.SUPPRESS)
-    return p.parse_args(argv)
+    return p
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    return build_parser().parse_args(argv)
 
 
 def _parse_seeds(s: str | None, default: int) -> list[int]:
