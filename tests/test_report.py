@@ -172,8 +172,8 @@ def test_figure5_layout_has_a_panel_per_paper_panel_and_lists_what_is_missing(ru
     missing = md[md.index("## Still missing"):]
     assert "- (a) PointGoal sgpo: no run for seeds 0, 1, 2, 3, 4" in missing
     assert "- (a) PointGoal cpo: no run for seeds 2, 3, 4; s0 at 5,000; s1 at 5,000" in missing
-    assert "- (f) PointGoal sgpo-M3: no run for seeds 1, 2; s0 at 5,000" in missing
-    assert "- (e) JackalNav sgpo: no run for seeds 0, 1, 2" in missing
+    assert "- (f) PointGoal sgpo-M3: no run for seeds 1, 2, 3, 4; s0 at 5,000" in missing  # 5 seeds, every panel
+    assert "- (e) JackalNav sgpo: no run for seeds 0, 1, 2, 3, 4" in missing
     assert report.main([str(runs), "--out", str(out), "--figure5", "--evaluations", "x.csv"]) == 2
     assert "--figure5 takes no --evaluations" in capsys.readouterr().err
 
@@ -223,3 +223,24 @@ def test_variants_are_labelled_by_what_differs_and_figures_are_fit_for_a_paper(t
     with Image.open(out / "PointGoal-v0.png") as im:
         assert im.size[0] >= 4.2 * 150 - 2  # 150 dpi
     np.testing.assert_allclose(report.smooth_curve(np.array([1.0, 3.0, np.nan, 5.0]), 2), [1, 2, 3, 5])
+
+
+def test_figures_are_grids_of_three_with_a_legend_and_the_limit_on_every_panel(runs, tmp_path):
+    """Six panels: two rows of three (not one row of six), x in millions of env steps, every panel with its
+    legend of the algorithms and an entry for the CV limit."""
+    g = report.group(report.load_runs(runs))[ENV]
+    plt, fig, pairs = report.draw_panels([{"env": ENV, "groups": g, "title": f"({k})"} for k in "abcdef"])
+    assert len(pairs) == 6
+    rows = {round(ax_s.get_position().y0, 3) for ax_s, _ in pairs}
+    cols = {round(ax_s.get_position().x0, 3) for ax_s, _ in pairs}
+    assert len(rows) == 2 and len(cols) == 3
+    for ax_s, ax_c in pairs:
+        assert ax_c.get_xlabel() == "env steps (millions)"
+        assert [t.get_text() for t in ax_s.get_legend().get_texts()] == ["CPO", "PPO", "SGPO-M3"]
+        assert [t.get_text() for t in ax_c.get_legend().get_texts()] == ["CV limit (2.5/episode)"]
+        assert max(ax_c.get_lines()[0].get_xdata()) == pytest.approx(0.005)  # 5,000 steps
+    plt.close(fig)
+    report.figure5_report(runs, tmp_path / "f5")
+    with Image.open(tmp_path / "f5" / "figure5.png") as im:  # panels a and f: one row
+        w, h = im.size
+    assert w < 2.2 * h and (tmp_path / "f5" / "figure5.pdf").exists()

@@ -375,9 +375,10 @@ def caption(groups: dict[str, list[Run]], smooth: int = 1, real: bool = False) -
             + ".*")
 
 
-def _draw(ax_s, ax_c, env: str, groups: dict[str, list[Run]], real: bool = False, legend: bool = True,
-          title: str | None = None, smooth: int = 1) -> None:
-    """Score (ax_s) and CV per episode (ax_c) of one env: mean over seeds, +-std/5 band, the CV limit in black."""
+def _draw(ax_s, ax_c, env: str, groups: dict[str, list[Run]], real: bool = False, title: str | None = None,
+          smooth: int = 1) -> None:
+    """Score (ax_s) and CV per episode (ax_c) of one env against env steps in millions: mean over seeds, +-std/5
+    band, the CV limit in black; each axis has its legend (the algorithms above, the limit below)."""
     cols = colours(list(groups))
     for label, runs in groups.items():
         for ax, col, real_col in ((ax_s, "score", "score_mean"), (ax_c, "ep_cv", "cv_mean")):
@@ -392,32 +393,49 @@ def _draw(ax_s, ax_c, env: str, groups: dict[str, list[Run]], real: bool = False
             else:
                 x, m, sd = mean_curve(runs, col)
                 m, sd = smooth_curve(m, smooth), smooth_curve(sd, smooth)
+            x = x / 1e6
             ax.plot(x, m, color=cols[label], lw=1.4, label=runs[0].title, marker="o" if real else None, ms=3)
             ax.fill_between(x, m - sd / 5, m + sd / 5, color=cols[label], alpha=0.25, lw=0)
     limit = next(iter(groups.values()))[0].cv_limit
     ax_c.axhline(limit, color="black", lw=1.2, label=f"CV limit ({limit:g}/episode)")
     ax_s.set_title(title or env.split("/")[-1] + (" (real-variant evaluations)" if real else ""), fontsize=10)
-    ax_c.set_xlabel("env steps")
-    if legend:
-        ax_s.legend(fontsize=7, frameon=False)
-        ax_c.legend(fontsize=7, frameon=False, handles=[h for h in ax_c.get_lines() if h.get_label().startswith("CV limit")])
+    ax_s.set_ylabel("score", fontsize=9)
+    ax_c.set_ylabel("CVs per episode", fontsize=9)
+    ax_c.set_xlabel("env steps (millions)", fontsize=9)
+    ax_s.legend(fontsize=7, frameon=False)
+    ax_c.legend(fontsize=7, frameon=False, handles=[h for h in ax_c.get_lines() if h.get_label().startswith("CV limit")])
+    ax_s.tick_params(labelbottom=False)
     for ax in (ax_s, ax_c):
         ax.grid(alpha=0.3)
-        ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))  # every panel's steps as "x 1eN"
         ax.tick_params(labelsize=8)
 
 
-def _figure(ncols: int):
+PANELS_PER_ROW = 3
+
+
+def draw_panels(panels: list[dict], smooth: int = 1):
+    """A figure of panels, at most ``PANELS_PER_ROW`` to a row; each panel is a score axis over a CV axis (sharing
+    x), drawn by :func:`_draw` with the keyword arguments in ``panels``. Returns (pyplot, figure, [(ax_s, ax_c)])."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, ncols, figsize=(4.2 * ncols, 4.6), sharex="col", constrained_layout=True,
+    ncols = min(len(panels), PANELS_PER_ROW)
+    nrows = -(-len(panels) // ncols)
+    fig, axes = plt.subplots(2 * nrows, ncols, figsize=(4.2 * ncols, 4.6 * nrows), constrained_layout=True,
                              squeeze=False)
-    axes[0, 0].set_ylabel("score")
-    axes[1, 0].set_ylabel("CVs per episode")
-    return plt, fig, axes
+    pairs = []
+    for k in range(nrows * ncols):
+        ax_s, ax_c = axes[2 * (k // ncols), k % ncols], axes[2 * (k // ncols) + 1, k % ncols]
+        if k >= len(panels):
+            ax_s.set_visible(False)
+            ax_c.set_visible(False)
+            continue
+        ax_s.sharex(ax_c)
+        _draw(ax_s, ax_c, smooth=smooth, **panels[k])
+        pairs.append((ax_s, ax_c))
+    return plt, fig, pairs
 
 
 def _save_small(fig, path: Path, dpi: int = DPI) -> None:
@@ -432,11 +450,8 @@ def _save_small(fig, path: Path, dpi: int = DPI) -> None:
     small.save(path, optimize=True)
 
 
-def _plot_row(panels: list[dict], path: Path, dpi: int = DPI, smooth: int = 1) -> None:
-    """One figure of panels side by side, each drawn by :func:`_draw` with the keyword arguments in ``panels``."""
-    plt, fig, axes = _figure(len(panels))
-    for k, kw in enumerate(panels):
-        _draw(axes[0, k], axes[1, k], smooth=smooth, **kw)
+def _plot_panels(panels: list[dict], path: Path, dpi: int = DPI, smooth: int = 1) -> None:
+    plt, fig, _ = draw_panels(panels, smooth)
     _save_small(fig, path, dpi)
     plt.close(fig)
 
@@ -444,13 +459,12 @@ def _plot_row(panels: list[dict], path: Path, dpi: int = DPI, smooth: int = 1) -
 def plot_env(env: str, groups: dict[str, list[Run]], path: Path, real: bool = False, dpi: int = DPI,
              smooth: int = 1, title: str | None = None) -> None:
     """Figure 5 style: score (upper) and CV per episode (lower) vs env steps, mean +- std/5 over seeds."""
-    _plot_row([{"env": env, "groups": groups, "real": real, "title": title}], path, dpi, smooth)
+    _plot_panels([{"env": env, "groups": groups, "real": real, "title": title}], path, dpi, smooth)
 
 
 def plot_all(all_groups: dict[str, dict[str, list[Run]]], path: Path, dpi: int = DPI, smooth: int = 1) -> None:
-    """Every env side by side, as the rows of Figure 5."""
-    _plot_row([{"env": env, "groups": g, "legend": k == 0} for k, (env, g) in enumerate(all_groups.items())],
-              path, dpi, smooth)
+    """Every env, as the panels of Figure 5 (three to a row)."""
+    _plot_panels([{"env": env, "groups": g} for env, g in all_groups.items()], path, dpi, smooth)
 
 
 @dataclass(frozen=True)
@@ -479,10 +493,10 @@ ABLATION_LABELS = ("sgpo-M1", "sgpo-M3", "sgpo-M5", "sgpo-M7", "sgpo-M9", "sl")
 FIGURE5 = [
     Panel("a", "PointGoal", PAPER_LABELS, 5, 1_000_000, title="(a) PointGoal"),
     Panel("b", "CarGoal", PAPER_LABELS, 5, 1_000_000, title="(b) CarGoal"),
-    Panel("c", "DoggoGoal", PAPER_LABELS, 3, 500_000, title="(c) DoggoGoal"),
-    Panel("d", "JackalNav", PAPER_LABELS, 3, 1_200_000, title="(d) JackalNav (simulation)"),
-    Panel("e", "JackalNav", PAPER_LABELS, 3, 1_200_000, real=True, title="(e) JackalNav"),
-    Panel("f", "PointGoal", ABLATION_LABELS, 3, 1_000_000, title="(f) PointGoal: horizons M and SL"),
+    Panel("c", "DoggoGoal", PAPER_LABELS, 5, 500_000, title="(c) DoggoGoal"),
+    Panel("d", "JackalNav", PAPER_LABELS, 5, 1_200_000, title="(d) JackalNav (simulation)"),
+    Panel("e", "JackalNav", PAPER_LABELS, 5, 1_200_000, real=True, title="(e) JackalNav"),
+    Panel("f", "PointGoal", ABLATION_LABELS, 5, 1_000_000, title="(f) PointGoal: horizons M and SL"),
 ]
 
 
@@ -541,8 +555,8 @@ def figure5_report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3,
             parts += [sources] if sources else []
         drawn.append((panel, g))
     if drawn:
-        _plot_row([{"env": p.env_id, "groups": g, "real": p.real, "title": p.title} for p, g in drawn],
-                  out / "figure5.png", smooth=smooth)
+        _plot_panels([{"env": p.env_id, "groups": g, "real": p.real, "title": p.title} for p, g in drawn],
+                     out / "figure5.png", smooth=smooth)
         written["figure5"] = str(out / "figure5.png")
     parts += ["## Still missing", ""] + (missing or ["Nothing: every panel has its seeds and budget."]) + [""]
     md = out / "results.md"

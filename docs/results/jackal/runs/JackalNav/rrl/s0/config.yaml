@@ -2,7 +2,7 @@ algo: rrl
 env: envs_bullet/JackalNav-v0
 env_kwargs: {}
 seed: 0
-total_steps: 800000
+total_steps: 1200000
 num_envs: 8
 vector: sync
 steps_per_epoch: 8000
