@@ -5,7 +5,7 @@ TORCH  ?= torch==2.13.0
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.sgpo-installed
 
-.PHONY: venv train test bench lint clean
+.PHONY: venv train test bench lint clean safety-gymnasium
 
 venv: $(STAMP)
 
@@ -25,6 +25,11 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m sgpo_diff.bench all
+
+# The Safety-Gymnasium worker: .venv-safety-gymnasium/ (Python 3.10, safety-gymnasium 1.0.0), for the
+# sgpo_diff/Safety*Goal1-v0 envs; `--python PATH` of the module command picks the interpreter.
+safety-gymnasium: $(STAMP)
+	$(PY) -m sgpo_diff.safety_gymnasium install
 
 lint: $(STAMP)
 	$(PY) -m ruff check sgpo_diff envs_bullet tests

@@ -221,16 +221,21 @@ def parse_set(items: list[str]) -> dict:
 
 
 def expand_env_id(env_id: str) -> str:
-    """A short name of this project's envs (``PointGoal`` or ``PointGoal-v0``) -> ``envs_bullet/PointGoal-v0``;
-    anything else (a registered ID, ``module:EnvId``) passes through."""
+    """A short name of this project's envs (``PointGoal`` or ``PointGoal-v0``; ``SafetyPointGoal1`` for the
+    Safety-Gymnasium bridge) -> ``envs_bullet/PointGoal-v0`` (``sgpo_diff/SafetyPointGoal1-v0``); anything else (a
+    registered ID, ``module:EnvId``) passes through."""
     if "/" in env_id or ":" in env_id:
         return env_id
     import gymnasium as gym
 
     import envs_bullet  # noqa: F401
+    from sgpo_diff import safety_gymnasium
 
-    full = f"envs_bullet/{env_id if env_id.endswith(('-v0', '-v1')) else env_id + '-v0'}"
-    return full if env_id not in gym.registry and full in gym.registry else env_id
+    safety_gymnasium.register_envs()
+    if env_id in gym.registry:
+        return env_id
+    name = env_id if env_id.endswith(("-v0", "-v1")) else env_id + "-v0"
+    return next((f"{ns}/{name}" for ns in ("envs_bullet", "sgpo_diff") if f"{ns}/{name}" in gym.registry), env_id)
 
 
 def env_spec(env_id: str):
@@ -242,7 +247,9 @@ def env_spec(env_id: str):
     import gymnasium as gym
 
     import envs_bullet  # noqa: F401  (registers the envs_bullet IDs)
+    from sgpo_diff import safety_gymnasium
 
+    safety_gymnasium.register_envs()  # the sgpo_diff/ IDs (import sgpo_diff has done it; registering starts nothing)
     if ":" in env_id:
         module, _, name = env_id.partition(":")
         try:

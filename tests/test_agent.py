@@ -82,7 +82,9 @@ def test_act_on_one_observation_and_on_a_batch(runs):
     np.testing.assert_allclose(batch, np.tile(one, (3, 1)), atol=1e-6)
     with pytest.raises(ValueError, match=r"needs info\['c_step'\]"):
         agent.act(obs)
-    np.testing.assert_array_equal(agent.act(obs, safeguard=False), np.clip(agent.act(obs, safeguard=False), -1, 1))
+    mean = agent.act(obs, deterministic=True, safeguard=False)
+    np.testing.assert_array_equal(mean, np.clip(mean, -1, 1))
+    assert np.all(np.abs(agent.act(obs, safeguard=False)) <= 1)  # a sample, clipped to the box
     with pytest.raises(ValueError, match="obs must have shape"):
         agent.act(np.zeros(5))
     assert agent.safeguard is not None and not agent.safeguard._trace  # acting keeps no record

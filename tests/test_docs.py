@@ -99,7 +99,10 @@ def test_python_block_runs(where, code, workdir):
 def check_command(line: str, cwd: Path) -> str | None:
     """None if ``line`` parses (and, when cheap, runs); else what is wrong."""
     module, args = _module(shlex.split(line.replace("[", " [ ").replace("]", " ] ")))
-    parser = importlib.import_module(module).build_parser()
+    mod = importlib.import_module(module)
+    if not hasattr(mod, "build_parser"):  # a package whose command line is its __main__
+        mod = importlib.import_module(module + ".__main__")
+    parser = mod.build_parser()
     known = _options(parser)
     optional, main, depth = [], [], 0
     for tok in args:

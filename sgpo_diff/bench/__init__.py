@@ -1,4 +1,4 @@
-"""Benchmarks: ``python -m sgpo_diff.bench {safeguard,envs,train,all}``.
+"""Benchmarks: ``python -m sgpo_diff.bench {safeguard,envs,train,safety_gymnasium,all}``.
 
 Speed is measured here, never asserted in tests. Each figure is the best (minimum) over repeats of the wall
 time per action, as ``timeit`` recommends: other processes on the machine only ever add time.
@@ -171,7 +171,14 @@ def bench_train(quick: bool = False) -> str:
     return train.run(quick=quick)
 
 
-BENCHES = {"safeguard": bench_safeguard, "envs": bench_envs, "train": bench_train}
+def bench_safety_gymnasium(quick: bool = False) -> str:
+    from sgpo_diff.bench import safety_gymnasium
+
+    return safety_gymnasium.run(quick=quick)
+
+
+BENCHES = {"safeguard": bench_safeguard, "envs": bench_envs, "train": bench_train,
+           "safety_gymnasium": bench_safety_gymnasium}
 
 
 def build_parser() -> argparse.ArgumentParser:

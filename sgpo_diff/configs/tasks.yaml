@@ -8,3 +8,15 @@ envs_bullet/JackalNav-v0:
 envs_bullet/JackalNavReal-v0:
   d_step: -0.2
   cost_K: 20.0
+# The Safety-Gymnasium bridge (sgpo_diff/safety_gymnasium): each env's worker is its own process, and async steps
+# the envs of a vector env in parallel (sync would step one worker after the other).
+sgpo_diff/SafetyPointGoal1-v0:
+  vector: async
+sgpo_diff/SafetyCarGoal1-v0:
+  vector: async
+sgpo_diff/SafetyRacecarGoal1-v0:
+  vector: async
+sgpo_diff/SafetyDoggoGoal1-v0:
+  vector: async
+sgpo_diff/SafetyAntGoal1-v0:
+  vector: async

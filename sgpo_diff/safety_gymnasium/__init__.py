@@ -1,0 +1,246 @@
+"""Safety-Gymnasium's tasks through sgpo-diff: each env is a bridge to a worker process on its own Python.
+
+Safety-Gymnasium 1.0.0 pins gymnasium 0.28 and numpy 1.x and installs on Python 3.10 only; sgpo-diff needs
+gymnasium >= 1.1. The two cannot share a process, so ``SafetyGymnasiumEnv`` (a Gymnasium 1.x env) starts
+``worker.py`` on the worker Python and exchanges observations, actions and infos with it over a pipe (exact
+float64, see worker.py). ``import sgpo_diff`` registers ``sgpo_diff/Safety<Robot>Goal1-v0`` for the robots of
+``ROBOTS`` (the Goal tasks whose cost comes from hazards alone); registering starts no worker, making an env does.
+
+The worker Python is ``$SGPO_SAFETY_GYMNASIUM_PYTHON`` if set, else the one of ``default_venv()``
+(``.venv-safety-gymnasium/`` in a checkout, else the user cache), which
+``python -m sgpo_diff.safety_gymnasium install`` (in a checkout: ``make safety-gymnasium``) creates.
+
+Spec (as Safety-Gymnasium's task, plus): ``info["cost"]``, Safety-Gymnasium's own cost of the step (1 or 0);
+``info["c_step"]`` = r_h - d_h, the hazard size (0.2) minus the xy distance from the agent to the nearest hazard
+centre, so that c_step > 0 exactly when the step costs; ``info["hazard_dist"]`` = d_h. Episodes are truncated at
+1000 steps. A vector env of these envs is stepped in parallel with ``vector: async`` (the tasks' default in
+``configs/tasks.yaml``): each env and each worker is its own process.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import struct
+import subprocess
+import tempfile
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+ENV_VAR = "SGPO_SAFETY_GYMNASIUM_PYTHON"
+VERSION = "1.0.0"              # the safety-gymnasium the worker is made for
+WORKER_PYTHON = "3.10"         # the Python it installs on
+ROBOTS = ("Point", "Car", "Racecar", "Doggo", "Ant")
+TASKS = tuple(f"Safety{robot}Goal1-v0" for robot in ROBOTS)
+EPISODE_STEPS = 1000
+WORKER = Path(__file__).with_name("worker.py")
+TIMEOUT_S = 120.0              # a worker that does not answer a request in this time is an error
+
+
+class WorkerError(RuntimeError):
+    """The worker is missing, could not start, died, or answered with an error; the message says what to do."""
+
+
+def default_venv() -> Path:
+    """Where ``install`` puts the worker's venv: ``.venv-safety-gymnasium`` at the root of a source checkout,
+    else ``$XDG_CACHE_HOME/sgpo-diff/venv-safety-gymnasium`` (default ``~/.cache``)."""
+    root = Path(__file__).resolve().parents[2]
+    if (root / "pyproject.toml").is_file() and (root / "sgpo_diff").is_dir():
+        return root / ".venv-safety-gymnasium"
+    cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return cache / "sgpo-diff" / "venv-safety-gymnasium"
+
+
+def worker_python() -> Path:
+    """The worker's Python: ``$SGPO_SAFETY_GYMNASIUM_PYTHON``, else ``default_venv()/bin/python``. WorkerError (one
+    line, saying what to run) if there is none."""
+    given = os.environ.get(ENV_VAR)
+    if given:
+        path = Path(given)
+        if not path.is_file():
+            raise WorkerError(f"{ENV_VAR}={given} is not a file; point it at the python of a Python {WORKER_PYTHON} "
+                              f"environment with safety-gymnasium=={VERSION}, or unset it")
+        return path
+    path = default_venv() / "bin" / "python"
+    if not path.is_file():
+        raise WorkerError(f"no Safety-Gymnasium worker at {path.parent.parent}: run `python -m "
+                          f"sgpo_diff.safety_gymnasium install` (in a checkout: make safety-gymnasium), or set "
+                          f"{ENV_VAR} to a Python {WORKER_PYTHON} with safety-gymnasium=={VERSION}")
+    return path
+
+
+def register_envs() -> None:
+    """Register ``sgpo_diff/<task>`` for every task of TASKS (idempotent; starts nothing)."""
+    for task in TASKS:
+        if f"sgpo_diff/{task}" not in gym.registry:
+            gym.register(id=f"sgpo_diff/{task}", entry_point="sgpo_diff.safety_gymnasium:SafetyGymnasiumEnv",
+                         kwargs={"task": task}, max_episode_steps=EPISODE_STEPS)
+
+
+def _space(d: dict) -> gym.spaces.Box:
+    return gym.spaces.Box(np.array(d["low"], d["dtype"]), np.array(d["high"], d["dtype"]), tuple(d["shape"]),
+                          np.dtype(d["dtype"]))
+
+
+class Worker:
+    """One worker process and its pipe: ``request(cmd, **fields) -> (reply, blob)``."""
+
+    def __init__(self, python: Path, timeout_s: float = TIMEOUT_S):
+        self.timeout_s = timeout_s
+        self.stderr = tempfile.TemporaryFile()
+        try:
+            self.proc = subprocess.Popen([str(python), "-I", str(WORKER), str(os.getpid())], stdin=subprocess.PIPE,
+                                         stdout=subprocess.PIPE, stderr=self.stderr, bufsize=0)
+        except OSError as e:
+            raise WorkerError(f"cannot start the Safety-Gymnasium worker {python}: {e}") from None
+        self.pid = self.proc.pid
+        self._mark = 0  # an error shows the worker's stderr since its last answer (not the chatter before)
+
+    def _stderr_tail(self, lines: int = 3) -> str:
+        self.stderr.seek(self._mark)
+        text = [ln for ln in self.stderr.read().decode(errors="replace").splitlines() if ln.strip()]
+        return " | ".join(text[-lines:])
+
+    def _dead(self, what: str) -> WorkerError:
+        """The error for a worker that closed its pipe (``what`` empty: it exits, so wait for its code) or did not
+        answer in time (``what`` says how long)."""
+        code = self.proc.poll()
+        if code is None and not what:
+            try:
+                code = self.proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                pass
+        state = f"exited with code {code}" if code is not None else ("stopped answering" if what else
+                                                                       "closed its pipe")
+        tail = self._stderr_tail()
+        return WorkerError(f"Safety-Gymnasium worker (pid {self.pid}) {state} {what}" + (f": {tail}" if tail else ""))
+
+    def _read(self, n: int) -> bytes:
+        fd, buf = self.proc.stdout.fileno(), b""
+        while len(buf) < n:
+            ready, _, _ = select.select([fd], [], [], self.timeout_s)
+            if not ready:
+                raise self._dead(f"within {self.timeout_s:g} s")
+            chunk = os.read(fd, n - len(buf))
+            if not chunk:
+                raise self._dead("")
+            buf += chunk
+        return buf
+
+    def request(self, cmd: str, **fields) -> tuple[dict, bytes]:
+        head = json.dumps({"cmd": cmd, **fields}).encode()
+        try:
+            self.proc.stdin.write(struct.pack(">II", len(head), 0) + head)
+        except (BrokenPipeError, ValueError, OSError):
+            raise self._dead("") from None
+        head_len, blob_len = struct.unpack(">II", self._read(8))
+        reply = json.loads(self._read(head_len))
+        blob = self._read(blob_len) if blob_len else b""
+        if "error" in reply:
+            raise WorkerError(f"Safety-Gymnasium worker: {reply['error']}")
+        self._mark = self.stderr.seek(0, os.SEEK_END)
+        return reply, blob
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            try:
+                self.request("close")
+            except WorkerError:
+                pass
+            try:
+                self.proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        for f in (self.proc.stdin, self.proc.stdout, self.stderr):
+            try:
+                f.close()
+            except OSError:
+                pass
+
+
+class SafetyGymnasiumEnv(gym.Env):
+    """A Safety-Gymnasium task (``task``, e.g. ``SafetyPointGoal1-v0``) run by a worker process.
+
+    Observation and action: the task's own Boxes (float64). Reward: the task's. ``info["cost"]``: its cost
+    (1 or 0 per step, a CV); ``info["c_step"]`` = hazard size - distance to the nearest hazard (> 0 exactly
+    when the step costs); ``info["hazard_dist"]``. Terminated: the task's own ends (e.g. a fallen Doggo);
+    truncated after 1000 steps by the registration's TimeLimit. ``render_mode="rgb_array"``: frames of
+    ``width`` x ``height`` from MuJoCo (set ``MUJOCO_GL``, e.g. ``egl``, where there is no display).
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
+
+    def __init__(self, task: str = "SafetyPointGoal1-v0", render_mode: str | None = None, width: int = 256,
+                 height: int = 256, timeout_s: float = TIMEOUT_S):
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.task, self.render_mode = task, render_mode
+        self._worker = None
+        self._worker = Worker(worker_python(), timeout_s)
+        try:
+            info, _ = self._worker.request("init", task=task, render_mode=render_mode, width=width,
+                                           height=height)
+        except WorkerError:
+            self.close()
+            raise
+        self.observation_space = _space(info["observation_space"])
+        self.action_space = _space(info["action_space"])
+        self.hazard_size, self.worker_info = info["hazard_size"], info
+        if info.get("render_fps"):
+            self.metadata = {**self.metadata, "render_fps": info["render_fps"]}
+
+    @property
+    def worker_pid(self) -> int:
+        return self._worker.pid
+
+    def _obs(self, values: list) -> np.ndarray:
+        return np.asarray(values, dtype=self.observation_space.dtype)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        # the task's layout comes from this seed; without one, the worker's own stream goes on
+        reply, _ = self._worker.request("reset", seed=None if seed is None else int(seed))
+        return self._obs(reply["obs"]), reply["info"]
+
+    def step(self, action):
+        a = np.asarray(action, dtype=np.float64).reshape(self.action_space.shape)
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be finite, got {a}")
+        reply, _ = self._worker.request("step", action=a.tolist())
+        return (self._obs(reply["obs"]), reply["reward"], reply["terminated"], reply["truncated"],
+                reply["info"])
+
+    def render(self):
+        if self.render_mode is None:
+            return None
+        reply, blob = self._worker.request("render")
+        if reply["frame"] is None:
+            return None
+        return np.frombuffer(blob, np.uint8).reshape(reply["frame"]).copy()
+
+    def bench(self, steps: int, seed: int = 0) -> float:
+        """The bare task's steps/s, measured inside the worker (the same loop as a bridged run)."""
+        return float(self._worker.request("bench", steps=int(steps), seed=int(seed))[0]["steps_per_s"])
+
+    def close(self):
+        if self._worker is not None:
+            self._worker.close()
+            self._worker = None
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 (interpreter shutdown)
+            pass
+
+    def __deepcopy__(self, memo):
+        raise TypeError(f"a {type(self).__name__} owns a worker process and cannot be copied; make another "
+                        f"with gymnasium.make('sgpo_diff/{self.task}')")
+
+    def __reduce__(self):
+        raise TypeError(f"a {type(self).__name__} owns a worker process and cannot be pickled; pickle a function "
+                        f"that makes it instead (as gymnasium's AsyncVectorEnv does)")

@@ -1,0 +1,267 @@
+"""The Safety-Gymnasium bridge (sgpo_diff/safety_gymnasium): registration that starts nothing, the missing-worker
+error, and, with a worker present (``make safety-gymnasium``), cost/c_step agreement, determinism, parallel
+stepping in a vector env, training through it, a dead or silent worker, workers that die with their parent, and
+copies refused. The tests that need the worker are skipped by name when there is none."""
+
+from __future__ import annotations
+
+import copy
+import os
+import pickle
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import yaml
+
+import sgpo_diff
+from sgpo_diff import config as cfgmod
+from sgpo_diff import safety_gymnasium as sg
+
+ROOT = Path(__file__).resolve().parents[1]
+TASK = "sgpo_diff/SafetyPointGoal1-v0"
+
+
+def _worker_available() -> bool:
+    try:
+        sg.worker_python()
+    except sg.WorkerError:
+        return False
+    return True
+
+
+needs_worker = pytest.mark.skipif(not _worker_available(), reason="no Safety-Gymnasium worker: run `make "
+                                  "safety-gymnasium` (or python -m sgpo_diff.safety_gymnasium install)")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    with open(f"/proc/{pid}/stat") as f:  # a zombie has died, only not been reaped
+        return f.read().split(")")[-1].split()[0] != "Z"
+
+
+def _wait_gone(pid: int, seconds: float = 20.0) -> bool:
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        if not _alive(pid):
+            return True
+        time.sleep(0.1)
+    return False
+
+
+# ------------------------------------------------------------------ without a worker
+
+
+def test_import_registers_every_task_and_starts_no_worker(tmp_path):
+    """import sgpo_diff registers the IDs; registering, resolving a config and reading the spec start nothing
+    (the worker 'Python' here is a script that would leave a mark)."""
+    marker = tmp_path / "started"
+    fake = tmp_path / "python"
+    fake.write_text(f"#!/bin/sh\ntouch {marker}\n")
+    fake.chmod(0o755)
+    code = textwrap.dedent(f"""
+        import gymnasium as gym, sgpo_diff
+        from sgpo_diff import config
+        for task in {sg.TASKS!r}:
+            assert gym.spec("sgpo_diff/" + task).max_episode_steps == 1000
+        cfg = config.resolve("sgpo", "SafetyPointGoal1")
+        assert cfg.env == "{TASK}" and cfg.vector == "async", cfg
+    """)
+    env = {**os.environ, sg.ENV_VAR: str(fake)}
+    res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert not marker.exists()
+    tasks = yaml.safe_load((ROOT / "sgpo_diff" / "configs" / "tasks.yaml").read_text())
+    assert all(tasks[f"sgpo_diff/{t}"]["vector"] == "async" for t in sg.TASKS)  # every bridged task
+
+
+def test_a_missing_worker_is_one_line_that_says_what_to_run(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv(sg.ENV_VAR, str(tmp_path / "nope" / "python"))
+    with pytest.raises(sg.WorkerError, match=f"{sg.ENV_VAR}=.* is not a file"):
+        gym.make(TASK)
+    monkeypatch.delenv(sg.ENV_VAR)
+    monkeypatch.setattr(sg, "default_venv", lambda: tmp_path / "venv")
+    with pytest.raises(sg.WorkerError) as e:
+        gym.make(TASK)
+    assert "python -m sgpo_diff.safety_gymnasium install" in str(e.value) and "\n" not in str(e.value)
+    from sgpo_diff import train as trainmod
+
+    assert trainmod.main(["--env", TASK, "--logdir", str(tmp_path / "runs"), "--set", "run_name=x"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "make safety-gymnasium" in err
+    assert not (tmp_path / "runs").exists()  # refused before anything was written
+
+
+def test_a_worker_that_cannot_start_is_an_error_with_its_output(tmp_path, monkeypatch):
+    fake = tmp_path / "python"
+    fake.write_text("#!/bin/sh\necho 'this is no python' >&2\nexit 3\n")
+    fake.chmod(0o755)
+    monkeypatch.setenv(sg.ENV_VAR, str(fake))
+    with pytest.raises(sg.WorkerError, match=r"exited with code 3.*this is no python"):
+        sg.SafetyGymnasiumEnv()
+
+
+def test_the_gymnasium_floor_is_checked_and_matches_pyproject():
+    text = (ROOT / "pyproject.toml").read_text()
+    assert '"gymnasium>=1.1,<2"' in text and sgpo_diff.GYMNASIUM_FLOOR == (1, 1)
+    assert hasattr(gym.vector, "AutoresetMode")  # what the floor is for (gymnasium 1.1)
+    for old in ("1.0.0", "0.28.1", "1.0.0a2"):
+        with pytest.raises(ImportError, match=r"needs gymnasium >= 1.1, found .*pip install 'gymnasium>=1.1,<2'"):
+            sgpo_diff.check_gymnasium(old)
+    for ok in ("1.1.0", "1.4.0", "1.10.2", "2.0.0rc1"):
+        sgpo_diff.check_gymnasium(ok)
+
+
+# ------------------------------------------------------------------ with a worker
+
+
+@needs_worker
+def test_cost_and_c_step_agree_at_every_step():
+    """info["cost"] is Safety-Gymnasium's own cost (1 or 0); c_step = hazard size - distance to the nearest hazard
+    is > 0 exactly on the steps that cost. Random actions, 2000 steps."""
+    env = gym.make(TASK)
+    obs, info = env.reset(seed=0)  # a layout where these random actions cross hazards (150 cost steps)
+    assert env.observation_space.contains(obs) and info["cost"] == 0.0
+    rng = np.random.default_rng(0)
+    costly = 0
+    for _ in range(2000):
+        obs, r, term, trunc, info = env.step(rng.uniform(-1, 1, 2))
+        assert info["cost"] in (0.0, 1.0)
+        assert (info["cost"] > 0) == (info["c_step"] > 0), info
+        assert info["c_step"] == pytest.approx(0.2 - info["hazard_dist"], abs=1e-12)
+        costly += info["cost"] > 0
+        if term or trunc:
+            env.reset()
+    env.close()
+    assert costly >= 20  # the check saw both sides
+
+
+@needs_worker
+def test_same_seed_and_actions_give_the_same_rollout_in_two_workers():
+    rng = np.random.default_rng(1)
+    actions = rng.uniform(-1, 1, (150, 2))
+
+    def rollout(seed):
+        env = gym.make(TASK)
+        out = [env.reset(seed=seed)[0]]
+        for a in actions:
+            obs, r, term, trunc, info = env.step(a)
+            out += [obs, np.array([r, info["cost"], info["c_step"]])]
+        env.close()
+        return np.concatenate(out)
+
+    first, again, other = rollout(3), rollout(3), rollout(4)
+    np.testing.assert_array_equal(first, again)
+    assert not np.array_equal(first, other)
+
+
+@needs_worker
+def test_the_env_passes_gymnasiums_checker_and_refuses_copies():
+    from gymnasium.utils.env_checker import check_env
+
+    env = gym.make(TASK)
+    check_env(env.unwrapped, skip_render_check=True)
+    with pytest.raises(TypeError, match="cannot be copied"):
+        copy.deepcopy(env.unwrapped)
+    with pytest.raises(TypeError, match="cannot be pickled"):
+        pickle.dumps(env.unwrapped)
+    with pytest.raises(ValueError, match="finite"):
+        env.unwrapped.step(np.array([np.nan, 0.0]))
+    env.close()
+
+
+@needs_worker
+def test_a_vector_env_steps_each_worker_in_its_own_process_as_single_envs_do():
+    """vector=async (the tasks' default): two envs, two env processes, two workers, stepped together; the same
+    transitions as two single envs."""
+    from sgpo_diff.rollout import make_vector_env
+
+    envs = make_vector_env(TASK, 2, "async")
+    try:
+        obs, _ = envs.reset(seed=[5, 6])
+        pids = envs.get_attr("worker_pid")
+        assert len(set(pids)) == 2 and all(_alive(p) for p in pids) and os.getpid() not in pids
+        actions = np.random.default_rng(2).uniform(-1, 1, (40, 2, 2))
+        vec = [obs]
+        for a in actions:
+            vec.append(envs.step(a)[0])
+    finally:
+        envs.close()
+    assert all(_wait_gone(p) for p in pids)  # closing the vector env ends its workers
+    for i, seed in enumerate((5, 6)):
+        env = gym.make(TASK)
+        single = [env.reset(seed=seed)[0]] + [env.step(a[i])[0] for a in actions]
+        env.close()
+        np.testing.assert_array_equal(np.array(single), np.array(vec)[:, i])
+
+
+@needs_worker
+def test_sgpo_trains_through_the_bridge(tmp_path):
+    from sgpo_diff import train as trainmod
+
+    cfg = cfgmod.resolve("sgpo", "SafetyPointGoal1", sets={"total_steps": 400, "num_envs": 2, "steps_per_epoch": 200,
+                                                          "tensorboard": False, "progress_bar": False,
+                                                          "env_kwargs": {"max_episode_steps": 100}})
+    summary = trainmod.train(cfg, tmp_path / "run")
+    assert summary["epochs"] == 2 and np.isfinite(summary["last"]["ep_return"])
+    rows = (tmp_path / "run" / "progress.csv").read_text().splitlines()
+    assert len(rows) == 3
+
+
+@needs_worker
+def test_a_dead_or_silent_worker_is_a_clear_error_not_a_hang():
+    env = sg.SafetyGymnasiumEnv()
+    env.reset(seed=0)
+    env._worker.timeout_s = 2.0
+    os.kill(env.worker_pid, signal.SIGSTOP)  # alive, but silent
+    try:
+        with pytest.raises(sg.WorkerError, match=r"stopped answering within 2 s$"):
+            env.step(np.zeros(2))
+    finally:
+        os.kill(env.worker_pid, signal.SIGCONT)
+    env.close()
+    env = sg.SafetyGymnasiumEnv()
+    env.reset(seed=0)
+    os.kill(env.worker_pid, signal.SIGKILL)
+    with pytest.raises(sg.WorkerError, match=rf"\(pid {env.worker_pid}\) exited with code -9"):
+        env.step(np.zeros(2))
+    env.close()
+
+
+@needs_worker
+def test_workers_die_with_their_parent():
+    code = textwrap.dedent("""
+        import os, signal, sys
+        from sgpo_diff.safety_gymnasium import SafetyGymnasiumEnv
+        env = SafetyGymnasiumEnv()
+        env.reset(seed=0)
+        print(env.worker_pid, flush=True)
+        os.kill(os.getpid(), signal.SIGKILL)
+    """)
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == -signal.SIGKILL, res.stderr
+    assert _wait_gone(int(res.stdout.split()[0]))
+
+
+@needs_worker
+def test_render_gives_rgb_frames_where_mujoco_can_render():
+    env = sg.SafetyGymnasiumEnv(render_mode="rgb_array", width=64, height=48)
+    env.reset(seed=0)
+    try:
+        frame = env.render()
+    except sg.WorkerError as e:
+        env.close()
+        if "OpenGL" in str(e) or "EGL" in str(e) or "gl" in str(e).lower():
+            pytest.skip(f"MuJoCo cannot render on this machine (no EGL/OSMesa; set MUJOCO_GL): {str(e)[:120]}")
+        raise
+    env.close()
+    assert frame.shape == (48, 64, 3) and frame.dtype == np.uint8 and frame.std() > 0
