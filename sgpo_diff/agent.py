@@ -106,7 +106,7 @@ def load_agent(run_dir: str | Path, checkpoint: str | int | Path = "last", warn=
 
     warn = warn or (lambda msg: print(msg, file=sys.stderr))
     run_dir = Path(run_dir)
-    if not (run_dir / "config.yaml").is_file():
+    if not (run_dir / "config.yaml").exists():
         raise ConfigError(f"{run_dir} has no config.yaml; give a run directory written by python -m sgpo_diff.train")
     cfg = cfgmod.load_run_config(run_dir / "config.yaml")
     path = _checkpoint_path(run_dir, checkpoint)

@@ -96,8 +96,9 @@ def load(path: Path, mmap: bool = False) -> dict:
             if found and found.group(1).startswith("numpy"):
                 raise CheckpointRefused(
                     f"checkpoint {path} was written by an older sgpo-diff (it pickles numpy objects{what}) and is "
-                    f"not loaded; if you wrote it yourself, convert it once with: python -m sgpo_diff.checkpoint "
-                    f"convert {_quote(path)}") from None
+                    f"not loaded. Converting unpickles it, which runs any code it holds: only if you wrote it yourself "
+                    f"or otherwise trust it, convert it once with: python -m sgpo_diff.checkpoint convert "
+                    f"{_quote(path)}") from None
             raise CheckpointRefused(f"checkpoint {path} holds Python objects other than tensors and plain values"
                                   f"{what}; it is refused and nothing in it was run") from None
         raise CheckpointError(f"checkpoint {path} is damaged ({one_line(e, 160)})") from None

@@ -19,7 +19,7 @@ from typing import Any
 import yaml
 
 from sgpo_diff.costs import D_STEP_DEFAULT, SHARPNESS_DEFAULT, TERMINAL_COSTS
-from sgpo_diff.rundir import atomic_write_text
+from sgpo_diff.rundir import RunDirError, atomic_write_text, read_regular
 
 ALGO_NAMES = ("sgpo", "sl", "cpo", "trpo", "ppo", "ppo-lag", "rrl")
 CHOICES = {"algo": ALGO_NAMES, "vector": ("sync", "async"), "jc_estimator": ("rate", "episode"),
@@ -140,6 +140,18 @@ def _unknown_key(key: str, where: str) -> ConfigError:
     return ConfigError(f"unknown config key {key!r} in {where}.{hint} Valid keys: {', '.join(FIELDS)}")
 
 
+MAX_WIDTH, MAX_LAYERS, MAX_ENVS = 4096, 16, 1024  # what a config may ask for (a stranger's run included)
+
+
+def check_widths(key: str, value: Any, where: str) -> None:
+    """``hidden`` / ``lookahead_hidden``: 1 to MAX_LAYERS layer widths, each an int from 1 to MAX_WIDTH."""
+    ok = isinstance(value, (list, tuple)) and 1 <= len(value) <= MAX_LAYERS and all(
+        isinstance(h, int) and not isinstance(h, bool) and 1 <= h <= MAX_WIDTH for h in value)
+    if not ok:
+        raise ConfigError(f"config key {key!r} in {where} must be a list of 1 to {MAX_LAYERS} layer widths, each an "
+                          f"int from 1 to {MAX_WIDTH}, got {value!r}")
+
+
 def check_value(key: str, value: Any, where: str) -> Any:
     """Type-check (and lightly coerce: int -> float) one value; return it."""
     if key not in FIELDS:
@@ -160,8 +172,8 @@ def check_value(key: str, value: Any, where: str) -> Any:
                           f"({type(value).__name__})")
     if key in CHOICES and value not in CHOICES[key]:
         raise ConfigError(f"config key {key!r} in {where} must be one of {', '.join(CHOICES[key])}, got {value!r}")
-    if key in ("hidden", "lookahead_hidden") and not (value and all(isinstance(h, int) and h > 0 for h in value)):
-        raise ConfigError(f"config key {key!r} in {where} must be a non-empty list of positive ints, got {value!r}")
+    if key in ("hidden", "lookahead_hidden"):
+        check_widths(key, value, where)
     if key == "horizons" and not (value and all(isinstance(i, int) and not isinstance(i, bool) and i >= 1 for i in value)
                                   and list(value) == sorted(set(value))):
         raise ConfigError(f"config key 'horizons' in {where} must be a non-empty increasing list of ints >= 1 "
@@ -174,15 +186,34 @@ def _merge(values: dict, layer: dict, where: str) -> None:
         values[k] = check_value(k, v, where)
 
 
+MAX_CONFIG_BYTES = 2**20  # a config file of every key is about 3 kB
+
+
+class _NoAliasLoader(yaml.SafeLoader):
+    """yaml.safe_load without anchors and aliases: a config never needs them, and nested aliases (a "billion
+    laughs") make a few hundred bytes expand into gigabytes."""
+
+    def compose_node(self, parent, index):
+        if self.check_event(yaml.AliasEvent):
+            event = self.peek_event()
+            raise yaml.YAMLError(f"uses a YAML alias (*{event.anchor}, line {event.start_mark.line + 1}); config "
+                                 f"files may not")
+        return super().compose_node(parent, index)
+
+
 def load_yaml(path: str | Path) -> dict:
+    """A config file (``--config``, a run's ``config.yaml``) as a mapping: a regular file of at most
+    MAX_CONFIG_BYTES, UTF-8, YAML without aliases. ConfigError (one line, naming the file) otherwise."""
     try:
-        text = Path(path).read_text()
+        text = read_regular(path, MAX_CONFIG_BYTES)
     except OSError as e:
         raise ConfigError(f"cannot read config file {path}: {e.strerror}") from None
+    except RunDirError as e:
+        raise ConfigError(f"config file {e}") from None
     try:
-        data = yaml.safe_load(text) or {}
+        data = yaml.load(text, Loader=_NoAliasLoader) or {}
     except yaml.YAMLError as e:
-        raise ConfigError(f"config file {path} is not valid YAML: {e}") from None
+        raise ConfigError(f"config file {path} is not valid YAML: {' '.join(str(e).split())}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"config file {path} must be a mapping of key: value, got {type(data).__name__}")
     return data
@@ -238,11 +269,60 @@ def expand_env_id(env_id: str) -> str:
     return next((f"{ns}/{name}" for ns in ("envs_bullet", "sgpo_diff") if f"{ns}/{name}" in gym.registry), env_id)
 
 
-def env_spec(env_id: str):
+def _module_locations(module: str) -> list[Path]:
+    """Where ``module`` (and each package above it) would be imported from, found without running any of it:
+    the top level by the import system's finders, each submodule by a file finder in its parent's directories."""
+    import importlib.util
+    import sys
+    from importlib import machinery
+
+    loaders = ((machinery.ExtensionFileLoader, machinery.EXTENSION_SUFFIXES),
+               (machinery.SourceFileLoader, machinery.SOURCE_SUFFIXES),
+               (machinery.SourcelessFileLoader, machinery.BYTECODE_SUFFIXES))
+    parts, out, search = module.split("."), [], []
+    for i in range(len(parts)):
+        name = ".".join(parts[: i + 1])
+        found = sys.modules.get(name)
+        if found is not None:
+            spec = found.__spec__
+        elif i == 0:
+            try:
+                spec = importlib.util.find_spec(name)
+            except (ImportError, ValueError):
+                spec = None
+        else:
+            spec, portions = None, []
+            for loc in search:
+                s = machinery.FileFinder(str(loc), *loaders).find_spec(name)
+                if s is not None and s.loader is not None:
+                    spec = s
+                    break
+                if s is not None:  # a namespace portion
+                    portions += list(s.submodule_search_locations or [])
+            if spec is None and portions:
+                spec = machinery.ModuleSpec(name, None, is_package=True)
+                spec.submodule_search_locations = portions
+        if spec is None:
+            break
+        if spec.origin and spec.has_location:
+            out.append(Path(spec.origin))
+        search = list(spec.submodule_search_locations or [])
+        out += [Path(p) for p in search]
+        if not search:
+            break
+    return out
+
+
+def env_spec(env_id: str, run_dir: str | Path | None = None):
     """The registered ``gymnasium.EnvSpec`` of ``env_id``: the one place an env ID given on a command line or read
     from a run is resolved. ``module:EnvId`` imports ``module`` first (as ``gymnasium.make`` does), so an env
-    registered by your own module works; the envs_bullet IDs are always registered. ConfigError otherwise."""
+    registered by your own module works; the envs_bullet IDs are always registered. ConfigError otherwise.
+
+    ``run_dir``: the ID comes from that run's config.yaml, which may come from someone else. Its module is then
+    imported only from outside the run directory (never a file that came with the run), and the line on stderr
+    says which module is imported from where."""
     import importlib
+    import sys
 
     import gymnasium as gym
 
@@ -252,6 +332,16 @@ def env_spec(env_id: str):
     safety_gymnasium.register_envs()  # the sgpo_diff/ IDs (import sgpo_diff has done it; registering starts nothing)
     if ":" in env_id:
         module, _, name = env_id.partition(":")
+        if run_dir is not None and module not in sys.modules:
+            root, places = Path(run_dir).resolve(), _module_locations(module)
+            inside = [p for p in places if p.resolve() == root or root in p.resolve().parents]
+            if inside:
+                raise ConfigError(f"{Path(run_dir) / 'config.yaml'} names env module {module!r}, which would be "
+                                  f"imported from inside the run directory ({inside[0]}); a run directory is data, "
+                                  f"never code: put the module outside it")
+            if places:  # (one that is not found fails below, with its own error)
+                print(f"importing module {module!r} from {places[-1]}, named by {Path(run_dir) / 'config.yaml'}",
+                      file=sys.stderr)
         try:
             importlib.import_module(module)
         except ImportError as e:
@@ -269,24 +359,26 @@ def env_spec(env_id: str):
     return gym.spec(env_id)
 
 
-def check_env_id(env_id: str) -> None:
+def check_env_id(env_id: str, run_dir: str | Path | None = None) -> None:
     """ConfigError unless ``env_id`` resolves (``env_spec``)."""
-    env_spec(env_id)
+    env_spec(env_id, run_dir)
 
 
-def episode_length(env: str, env_kwargs: dict) -> int:
+def episode_length(env: str, env_kwargs: dict, run_dir: str | Path | None = None) -> int:
     """The episode length T of ``env`` (its TimeLimit, or ``max_episode_steps`` of ``env_kwargs``): the CV limit
-    per episode is d T. ConfigError for an env without a time limit."""
+    per episode is d T. ConfigError for an env without a time limit. ``run_dir`` as for ``env_spec``."""
+    spec = env_spec(env, run_dir)  # the env is resolved (and checked) either way
     if "max_episode_steps" in env_kwargs:
         return int(env_kwargs["max_episode_steps"])
-    steps = env_spec(env).max_episode_steps
+    steps = spec.max_episode_steps
     if steps is None:
         raise ConfigError(f"env {env} has no time limit (max_episode_steps), so no CV limit per episode")
     return int(steps)
 
 
-def validate(cfg: TrainConfig) -> TrainConfig:
-    """Cross-field checks; raises ConfigError."""
+def validate(cfg: TrainConfig, run_dir: Path | None = None) -> TrainConfig:
+    """Cross-field checks; raises ConfigError. ``run_dir``: the run whose config.yaml this is (its env's module
+    is never imported from inside it, ``env_spec``)."""
     positive = ("total_steps", "num_envs", "steps_per_epoch", "torch_threads", "critic_epochs",
                 "critic_minibatches", "ppo_epochs", "ppo_minibatches", "cg_iters", "max_backtracks")
     for k in positive:
@@ -332,13 +424,15 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     if not -20.0 <= cfg.log_std_init <= 2.0:
         raise ConfigError(f"log_std_init must be in [-20, 2] (an initial action std of e^-20 to e^2 = 7.4), got "
                           f"{cfg.log_std_init}")
-    if not all(isinstance(h, int) and h > 0 for h in cfg.hidden) or not cfg.hidden:
-        raise ConfigError(f"hidden must be a non-empty list of positive ints, got {cfg.hidden}")
+    for key in ("hidden", "lookahead_hidden"):
+        check_widths(key, getattr(cfg, key), "the config")
     name = cfg.run_name
     if name and (name in (".", "..") or "/" in name or "\\" in name or name != name.strip() or "\0" in name):
         raise ConfigError(f"run_name must be a plain directory name (no '/', '..' or surrounding spaces), got "
                           f"{name!r}; choose the parent directory with --logdir")
-    check_env_id(cfg.env)
+    if cfg.num_envs > MAX_ENVS:
+        raise ConfigError(f"num_envs must be at most {MAX_ENVS}, got {cfg.num_envs}")
+    check_env_id(cfg.env, run_dir)
     return cfg
 
 
@@ -444,7 +538,7 @@ def load_run_config(path: str | Path) -> TrainConfig:
     if data.get("algo") == "rrl" and "rrl_offline_steps" not in data:
         data["rrl_offline_steps"] = 0  # RRL runs saved before the offline phase existed were online only
     values = {k: check_value(k, v, str(path)) for k, v in data.items()}
-    return validate(TrainConfig(**values))
+    return validate(TrainConfig(**values), run_dir=Path(path).parent)
 
 
 if __name__ == "__main__":

@@ -1,4 +1,9 @@
-"""Run directories: one writer at a time, and their progress.csv read safely.
+"""Run directories: one writer at a time, their files read safely, and nothing written outside them.
+
+A run directory may come from someone else: it is data. Files are read only when they are regular files of a
+bounded size (:func:`read_regular`: a FIFO named ``progress.csv`` would block a reader forever), and a process
+that writes into a run directory first checks that no symlink in it leads out (:func:`check_contained`), so a
+``.lock``, ``checkpoints/`` or ``sweep.json`` that points elsewhere is refused, not written through.
 
 One writer per run directory: an exclusive ``flock`` on ``RUN/.lock``, held for as long as a process trains in
 the directory.
@@ -13,6 +18,7 @@ from __future__ import annotations
 import csv
 import io
 import os
+import stat
 from pathlib import Path
 
 try:
@@ -27,6 +33,57 @@ class RunDirBusy(Exception):
     """Another live process holds the run directory's lock."""
 
 
+class RunDirError(ValueError):
+    """A file of a run directory that cannot be used safely (not a regular file, too large, a symlink out)."""
+
+
+MAX_TEXT_BYTES = 256 * 2**20  # progress.csv of a very long run is a few MB; config.yaml is read with a lower bound
+
+
+def read_regular(path: str | Path, max_bytes: int = MAX_TEXT_BYTES) -> str:
+    """The text of ``path`` if it is a regular file of at most ``max_bytes`` (UTF-8); RunDirError naming it
+    otherwise (a FIFO, a device, a directory; larger; not UTF-8). FileNotFoundError if it does not exist."""
+    path = Path(path)
+    st = os.stat(path)
+    if not stat.S_ISREG(st.st_mode):
+        raise RunDirError(f"{path} is not a regular file (a FIFO, a device or a directory); a run's files must be")
+    if st.st_size > max_bytes:
+        raise RunDirError(f"{path} is {st.st_size:,} bytes, more than the {max_bytes:,} a file of this kind may have")
+    fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))  # a file swapped for a FIFO does not block
+    try:
+        with os.fdopen(fd, "rb", closefd=False) as f:
+            data = f.read(max_bytes + 1)
+    finally:
+        os.close(fd)
+    if len(data) > max_bytes:
+        raise RunDirError(f"{path} is larger than the {max_bytes:,} bytes a file of this kind may have")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise RunDirError(f"{path} is not UTF-8 text ({e.reason} at byte {e.start})") from None
+
+
+def check_contained(run_dir: str | Path) -> None:
+    """RunDirError if anything under ``run_dir`` is a symlink that leads out of it (or dangles out of it), or is
+    neither a file, a directory nor a symlink (a FIFO, a socket, a device): a process about to write into the
+    run directory calls this first, so nothing it writes goes elsewhere. ``run_dir`` itself may be a symlink."""
+    root = Path(run_dir).resolve()
+    if not root.exists():
+        return
+    for dirpath, dirnames, filenames in os.walk(root):
+        for name in dirnames + filenames:
+            p = Path(dirpath) / name
+            mode = os.lstat(p).st_mode
+            if stat.S_ISLNK(mode):
+                target = p.resolve()
+                if target != root and root not in target.parents:
+                    raise RunDirError(f"{p} is a symlink out of the run directory (to {target}); nothing is written "
+                                      f"through it: remove it, or use another run directory")
+            elif not (stat.S_ISREG(mode) or stat.S_ISDIR(mode)):
+                raise RunDirError(f"{p} is not a regular file or a directory (a FIFO, a socket or a device): remove "
+                                  f"it, or use another run directory")
+
+
 class RunDirLock:
     """``with RunDirLock(run_dir):`` -- the directory's lock, or RunDirBusy at once (it never waits)."""
 
@@ -36,7 +93,12 @@ class RunDirLock:
 
     def acquire(self) -> RunDirLock:
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:  # never through a symlink (check_contained says more; this holds even without it)
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), 0o644)
+        except OSError:
+            if self.path.is_symlink():
+                raise RunDirError(f"{self.path} is a symlink; the lock is never taken through one: remove it") from None
+            raise
         if fcntl is not None:
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -85,7 +147,10 @@ def holder(run_dir: str | Path) -> int | None:
     path = Path(run_dir) / LOCK_NAME
     if fcntl is None or not path.exists():
         return None
-    fd = os.open(path, os.O_RDONLY)
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_NOFOLLOW", 0))
+    except OSError:  # a symlink: nobody of ours holds it
+        return None
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
@@ -108,7 +173,7 @@ def _read_pid(fd: int) -> int | None:
 def read_progress(path: Path, upto_epoch: int | None = None) -> tuple[list[dict], int]:
     """The complete rows of a progress.csv (every field present, epoch an int), up to ``upto_epoch``; also how
     many rows were left out (cut mid-write by a kill, or after ``upto_epoch``)."""
-    text = path.read_text()
+    text = read_regular(path)
     cut = bool(text) and not text.endswith("\n")  # the last line was cut mid-write
     rows = list(csv.DictReader(io.StringIO(text)))
     if cut and rows:

@@ -31,7 +31,14 @@ from sgpo_diff.config import ConfigError, TrainConfig, one_line
 from sgpo_diff.costs import cost_limit, jc_episode_estimate, jc_rate_estimate
 from sgpo_diff.nn import GaussianPolicy, ObsNormalizer, ValueNet, fit_critic
 from sgpo_diff.rollout import Collector, make_vector_env
-from sgpo_diff.rundir import RunDirBusy, RunDirLock, atomic_write_csv, read_progress
+from sgpo_diff.rundir import (
+    RunDirBusy,
+    RunDirError,
+    RunDirLock,
+    atomic_write_csv,
+    check_contained,
+    read_progress,
+)
 
 COLUMNS = ["total_steps", "epoch", "ep_return", "ep_cv", "score", "cost_per_step", "jc", "jc_limit", "kl",
            "entropy", "wall_time", "steps_per_s", "episodes", "ep_length", "jc_episode", "cv_per_step", "value_loss",
@@ -245,6 +252,7 @@ def _terminations(buf: RolloutBuffer, terminal_cost: str) -> tuple[np.ndarray | 
 def train(cfg: TrainConfig, run_dir: Path, resume: bool = False) -> dict:
     """Train ``cfg`` in ``run_dir`` (created; must be new unless ``resume``); returns a summary dict. The run
     directory is locked for the whole call (sgpo_diff.rundir): a second writer gets RunDirBusy at once."""
+    check_contained(run_dir)  # nothing below is written through a symlink out of the run directory
     lock = RunDirLock(run_dir).acquire()
     try:
         return _train(cfg, run_dir, resume)
@@ -385,6 +393,7 @@ def _resolve_from_args(a: argparse.Namespace) -> tuple[TrainConfig, Path, bool]:
         if others or a.set:
             raise ConfigError("--resume continues the saved config.yaml of the run; only --total-steps may be "
                               f"given with it (got {', '.join(['--' + o.replace('_', '-') for o in others] + (['--set'] if a.set else []))})")
+        check_contained(run_dir)  # before anything of it is read or imported
         cfg = cfgmod.load_run_config(run_dir / "config.yaml")
         if a.total_steps is not None:
             cfg.total_steps = cfgmod.check_value("total_steps", a.total_steps, "--total-steps")
@@ -433,12 +442,12 @@ def main(argv: list[str] | None = None) -> int:
     a = parse_args(argv)
     try:
         cfg, run_dir, resume = _resolve_from_args(a)
-    except ConfigError as e:
+    except (ConfigError, RunDirError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     try:
         summary = train(cfg, run_dir, resume)
-    except (RunDirBusy, ckptmod.CheckpointError) as e:
+    except (RunDirBusy, RunDirError, ckptmod.CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print_summary(cfg, summary)

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import json
 import math
 import sys
@@ -47,10 +48,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import yaml
 
-from sgpo_diff.config import ConfigError, episode_length
-from sgpo_diff.rundir import read_progress
+from sgpo_diff.config import ConfigError, episode_length, load_yaml
+from sgpo_diff.rundir import RunDirError, read_progress, read_regular
 
 COLOURS = {"sgpo": "tab:blue", "cpo": "tab:orange", "rrl": "tab:green", "ppo": "tab:red"}
 OTHER_COLOURS = ["tab:purple", "tab:brown", "tab:pink", "tab:gray", "tab:olive", "tab:cyan", "black"]
@@ -83,8 +83,7 @@ def _float(x) -> float:
 
 
 def _read_csv(path: Path) -> list[dict]:
-    with path.open() as f:
-        return list(csv.DictReader(f))
+    return list(csv.DictReader(io.StringIO(read_regular(path))))
 
 
 RUN_KEYS = ("seed", "total_steps", "logdir", "run_name", "progress_bar", "tensorboard", "checkpoint_every",
@@ -112,6 +111,35 @@ def _suffix(diff: dict) -> str:
     return ", ".join(f"{k}={v}" for k, v in sorted(diff.items()))
 
 
+def _load_run(d: Path) -> tuple[Run | None, dict]:
+    """One run directory as a Run (None without complete progress rows) and its config's difference from the
+    defaults. Raises on anything malformed (the caller skips the run, naming it)."""
+    cfg = load_yaml(d / "config.yaml")
+    for key, kind in (("algo", str), ("env", str), ("seed", int), ("steps_per_epoch", int),
+                      ("cost_limit_per_step", (int, float))):
+        if not isinstance(cfg.get(key), kind) or isinstance(cfg.get(key), bool):
+            raise ValueError(f"config.yaml has no valid {key!r}")
+    rows, _ = read_progress(d / "progress.csv")  # the complete rows (a row cut by a kill mid-write is left out)
+    if not rows:
+        return None, {}
+    spec = json.loads(read_regular(d / "sweep.json", 2**20)) if (d / "sweep.json").exists() else {}
+    if not isinstance(spec, dict):
+        raise ValueError("sweep.json is not a JSON object")
+    env_kwargs = cfg.get("env_kwargs") or {}
+    if not isinstance(env_kwargs, dict):
+        raise ValueError("config.yaml's env_kwargs is not a mapping")
+    T = episode_length(cfg["env"], env_kwargs, run_dir=d)  # first: resolves (imports) the env the run's way
+    label = str(spec.get("label", cfg["algo"]))
+    diff = {k: v for k, v in config_differences(cfg).items() if k not in _variant_keys(label)}
+    title = str(spec.get("title") or label.upper())
+    real = _read_csv(d / "eval_real.csv") if (d / "eval_real.csv").exists() else []
+    offline_rows = _read_csv(d / "offline.csv") if (d / "offline.csv").exists() else []
+    if (d / "offline.csv").exists() and not offline_rows:
+        raise ValueError("offline.csv has no row")
+    return Run(d, cfg["env"], label, title, int(cfg["seed"]), int(cfg["steps_per_epoch"]),
+               float(cfg["cost_limit_per_step"]) * T, rows, real, offline_rows[0] if offline_rows else {}), diff
+
+
 def load_runs(runs_dir: Path) -> list[Run]:
     """Every run directory below ``runs_dir`` with at least one progress row (a run whose env cannot be resolved,
     ``config.env_spec``, is skipped with a line that names it). A run whose config differs from its
@@ -122,24 +150,14 @@ def load_runs(runs_dir: Path) -> list[Run]:
         d = prog.parent
         if not (d / "config.yaml").exists():
             continue
-        cfg = yaml.safe_load((d / "config.yaml").read_text())
-        rows, _ = read_progress(prog)  # the complete rows (a row cut by a kill mid-write is left out)
-        if not rows:
-            continue
-        spec = json.loads((d / "sweep.json").read_text()) if (d / "sweep.json").exists() else {}
-        label = spec.get("label", cfg["algo"])
-        diff = {k: v for k, v in config_differences(cfg).items() if k not in _variant_keys(label)}
-        title = spec.get("title") or label.upper()
         try:
-            T = episode_length(cfg["env"], cfg.get("env_kwargs") or {})
-        except ConfigError as e:  # e.g. module:EnvId whose module is not importable from here
+            run, diff = _load_run(d)
+        except (ConfigError, RunDirError, OSError, ValueError, KeyError, TypeError) as e:  # one bad run: skip it
             print(f"skipped {d}: {e}", file=sys.stderr)
             continue
-        real = _read_csv(d / "eval_real.csv") if (d / "eval_real.csv").exists() else []
-        offline = _read_csv(d / "offline.csv")[0] if (d / "offline.csv").exists() else {}
-        runs.append(Run(d, cfg["env"], label, title, int(cfg["seed"]),
-                        int(cfg["steps_per_epoch"]), float(cfg["cost_limit_per_step"]) * T, rows, real, offline))
-        diffs.append(diff)
+        if run is not None:
+            runs.append(run)
+            diffs.append(diff)
     if not runs:
         raise FileNotFoundError(f"no run directories (config.yaml + progress.csv with rows) under {runs_dir}")
     for env in {r.env for r in runs}:  # settings every run of an env shares are no variant: leave them out

@@ -38,6 +38,7 @@ from sgpo_diff import checkpoint as ckptmod
 from sgpo_diff import config as cfgmod
 from sgpo_diff import rundir
 from sgpo_diff.config import ConfigError
+from sgpo_diff.rundir import RunDirError, check_contained, read_regular
 
 REAL_EVAL = {"envs_bullet/JackalNav-v0": "envs_bullet/JackalNavReal-v0"}
 EVAL_COLUMNS = ["total_steps", "env", "episodes", "return_mean", "return_std", "cv_mean", "cv_std", "score_mean",
@@ -167,7 +168,12 @@ def _check_spec_matches(spec: RunSpec) -> None:
                               "use another --out or remove that directory")
     f = d / "sweep.json"
     if f.exists():
-        old = json.loads(f.read_text())
+        try:
+            old = json.loads(read_regular(f, 2**20))
+        except (RunDirError, ValueError) as e:
+            raise ConfigError(f"{f} cannot be read ({e}); use another --out or remove {d}") from None
+        if not isinstance(old, dict):
+            raise ConfigError(f"{f} is not a JSON object; use another --out or remove {d}")
         for k in ("algo", "env", "seed", "sets"):
             if old.get(k) != getattr(spec, k):
                 raise ConfigError(f"{spec.run_dir} holds a run with {k}={old.get(k)!r}, the sweep asks for "
@@ -451,8 +457,9 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(row))
         return 0
     try:
+        check_contained(a.out)  # nothing the sweep writes (sweep.json, logs/, the runs) goes through a symlink out
         specs = specs_from_args(a)
-    except ConfigError as e:
+    except (ConfigError, RunDirError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     status = {s.run_dir: run_status(s) for s in specs}
