@@ -51,4 +51,4 @@ for _env_id, _real in zip(NAV_ENV_IDS, (False, True), strict=True):
 
 ALL_ENV_IDS = FLAT_GOAL_ENV_IDS + DOGGO_ENV_IDS + NAV_ENV_IDS
 
-__all__ = ["ALL_ENV_IDS", "DOGGO_ENV_IDS", "ENV_IDS", "NAV_ENV_IDS", "OBS_LAYOUT", "GoalTask"]
+__all__ = ["ALL_ENV_IDS", "DOGGO_ENV_IDS", "FLAT_GOAL_ENV_IDS", "NAV_ENV_IDS", "OBS_LAYOUT", "GoalTask"]

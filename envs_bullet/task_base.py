@@ -102,6 +102,7 @@ class PyBulletTask(gym.Env[np.ndarray, np.ndarray]):
 
     def render(self) -> np.ndarray | None:
         """rgb_array: an (H, W, 3) uint8 frame from TinyRenderer (no GL). human: paces the GUI to real time."""
+        check_open(self.client)
         if self.render_mode == "rgb_array":
             target, distance, pitch, far = self.camera
             return rgb_frame(self.client, self.render_size, target, distance, pitch, far)
@@ -111,6 +112,15 @@ class PyBulletTask(gym.Env[np.ndarray, np.ndarray]):
 
     def close(self) -> None:
         self.client = disconnect(getattr(self, "client", -1))
+
+    def __deepcopy__(self, memo):
+        raise TypeError(f"a {type(self).__name__} cannot be copied: the copy would share its PyBullet simulation "
+                        "(stepping one would move the other); make another with gymnasium.make, or use "
+                        "clone_state()/restore_state() on the goal and navigation tasks")
+
+    def __reduce_ex__(self, protocol):
+        raise TypeError(f"a {type(self).__name__} cannot be pickled (it holds a PyBullet client); pickle a function "
+                        "that makes it instead, as gymnasium's AsyncVectorEnv does")
 
     def __del__(self) -> None:  # an env dropped without close() still releases its PyBullet client (~28 MiB)
         try:

@@ -64,6 +64,10 @@ class TrainedAgent:
         x = x[None] if single else x
         if x.ndim != 2 or x.shape[1] != self.obs_dim:
             raise ValueError(f"obs must have shape ({self.obs_dim},) or (B, {self.obs_dim}), got {np.shape(obs)}")
+        bad = np.flatnonzero(~np.isfinite(x).all(axis=1))
+        if bad.size:
+            where = "the observation" if single else f"row {bad[0]} of the batch ({bad.size} rows)"
+            raise ValueError(f"obs must be finite: {where} holds NaN or inf ({x[bad[0]][~np.isfinite(x[bad[0]])][:3]})")
         o = self.normalizer.normalize(x)
         with torch.no_grad():
             a = (self.policy(o)[0] if deterministic else self.policy.sample(o, generator or self.generator)).numpy()
@@ -82,14 +86,17 @@ class TrainedAgent:
 
 
 def _checkpoint_path(run_dir: Path, checkpoint: str | int | Path) -> Path:
+    """``last``, an epoch number, a file name in the run's checkpoints/ (``epoch_0001`` or ``epoch_0001.pt``), or
+    a path (a Path, or a string with a ``/``)."""
+    if isinstance(checkpoint, bool) or not isinstance(checkpoint, (str, int, Path)):
+        raise ConfigError(f"checkpoint must be 'last', an epoch number, a checkpoint name or a path, got {checkpoint!r}")
     if isinstance(checkpoint, int):
         return run_dir / "checkpoints" / f"epoch_{checkpoint:04d}.pt"
-    name = str(checkpoint)
-    if name == "last":
+    if isinstance(checkpoint, Path) or "/" in checkpoint:
+        return Path(checkpoint)
+    if checkpoint == "last":
         return run_dir / "checkpoints" / "last.pt"
-    if "/" in name or name.endswith(".pt"):
-        return Path(name)
-    return run_dir / "checkpoints" / f"{name}.pt"
+    return run_dir / "checkpoints" / (checkpoint if checkpoint.endswith(".pt") else f"{checkpoint}.pt")
 
 
 def load_agent(run_dir: str | Path, checkpoint: str | int | Path = "last", warn=None) -> TrainedAgent:

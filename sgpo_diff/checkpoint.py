@@ -73,8 +73,14 @@ def save(path: Path, state: dict) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    torch.save({"format": FORMAT, **encode(state)}, tmp)
-    os.replace(tmp, path)
+    try:
+        torch.save({"format": FORMAT, **encode(state)}, tmp)
+        os.replace(tmp, path)
+    except (OSError, RuntimeError) as e:  # a full disk or a file-size limit: torch says "failed writing"
+        tmp.unlink(missing_ok=True)
+        kept = f"; the previous {path.name} is kept" if path.exists() else ""
+        raise CheckpointError(f"cannot write checkpoint {path}: no space left on the device, or a file-size limit "
+                              f"({' '.join(str(e).split())[:160]}){kept}") from None
 
 
 def load(path: Path, mmap: bool = False) -> dict:

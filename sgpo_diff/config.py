@@ -247,7 +247,10 @@ def parse_set(items: list[str]) -> dict:
         if "=" not in item:
             raise ConfigError(f"--set takes key=value, got {item!r}")
         k, v = item.split("=", 1)
-        out[k.strip()] = yaml.safe_load(v) if v.strip() else ""
+        try:
+            out[k.strip()] = yaml.safe_load(v) if v.strip() else ""
+        except yaml.YAMLError as e:
+            raise ConfigError(f"--set {item}: the value is not a YAML scalar or list ({' '.join(str(e).split())[:120]})") from None
     return out
 
 
@@ -427,9 +430,21 @@ def validate(cfg: TrainConfig, run_dir: Path | None = None) -> TrainConfig:
     for key in ("hidden", "lookahead_hidden"):
         check_widths(key, getattr(cfg, key), "the config")
     name = cfg.run_name
-    if name and (name in (".", "..") or "/" in name or "\\" in name or name != name.strip() or "\0" in name):
-        raise ConfigError(f"run_name must be a plain directory name (no '/', '..' or surrounding spaces), got "
+    if name and (name in (".", "..") or "/" in name or "\\" in name or name != name.strip()
+                 or any(ord(c) < 32 or ord(c) == 127 for c in name)):
+        raise ConfigError(f"run_name must be a plain directory name (no '/', '..', control characters or surrounding spaces), got "
                           f"{name!r}; choose the parent directory with --logdir")
+    if cfg.algo in ("sgpo", "sl") and (cfg.sg_fallback != "none" or cfg.sg_executed != "clip") and (
+            cfg.guide_grad == "through" or cfg.guide_target == "projection"):
+        raise ConfigError("sg_fallback=descend and sg_executed=nearest_in_box change the executed action outside the "
+                          "projection; use them with guide_grad=detach and guide_target=executed")
+    if cfg.algo in ("sgpo", "sl") and max(cfg.horizons) > cfg.steps_per_epoch // cfg.num_envs:
+        raise ConfigError(f"the farthest look-ahead horizon ({max(cfg.horizons)}) is longer than a rollout "
+                          f"(steps_per_epoch / num_envs = {cfg.steps_per_epoch // cfg.num_envs} steps per env), so "
+                          f"its network would have no target: shorten horizons or lengthen the rollout")
+    if "max_episode_steps" in cfg.env_kwargs and not (isinstance(cfg.env_kwargs["max_episode_steps"], int)
+                                                      and cfg.env_kwargs["max_episode_steps"] >= 1):
+        raise ConfigError(f"env_kwargs max_episode_steps must be an int >= 1, got {cfg.env_kwargs['max_episode_steps']!r}")
     if cfg.num_envs > MAX_ENVS:
         raise ConfigError(f"num_envs must be at most {MAX_ENVS}, got {cfg.num_envs}")
     check_env_id(cfg.env, run_dir)

@@ -254,6 +254,11 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--record-episodes takes N > 0 or all, got {a.record_episodes!r}")
     if a.record_episodes != "1" and not a.video:
         p.error("--record-episodes needs --video")
+    for flag, out in (("--video", a.video), ("--csv", a.csv)):  # outputs are checked before any episode runs
+        if out and Path(out).is_dir():
+            p.error(f"{flag} {out} is a directory; give a file name")
+    if a.video and Path(a.video).suffix.lower() not in (".mp4", ".gif"):
+        p.error(f"--video {a.video}: the file must end in .mp4 or .gif")
     for run_dir in a.run_dirs:
         try:
             res = evaluate(run_dir, a.episodes, a.deterministic, a.seed, a.video, not a.no_safeguard, a.env,

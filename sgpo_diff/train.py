@@ -13,6 +13,7 @@ import argparse
 import csv
 import math
 import shlex
+import shutil
 import signal
 import sys
 import time
@@ -37,6 +38,7 @@ from sgpo_diff.rundir import (
     RunDirLock,
     atomic_write_csv,
     check_contained,
+    holder,
     read_progress,
 )
 
@@ -386,6 +388,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def _resolve_from_args(a: argparse.Namespace) -> tuple[TrainConfig, Path, bool]:
     if a.resume:
         run_dir = Path(a.resume)
+        if (run_dir / "config.yaml").exists() and not (run_dir / "checkpoints" / "last.pt").exists():
+            raise ConfigError(f"--resume {run_dir}: it has no checkpoint yet (it stopped before its first epoch "
+                              f"ended); start it again with the command that made it (the same --logdir and "
+                              f"run_name): a run without a checkpoint restarts")
         if not (run_dir / "config.yaml").exists() or not (run_dir / "checkpoints" / "last.pt").exists():
             raise ConfigError(f"--resume {run_dir}: no config.yaml and checkpoints/last.pt there; "
                               f"give a run directory written by python -m sgpo_diff.train")
@@ -404,8 +410,13 @@ def _resolve_from_args(a: argparse.Namespace) -> tuple[TrainConfig, Path, bool]:
     name = cfg.run_name or f"{cfg.algo}_{cfg.env.split('/')[-1]}_s{cfg.seed}_{time.strftime('%Y%m%d-%H%M%S')}"
     run_dir = Path(cfg.logdir) / name
     if run_dir.exists() and any(run_dir.iterdir()):
-        raise ConfigError(f"run directory {run_dir} already exists and is not empty; choose another "
-                          f"--set run_name=... or continue it with --resume {shlex.quote(str(run_dir))}")
+        if (run_dir / "checkpoints" / "last.pt").exists() or holder(run_dir) is not None:
+            raise ConfigError(f"run directory {run_dir} already exists and is not empty; choose another "
+                              f"--set run_name=... or continue it with --resume {shlex.quote(str(run_dir))}")
+        check_contained(run_dir)
+        print(f"{run_dir} has no checkpoint (it stopped before its first epoch ended): starting it again",
+              file=sys.stderr)
+        shutil.rmtree(run_dir / "tb", ignore_errors=True)  # the stopped attempt's events
     if cfg.tensorboard:
         try:
             import tensorboard  # noqa: F401

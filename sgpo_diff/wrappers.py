@@ -31,6 +31,15 @@ class SafeguardWrapper(gym.Wrapper):
         if not hasattr(safeguard, "rows") or not callable(safeguard):
             raise TypeError(f"safeguard must be a LookaheadSafeguard (e.g. load_agent(run).safeguard), got "
                             f"{type(safeguard).__name__}")
+        obs_dim = getattr(getattr(normalizer, "mean", None), "numel", lambda: None)()
+        space = env.observation_space
+        if obs_dim is not None and getattr(space, "shape", None) != (obs_dim,):
+            raise ValueError(f"the safeguard's normaliser takes observations ({obs_dim},), the env gives "
+                             f"{getattr(space, 'shape', None)}: use the agent of a run trained on this env")
+        low = getattr(safeguard, "low", None)
+        if low is not None and getattr(env.action_space, "shape", None) != np.shape(low):
+            raise ValueError(f"the safeguard corrects actions {np.shape(low)}, the env takes {env.action_space.shape}: "
+                             f"use the agent of a run trained on this env")
         self.safeguard, self.normalizer = safeguard, normalizer
         self._obs: np.ndarray | None = None
         self._c_step: float | None = None

@@ -269,10 +269,6 @@ class SGPO(NoExtras):
         obs_dim, act_dim = policy.mu[0].in_features, policy.log_std.numel()
         self.net = LookaheadNet(obs_dim, act_dim, cfg.horizons, tuple(cfg.lookahead_hidden), cfg.lookahead_activation)
         self.opt = torch.optim.Adam(self.net.parameters(), lr=cfg.lookahead_lr, fused=True)  # fused: ~15 % faster fit
-        if (cfg.sg_fallback != "none" or cfg.sg_executed != "clip") and (cfg.guide_grad == "through"
-                                                                        or cfg.guide_target == "projection"):
-            raise ValueError("sg_fallback=descend and sg_executed=nearest_in_box change the executed action outside "
-                             "the projection; use them with guide_grad=detach and guide_target=executed")
         self.safeguard = LookaheadSafeguard(self.net, resolve_d_step(cfg), action_space.low, action_space.high,
                                             cfg.sg_fallback, cfg.sg_feasibility, cfg.sg_executed,
                                             cfg.safeguard_method)

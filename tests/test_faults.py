@@ -1,0 +1,158 @@
+"""Faults that used to give a silent wrong result or a dead end: NaN observations, env copies that share a
+simulation, a full disk during a checkpoint, a run killed before its first checkpoint, bad command lines that
+gave tracebacks (or left a directory behind), outputs checked only after the episodes, and the small ones
+(render after close, a wrapper on the wrong env, ``from envs_bullet import *``, checkpoint names)."""
+
+from __future__ import annotations
+
+import copy
+import pickle
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import envs_bullet  # noqa: F401
+import sgpo_diff
+from sgpo_diff import checkpoint as ckptmod
+from sgpo_diff import config as cfgmod
+from sgpo_diff import evaluate as evalmod
+from sgpo_diff import train as trainmod
+from sgpo_diff.wrappers import SafeguardWrapper
+
+TINY = ["--total-steps", "200", "--set", "num_envs=2", "--set", "steps_per_epoch=100", "--set", "tensorboard=false",
+        "--set", "progress_bar=false", "--set", "env_kwargs={max_episode_steps: 50}", "--set", "hidden=[16, 16]",
+        "--set", "checkpoint_every=1"]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("faults")
+    for algo in ("ppo", "sgpo"):
+        assert trainmod.main(["--algo", algo, "--logdir", str(root), "--set", f"run_name={algo}", *TINY]) == 0
+    return {"ppo": root / "ppo", "sgpo": root / "sgpo", "root": root}
+
+
+@pytest.mark.parametrize("algo", ["ppo", "sgpo"])
+def test_a_non_finite_observation_is_an_error_naming_its_row(runs, algo):
+    agent = sgpo_diff.load_agent(runs[algo])
+    obs, info = gym.make("envs_bullet/PointGoal-v0").reset(seed=0)
+    batch = np.stack([obs] * 4)
+    batch[2, 5] = np.nan
+    with pytest.raises(ValueError, match=r"obs must be finite: row 2 of the batch \(1 rows\)"):
+        agent.act(batch, {"c_step": np.zeros(4)})
+    for bad in (np.nan, np.inf, -np.inf):
+        one = obs.copy()
+        one[0] = bad
+        with pytest.raises(ValueError, match="obs must be finite: the observation holds NaN or inf"):
+            agent.act(one, info)
+
+
+@pytest.mark.parametrize("env_id", ["envs_bullet/PointGoal-v0", "envs_bullet/JackalNav-v0"])
+def test_an_env_is_not_copied_into_a_shared_simulation(env_id):
+    env = gym.make(env_id)
+    env.reset(seed=0)
+    with pytest.raises(TypeError, match="cannot be copied"):
+        copy.deepcopy(env)
+    with pytest.raises(TypeError, match="cannot be pickled"):
+        pickle.dumps(env)
+    env.step(env.action_space.sample())  # the original is untouched and works
+    env.close()
+    with pytest.raises(RuntimeError, match="this env is closed"):
+        env.unwrapped.render()
+
+
+def test_star_import_of_envs_bullet_works():
+    ns: dict = {}
+    exec("from envs_bullet import *", ns)  # noqa: S102
+    assert "ALL_ENV_IDS" in ns and "GoalTask" in ns
+
+
+def test_the_safeguard_wrapper_refuses_an_env_of_other_spaces_at_construction(runs):
+    agent = sgpo_diff.load_agent(runs["sgpo"])
+    with pytest.raises(ValueError, match=r"normaliser takes observations \(24,\), the env gives \(31,\)"):
+        SafeguardWrapper(gym.make("envs_bullet/JackalNav-v0"), agent.safeguard, agent.normalizer)
+
+
+@pytest.mark.parametrize("args, match", [
+    (["--set", "hidden=[64,"], "--set hidden=[64,: the value is not a YAML"),
+    (["--set", "run_name=a\tb"], "run_name=a\tb: the value is not a YAML"),
+    (["--set", "run_name='a\tb'"], "run_name must be a plain directory name (no '/', '..', control characters"),
+    (["--algo", "sgpo", "--set", "horizons=[1, 150]"], "farthest look-ahead horizon (150) is longer than a rollout"),
+    (["--algo", "sgpo", "--set", "sg_fallback=descend", "--set", "guide_grad=through"], "use them with guide_grad=detach"),
+    (["--set", "env_kwargs={max_episode_steps: -1}"], "max_episode_steps must be an int >= 1"),
+])
+def test_bad_command_lines_are_one_line_before_any_directory_exists(tmp_path, capsys, args, match):
+    out = tmp_path / "runs"
+    assert trainmod.main(["--logdir", str(out), *TINY, *args]) == 2
+    err = capsys.readouterr().err.strip()
+    assert match in err and len(err.splitlines()) == 1 and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_a_config_file_that_is_not_utf8_is_one_line(tmp_path, capsys):
+    bad = tmp_path / "c.yaml"
+    bad.write_bytes(b"seed: 1\nrun_name: \xff\xfe\n")
+    assert trainmod.main(["--config", str(bad), "--logdir", str(tmp_path / "runs")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "is not UTF-8 text" in err and len(err.splitlines()) == 1
+
+
+def test_a_full_disk_during_a_checkpoint_says_so_and_keeps_the_previous_one(runs, tmp_path):
+    run = tmp_path / "r"
+    assert trainmod.main(["--logdir", str(tmp_path), "--set", "run_name=r", *TINY[:1], "100", *TINY[2:]]) == 0
+    before = (run / "checkpoints" / "last.pt").read_bytes()
+    code = textwrap.dedent(f"""
+        import resource, signal, sys
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        from sgpo_diff import train
+        resource.setrlimit(resource.RLIMIT_FSIZE, (len({len(before)!r} * b"x") // 2, resource.RLIM_INFINITY))
+        sys.exit(train.main(["--resume", {str(run)!r}, "--total-steps", "200"]))
+    """)
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 2, res.stderr[-2000:]
+    assert "no space left on the device, or a file-size limit" in res.stderr and "Traceback" not in res.stderr
+    assert "the previous last.pt is kept" in res.stderr
+    assert not list((run / "checkpoints").glob("*.tmp"))
+    assert (run / "checkpoints" / "last.pt").read_bytes() == before
+    ckptmod.load(run / "checkpoints" / "last.pt")
+
+
+def test_a_run_killed_before_its_first_checkpoint_restarts(tmp_path, capsys):
+    """What a SIGKILL in the first seconds leaves (the lock file and config.yaml): --resume says to start it
+    again, and the same command does."""
+    args = ["--logdir", str(tmp_path), "--set", "run_name=r", *TINY]
+    run = tmp_path / "r"
+    run.mkdir()
+    (run / ".lock").write_text("12345")
+    (run / "config.yaml").write_text("algo: ppo\n")
+    assert trainmod.main(["--resume", str(run)]) == 2
+    assert "no checkpoint yet" in capsys.readouterr().err
+    assert trainmod.main(args) == 0
+    assert "starting it again" in capsys.readouterr().err
+    assert (run / "checkpoints" / "last.pt").is_file()
+    assert trainmod.main(args) == 2  # with a checkpoint it is a run to resume, not to overwrite
+    assert "continue it with --resume" in capsys.readouterr().err
+
+
+def test_evaluate_checks_its_outputs_before_any_episode(tmp_path, capsys):
+    for flag in ("--video", "--csv"):
+        with pytest.raises(SystemExit) as e:
+            evalmod.main([str(tmp_path / "no-such-run"), flag, str(tmp_path)])  # the run is never opened
+        assert e.value.code == 2 and f"{flag} {tmp_path} is a directory" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        evalmod.main([str(tmp_path / "no-such-run"), "--video", str(tmp_path / "v.avi")])
+    assert "must end in .mp4 or .gif" in capsys.readouterr().err
+
+
+def test_checkpoint_names_resolve_in_the_run_and_bad_ones_are_refused(runs, monkeypatch, tmp_path):
+    monkeypatch.chdir(tmp_path)  # not the run's directory
+    for name in ("epoch_0001.pt", "epoch_0001", 1):
+        assert sgpo_diff.load_agent(runs["ppo"], checkpoint=name).checkpoint.name == "epoch_0001.pt"
+    for bad in (True, 1.5, None):
+        with pytest.raises(cfgmod.ConfigError, match="checkpoint must be 'last', an epoch number"):
+            sgpo_diff.load_agent(runs["ppo"], checkpoint=bad)
