@@ -405,6 +405,15 @@ def test_unknown_method():
         project(np.zeros((1, 2)), np.zeros((1, 1, 2)), np.ones((1, 1)), method="osqp")
 
 
+@pytest.mark.parametrize("tol", [1e6, 1e-2, -1e-9, float("nan"), float("inf")])
+def test_a_tolerance_that_would_let_kept_rows_be_violated_is_refused(tol):
+    """tol=1e6 used to be accepted, and kept rows were then violated by 2.97."""
+    with pytest.raises(ValueError, match=r"tol must be a number in \[0, 0.001\]"):
+        project(np.array([[3.0, 0.0]]), np.array([[[1.0, 0.0]]]), np.array([[0.0]]), tol=tol)
+    res = project(np.array([[3.0, 0.0]]), np.array([[[1.0, 0.0]]]), np.array([[0.0]]), tol=1e-3)
+    assert res.action[0, 0] <= 1e-3 * 6
+
+
 @settings(max_examples=80, deadline=None)
 @given(
     seed=st.integers(0, 10_000),

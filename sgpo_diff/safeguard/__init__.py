@@ -56,6 +56,7 @@ from sgpo_diff.safeguard.base import (
     _DTYPES,
     DEFAULT_TOL,
     MAX_ACTIVE_SETS,
+    MAX_TOL,
     METHODS,
     ProjectionResult,
     _dtype_error,
@@ -65,7 +66,7 @@ from sgpo_diff.safeguard.base import (
 from sgpo_diff.safeguard.cvx import _project_cvxpylayers
 from sgpo_diff.safeguard.enumeration import _project_exact_torch, _project_numpy, num_active_sets
 
-__all__ = ["DEFAULT_TOL", "MAX_ACTIVE_SETS", "METHODS", "ProjectionResult", "SafeguardLayer", "num_active_sets",
+__all__ = ["DEFAULT_TOL", "MAX_ACTIVE_SETS", "MAX_TOL", "METHODS", "ProjectionResult", "SafeguardLayer", "num_active_sets",
            "project", "safeguard_rows"]
 
 
@@ -89,7 +90,7 @@ def project(
         low, high: optional (m,) or (B, m) action box, never dropped. Leave both out for the paper's eq. 8,
             whose feasible set is a set in R^m (the caller clips a* to the action box afterwards).
         method: ``"exact"`` (active-set enumeration, autograd) or ``"cvxpylayers"``.
-        tol: relative feasibility tolerance of the exact method (default 1e-9): on the unit-row problem, row k
+        tol: relative feasibility tolerance of the exact method (default 1e-9, at most MAX_TOL = 1e-3): on the unit-row problem, row k
             counts as met by x when ``G_k x - h_k <= tol (|h_k| + |a| + |x - a|)``, a zero row when h_k >= 0.
             Every decision is taken in float64 whatever the input dtype, so results do not change when a row
             is scaled by a positive factor or the whole problem by any factor.
@@ -101,8 +102,9 @@ def project(
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
-    if tol is not None and not (math.isfinite(tol) and tol >= 0):
-        raise ValueError(f"tol must be a finite number >= 0, got {tol!r}")
+    if tol is not None and not (math.isfinite(tol) and 0 <= tol <= MAX_TOL):
+        raise ValueError(f"tol must be a number in [0, {MAX_TOL:g}] (a relative feasibility tolerance; the default is "
+                         f"{DEFAULT_TOL:g}), got {tol!r}: a larger one lets kept rows be violated")
     tol = DEFAULT_TOL if tol is None else float(tol)
     if isinstance(a, torch.Tensor):
         return _project_torch(a, G, h, low, high, method, tol, solver_args)

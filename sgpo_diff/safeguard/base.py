@@ -98,6 +98,7 @@ def _validate(a: np.ndarray, G: np.ndarray, h: np.ndarray, low, high) -> tuple:
 
 
 DEFAULT_TOL = 1e-9  # relative feasibility tolerance; every decision is taken in float64 (see _tolerance_doc)
+MAX_TOL = 1e-3  # a larger relative tolerance would let kept rows be violated by a visible amount
 
 
 def _unit_rows(G: np.ndarray, h: np.ndarray):
