@@ -265,3 +265,18 @@ def test_render_gives_rgb_frames_where_mujoco_can_render():
         raise
     env.close()
     assert frame.shape == (48, 64, 3) and frame.dtype == np.uint8 and frame.std() > 0
+
+
+def test_install_without_a_python_310_says_what_to_do(tmp_path, monkeypatch, capsys):
+    from sgpo_diff.safety_gymnasium import __main__ as cli
+
+    monkeypatch.setenv("PATH", str(tmp_path))  # no python3.10 on it
+    monkeypatch.setenv("PYENV_ROOT", str(tmp_path / "pyenv"))
+    with pytest.raises(SystemExit, match=r"no Python 3.10 found .*pass --python PATH"):
+        cli.find_python()
+    with pytest.raises(SystemExit, match=r"is not a working Python 3.10"):
+        cli.find_python(sys.executable)  # this interpreter is 3.11
+    assert not (tmp_path / "venv").exists()
+    with pytest.raises(SystemExit):
+        cli.main(["install", "--venv", str(tmp_path / "venv")])
+    assert not (tmp_path / "venv").exists()  # nothing made
