@@ -55,3 +55,17 @@ def test_the_readme_layout_names_every_module():
             if name not in layout:
                 missing.append(str(path.relative_to(ROOT)))
     assert not missing, missing
+
+
+def test_no_ratio_is_attributed_to_the_paper():
+    """The paper states no CV ratio between SGPO and CPO; a ratio the project aims at is "our target"."""
+    docs = [ROOT / "README.md", *(ROOT / "docs").rglob("*.md")]
+    found = [f"{p.relative_to(ROOT)}: {m.group(0)}" for p in docs
+             for m in re.finditer(r"(?:the paper'?s?|paper:)[^.\n]{0,40}?\b\d+(?:\.\d+)?x\b", p.read_text(), re.I)]
+    assert not found, found
+
+
+def test_the_readme_install_takes_torch_from_the_cpu_wheel_index_and_gives_the_size():
+    install = (ROOT / "README.md").read_text().split("## Install", 1)[1].split("\n## ", 1)[0]
+    assert "pip install torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu" in install
+    assert re.search(r"\d+(\.\d+)? GB", install)
