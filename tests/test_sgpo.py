@@ -422,20 +422,18 @@ def test_descend_fallback_acts_only_where_every_row_is_dropped():
         LookaheadSafeguard(FixedRows(g, 0.0), -0.1, -np.ones(2), np.ones(2), fallback="up")
 
 
-def test_descend_fallback_needs_detached_guide():
-    import gymnasium as gym
+def test_descend_fallback_needs_detached_guide(tmp_path):
+    """The combinations that change the executed action outside the projection need guide_grad=detach and
+    guide_target=executed: refused by the config's validation, before a run directory exists."""
+    from sgpo_diff.config import ConfigError, resolve
 
-    from sgpo_diff.algos.sgpo import SGPO
-    from sgpo_diff.config import resolve
-
-    cfg = resolve("sgpo", sets={"sg_fallback": "descend", "guide_grad": "through"})
-    with pytest.raises(ValueError, match="guide_grad=detach"):
-        SGPO(GaussianPolicy(24, 2), cfg, torch.Generator().manual_seed(0), gym.spaces.Box(-1.0, 1.0, (2,)))
-    for sets in ({"sg_fallback": "descend", "guide_target": "projection"},
+    for sets in ({"sg_fallback": "descend", "guide_grad": "through"},
+                 {"sg_fallback": "descend", "guide_target": "projection"},
                  {"sg_executed": "nearest_in_box", "guide_grad": "through"}):
-        with pytest.raises(ValueError, match="guide_grad=detach and guide_target=executed"):
-            SGPO(GaussianPolicy(24, 2), resolve("sgpo", sets=sets), torch.Generator().manual_seed(0),
-                 gym.spaces.Box(-1.0, 1.0, (2,)))
+        with pytest.raises(ConfigError, match="guide_grad=detach and guide_target=executed"):
+            resolve("sgpo", sets={**sets, "logdir": str(tmp_path)})
+    assert not any(tmp_path.iterdir())
+    resolve("sgpo", sets={"sg_fallback": "descend"})  # with the defaults it is fine
 
 
 def test_training_with_the_cvxpylayers_safeguard(tmp_path):
