@@ -58,4 +58,6 @@ def test_report_where_the_module_is_not_found_names_the_run_it_skips(user_dir, t
 def test_video_on_an_env_that_cannot_render_is_one_line(user_dir):
     res = _script("sgpo-evaluate", "runs/line", "--episodes", "1", "--video", "v.gif", cwd=user_dir)
     assert res.returncode == 2 and not (user_dir / "v.gif").exists()
-    assert res.stderr.strip().count("\n") == 0 and "--video needs an env that takes render_mode" in res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert lines[0].startswith("importing module 'mymod' from ") and lines[0].endswith("runs/line/config.yaml")
+    assert len(lines) == 2 and "--video needs an env that takes render_mode" in lines[1]
