@@ -262,10 +262,8 @@ def expand_env_id(env_id: str) -> str:
         return env_id
     import gymnasium as gym
 
-    import envs_bullet  # noqa: F401
-    from sgpo_diff import safety_gymnasium
+    import envs_bullet  # noqa: F401  (the sgpo_diff/ IDs: registered by import sgpo_diff, above this module)
 
-    safety_gymnasium.register_envs()
     if env_id in gym.registry:
         return env_id
     name = env_id if env_id.endswith(("-v0", "-v1")) else env_id + "-v0"
@@ -329,10 +327,7 @@ def env_spec(env_id: str, run_dir: str | Path | None = None):
 
     import gymnasium as gym
 
-    import envs_bullet  # noqa: F401  (registers the envs_bullet IDs)
-    from sgpo_diff import safety_gymnasium
-
-    safety_gymnasium.register_envs()  # the sgpo_diff/ IDs (import sgpo_diff has done it; registering starts nothing)
+    import envs_bullet  # noqa: F401  (registers the envs_bullet IDs; import sgpo_diff has registered its own)
     if ":" in env_id:
         module, _, name = env_id.partition(":")
         if run_dir is not None and module not in sys.modules:

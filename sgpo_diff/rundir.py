@@ -44,17 +44,15 @@ def read_regular(path: str | Path, max_bytes: int = MAX_TEXT_BYTES) -> str:
     """The text of ``path`` if it is a regular file of at most ``max_bytes`` (UTF-8); RunDirError naming it
     otherwise (a FIFO, a device, a directory; larger; not UTF-8). FileNotFoundError if it does not exist."""
     path = Path(path)
-    st = os.stat(path)
-    if not stat.S_ISREG(st.st_mode):
-        raise RunDirError(f"{path} is not a regular file (a FIFO, a device or a directory); a run's files must be")
-    if st.st_size > max_bytes:
-        raise RunDirError(f"{path} is {st.st_size:,} bytes, more than the {max_bytes:,} a file of this kind may have")
-    fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))  # a file swapped for a FIFO does not block
-    try:
-        with os.fdopen(fd, "rb", closefd=False) as f:
-            data = f.read(max_bytes + 1)
-    finally:
-        os.close(fd)
+    fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))  # opening a FIFO this way does not block
+    with os.fdopen(fd, "rb") as f:
+        st = os.fstat(fd)  # of the file opened, not of a name that may change
+        if not stat.S_ISREG(st.st_mode):
+            raise RunDirError(f"{path} is not a regular file (a FIFO, a device or a directory); a run's files must be")
+        if st.st_size > max_bytes:
+            raise RunDirError(f"{path} is {st.st_size:,} bytes, more than the {max_bytes:,} a file of this kind may "
+                              f"have")
+        data = f.read(max_bytes + 1)
     if len(data) > max_bytes:
         raise RunDirError(f"{path} is larger than the {max_bytes:,} bytes a file of this kind may have")
     try:
