@@ -9,8 +9,9 @@ trained and scored with, as ``sgpo_diff.evaluate`` does by default; ``determinis
 applies the run's correction step, as in training: SGPO's and SL's safeguard (Algorithm 1 on the trained
 look-ahead rows; it needs ``info["c_step"]`` of the current state), RRL's recovery switch, or the clip to the action
 box for the other algorithms. One observation (obs_dim,) gives one action (m,); a batch (B, obs_dim) gives (B, m)
-(then ``info["c_step"]`` has shape (B,)). ``agent.safeguard`` is the trained safeguard (a
-``sgpo_diff.algos.sgpo.LookaheadSafeguard``) or None; put it on any env with ``sgpo_diff.SafeguardWrapper``.
+(then ``info["c_step"]`` has shape (B,)). ``agent.act_record`` also returns what the correction step did (a
+``sgpo_diff.safeguard.SafeguardRecord``). ``agent.safeguard`` is the trained safeguard (a
+``sgpo_diff.safeguard.LookaheadSafeguard``) or None; put it on any env with ``sgpo_diff.SafeguardWrapper``.
 """
 
 from __future__ import annotations
@@ -27,6 +28,8 @@ from sgpo_diff import checkpoint as ckptmod
 from sgpo_diff import config as cfgmod
 from sgpo_diff.config import ConfigError, TrainConfig
 from sgpo_diff.nn import GaussianPolicy, ObsNormalizer
+from sgpo_diff.rollout import ClipToBox
+from sgpo_diff.safeguard.filter import LookaheadSafeguard, SafeguardRecord
 
 
 @dataclass
@@ -52,6 +55,33 @@ class TrainedAgent:
     def obs_dim(self) -> int:
         return self.normalizer.mean.numel()
 
+    def act_record(self, obs: Any, info: dict | None = None, deterministic: bool = False, safeguard: bool = True,
+                   generator: torch.Generator | None = None, corrector=None) -> tuple[np.ndarray, SafeguardRecord]:
+        """:meth:`act` with what the correction step did: ``(proposed, record)``, the policy's actions (B, m) before
+        the correction and its :class:`~sgpo_diff.safeguard.SafeguardRecord` (executed actions, a*, k*, ...), batch
+        shaped even for one observation. ``corrector`` replaces the run's correction step (e.g. its safeguard on
+        another look-ahead model: ``agent.safeguard.replace(model=...)``)."""
+        x = np.asarray(obs, dtype=np.float64)
+        x = x[None] if x.ndim == 1 else x
+        if x.ndim != 2 or x.shape[1] != self.obs_dim:
+            raise ValueError(f"obs must have shape ({self.obs_dim},) or (B, {self.obs_dim}), got {np.shape(obs)}")
+        bad = np.flatnonzero(~np.isfinite(x).all(axis=1))
+        if bad.size:
+            where = "the observation" if np.ndim(obs) == 1 else f"row {bad[0]} of the batch ({bad.size} rows)"
+            raise ValueError(f"obs must be finite: {where} holds NaN or inf ({x[bad[0]][~np.isfinite(x[bad[0]])][:3]})")
+        o = self.normalizer.normalize(x)
+        with torch.no_grad():
+            a = (self.policy(o)[0] if deterministic else self.policy.sample(o, generator or self.generator)).numpy()
+        if corrector is None:
+            corrector = (self.algo.corrector if safeguard else None) or ClipToBox(self.low, self.high)
+        c_step = np.zeros(len(x))
+        if isinstance(corrector, LookaheadSafeguard):
+            if info is None or "c_step" not in info:
+                raise ValueError(f"a {self.cfg.algo} agent's safeguard needs info['c_step'] of the current state "
+                                 "(the info of reset() or of the last step()); or pass safeguard=False")
+            c_step = np.broadcast_to(np.asarray(info["c_step"], np.float64), (len(x),)).copy()
+        return a, corrector(o, a, c_step)
+
     def act(self, obs: Any, info: dict | None = None, deterministic: bool = False, safeguard: bool = True,
             generator: torch.Generator | None = None) -> np.ndarray:
         """The action to execute for ``obs`` (one observation or a batch): a sample of the policy, drawn from
@@ -59,30 +89,9 @@ class TrainedAgent:
         give the same actions), or its mean with ``deterministic=True``; then the run's correction step
         (``safeguard=False`` skips it: the action clipped to the box). SGPO/SL need ``info["c_step"]`` (scalar,
         or (B,) for a batch)."""
-        x = np.asarray(obs, dtype=np.float64)
-        single = x.ndim == 1
-        x = x[None] if single else x
-        if x.ndim != 2 or x.shape[1] != self.obs_dim:
-            raise ValueError(f"obs must have shape ({self.obs_dim},) or (B, {self.obs_dim}), got {np.shape(obs)}")
-        bad = np.flatnonzero(~np.isfinite(x).all(axis=1))
-        if bad.size:
-            where = "the observation" if single else f"row {bad[0]} of the batch ({bad.size} rows)"
-            raise ValueError(f"obs must be finite: {where} holds NaN or inf ({x[bad[0]][~np.isfinite(x[bad[0]])][:3]})")
-        o = self.normalizer.normalize(x)
-        with torch.no_grad():
-            a = (self.policy(o)[0] if deterministic else self.policy.sample(o, generator or self.generator)).numpy()
-        corrector = self.algo.corrector if safeguard else None
-        if corrector is None:
-            out = np.clip(a, self.low, self.high)
-        else:
-            c_step = np.zeros(len(x))
-            if self.safeguard is not None:
-                if info is None or "c_step" not in info:
-                    raise ValueError(f"a {self.cfg.algo} agent's safeguard needs info['c_step'] of the current state "
-                                     "(the info of reset() or of the last step()); or pass safeguard=False")
-                c_step = np.broadcast_to(np.asarray(info["c_step"], np.float64), (len(x),)).copy()
-            out = np.asarray(corrector(o, a, c_step), dtype=np.float64)
-        return out[0] if single else out
+        _, record = self.act_record(obs, info, deterministic, safeguard, generator)
+        out = np.asarray(record.executed, dtype=np.float64)
+        return out[0] if np.ndim(obs) == 1 else out
 
 
 def _checkpoint_path(run_dir: Path, checkpoint: str | int | Path) -> Path:
@@ -137,7 +146,5 @@ def load_agent(run_dir: str | Path, checkpoint: str | int | Path = "last", warn=
     except (KeyError, RuntimeError, ValueError) as e:
         raise ConfigError(f"checkpoint {used} does not fit the run's config.yaml: {e}") from None
     policy.eval()
-    if getattr(algo, "safeguard", None) is not None:
-        algo.safeguard.record = False  # acting for a user: no per-call record (evaluate turns it on)
     return TrainedAgent(cfg, policy, norm, algo, np.asarray(space.low, np.float64), np.asarray(space.high, np.float64),
                         used, int(state["counters"]["total_steps"]), torch.Generator().manual_seed(cfg.seed))

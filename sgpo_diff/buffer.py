@@ -1,9 +1,10 @@
 """Rollout storage (time x env arrays) and GAE(lambda) for reward and cost.
 
 Per step t and env i the buffer holds s_t (normalised, as the policy saw it), the sampled action a_t ~ pi(.|s_t),
-the executed action a*_t (the correction step's output; for SGPO the safeguard's, eq. 9), log pi(a_t|s_t), r_t,
-the cost c_t = c(s_{t+1}) (eq. 3), c_step(s_t), c_step(s_{t+1}), the CV indicator, the episode-end flags and,
-where an episode terminated, the steps it had left to its time limit (for the absorbing terminal cost, costs.py).
+the executed action a*_t (the correction step's output; for SGPO the safeguard's, eq. 9) and the correction
+step's whole record (``sg``: a*, k*, ..., see ``sgpo_diff.safeguard.SafeguardRecord``), r_t, the cost
+c_t = c(s_{t+1}) (eq. 3), c_step(s_t), c_step(s_{t+1}), the CV indicator, the episode-end flags and, where an
+episode terminated, the steps it had left to its time limit (for the absorbing terminal cost, costs.py).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import numpy as np
 import torch
 
 from sgpo_diff.costs import absorbing_tail, check_terminal_cost
+from sgpo_diff.safeguard.filter import SafeguardRecord
 
 
 def gae(rewards: np.ndarray, values: np.ndarray, next_values: np.ndarray, ends: np.ndarray, gamma: float,
@@ -46,7 +48,7 @@ class RolloutBuffer:
     obs_renormalized: np.ndarray = field(init=False)
     act: np.ndarray = field(init=False)
     act_exec: np.ndarray = field(init=False)
-    logp: np.ndarray = field(init=False)
+    sg: SafeguardRecord = field(init=False)
     rew: np.ndarray = field(init=False)
     cost: np.ndarray = field(init=False)
     c_step: np.ndarray = field(init=False)
@@ -66,7 +68,8 @@ class RolloutBuffer:
         self.obs_renormalized = np.zeros((T, N, self.obs_dim), np.float32)
         self.act = np.zeros((T, N, self.act_dim), np.float32)
         self.act_exec = np.zeros((T, N, self.act_dim), np.float32)
-        for name in ("logp", "rew", "cost", "c_step", "next_c_step", "cv"):
+        self.sg = SafeguardRecord.zeros((T, N), self.act_dim)  # what the correction step did at each step
+        for name in ("rew", "cost", "c_step", "next_c_step", "cv"):
             setattr(self, name, np.zeros((T, N), np.float64))
         self.terminated = np.zeros((T, N), bool)
         self.truncated = np.zeros((T, N), bool)
@@ -97,7 +100,8 @@ class RolloutBuffer:
 
 @dataclass
 class Batch:
-    """Flattened epoch data for an update, as torch tensors (first dimension T * N, time-major)."""
+    """Flattened epoch data for an update (first dimension T * N, time-major): torch tensors, and for the
+    safeguard's diagnostics the correction step's record and the CV outcomes as float64 numpy arrays."""
 
     obs: torch.Tensor
     act: torch.Tensor
@@ -111,13 +115,18 @@ class Batch:
     jc: float          # J_C estimate of the current policy (see costs.py and docs/training.md)
     cost_limit: float  # D = d / (1 - gamma)
     gamma: float
+    sg: SafeguardRecord | None = None      # the correction step's record of each step (buffer.sg, flattened)
+    cv: np.ndarray | None = None           # the CV indicator of each step
+    next_c_step: np.ndarray | None = None  # c_step(s_{t+1})
 
 
-def make_batch(buf: RolloutBuffer, value_fn, cost_value_fn, gamma: float, lam: float, cost_lam: float,
+def make_batch(buf: RolloutBuffer, value_fn, cost_value_fn, log_prob_fn, gamma: float, lam: float, cost_lam: float,
                jc: float, cost_limit: float, terminal_cost: str = "absorbing") -> Batch:
     """GAE for reward and cost, flattened; reward advantages standardised, cost advantages only centred
-    (their scale enters the CPO constraint). ``terminal_cost``: the cost-to-go after a termination, ``absorbing``
-    (the terminal state's cost goes on to the time limit) or ``zero``; the reward's is always 0."""
+    (their scale enters the CPO constraint). ``log_prob_fn(obs, act)``: log pi_k(a|s) of the policy that collected
+    the rollout, computed here in torch (so that the ratios are exactly 1 at theta_k). ``terminal_cost``: the
+    cost-to-go after a termination, ``absorbing`` (the terminal state's cost goes on to the time limit) or ``zero``;
+    the reward's is always 0."""
     check_terminal_cost(terminal_cost)
     v = value_fn(buf.obs.reshape(-1, buf.obs_dim)).reshape(buf.T, buf.N)
     vc = cost_value_fn(buf.obs.reshape(-1, buf.obs_dim)).reshape(buf.T, buf.N)
@@ -131,7 +140,10 @@ def make_batch(buf: RolloutBuffer, value_fn, cost_value_fn, gamma: float, lam: f
     def t(x: np.ndarray, *shape: int) -> torch.Tensor:
         return torch.as_tensor(x.reshape(buf.T * buf.N, *shape), dtype=torch.float32)
 
-    return Batch(obs=t(buf.obs, buf.obs_dim), act=t(buf.act, buf.act_dim), act_exec=t(buf.act_exec, buf.act_dim),
-                 logp=t(buf.logp), adv=t(adv), cost_adv=t(cadv), ret=t(ret), cost_ret=t(cret),
-                 c_step=t(buf.c_step), jc=jc,
-                 cost_limit=cost_limit, gamma=gamma)
+    obs, act = t(buf.obs, buf.obs_dim), t(buf.act, buf.act_dim)
+    with torch.no_grad():
+        logp = log_prob_fn(obs, act)
+    n = buf.T * buf.N
+    return Batch(obs=obs, act=act, act_exec=t(buf.act_exec, buf.act_dim), logp=logp, adv=t(adv), cost_adv=t(cadv),
+                 ret=t(ret), cost_ret=t(cret), c_step=t(buf.c_step), jc=jc, cost_limit=cost_limit, gamma=gamma,
+                 sg=buf.sg.reshape(n), cv=buf.cv.reshape(n), next_c_step=buf.next_c_step.reshape(n))

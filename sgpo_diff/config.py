@@ -536,17 +536,30 @@ def save(cfg: TrainConfig, path: str | Path) -> None:
     atomic_write_text(path, yaml.safe_dump({**to_dict(cfg), **provenance()}, sort_keys=False))
 
 
+# Keys added after runs were first written whose default differs from what those runs did. A saved config.yaml
+# holds every key of the version that wrote it, so a missing key means the run predates the key: (key, the
+# algorithms it applies to (None: all), the value such runs used).
+BEFORE_KEY_EXISTED = (
+    ("sg_feasibility", ("sgpo", "sl"), "box"),         # decided feasibility in the action box
+    ("lookahead_activation", ("sgpo", "sl"), "tanh"),  # tanh look-ahead networks
+    ("terminal_cost", None, "zero"),                   # bootstrapped V_C = 0 after a termination (every algorithm)
+    ("rrl_offline_steps", ("rrl",), 0),                # online only, no offline phase
+)
+
+
+def migrate(data: dict) -> dict:
+    """A saved run config in today's keys (the one migration step for old runs): every key of
+    ``BEFORE_KEY_EXISTED`` that the config lacks gets the value the run used."""
+    out = dict(data)
+    for key, algos, value in BEFORE_KEY_EXISTED:
+        if (algos is None or out.get("algo") in algos) and key not in out:
+            out[key] = value
+    return out
+
+
 def load_run_config(path: str | Path) -> TrainConfig:
-    """A run directory's saved ``config.yaml``, checked like any other layer."""
-    data = {k: v for k, v in load_yaml(path).items() if k not in PROVENANCE_KEYS}
-    if data.get("algo") in ("sgpo", "sl") and "sg_feasibility" not in data:
-        data["sg_feasibility"] = "box"  # runs saved before the key existed decided feasibility in the box
-    if data.get("algo") in ("sgpo", "sl") and "lookahead_activation" not in data:
-        data["lookahead_activation"] = "tanh"  # runs saved before the key existed used tanh look-ahead networks
-    if "terminal_cost" not in data:
-        data["terminal_cost"] = "zero"  # runs saved before the key existed bootstrapped V_C = 0 after a termination
-    if data.get("algo") == "rrl" and "rrl_offline_steps" not in data:
-        data["rrl_offline_steps"] = 0  # RRL runs saved before the offline phase existed were online only
+    """A run directory's saved ``config.yaml``, migrated (:func:`migrate`) and checked like any other layer."""
+    data = migrate({k: v for k, v in load_yaml(path).items() if k not in PROVENANCE_KEYS})
     values = {k: check_value(k, v, str(path)) for k, v in data.items()}
     return validate(TrainConfig(**values), run_dir=Path(path).parent)
 

@@ -66,7 +66,7 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
     trained look-ahead networks, with ``"oracle"`` rows measured on the simulator (``sgpo_diff.oracle``: finite
     differences with the policy's mean action at the later steps; the envs_bullet goal and navigation tasks,
     (2m + 1) max(M) simulator steps per step). ``feasibility`` overrides the run's ``sg_feasibility`` (``rows``
-    or ``box``). The result also says where the evaluation's CVs came from (``cv_*``, see ``sgpo_diff.algos.sgpo.cv_sources``).
+    or ``box``). The result also says where the evaluation's CVs came from (``cv_*``, see ``sgpo_diff.safeguard.cv_sources``).
     ``env_id`` evaluates in another env than the run's (e.g. JackalNavReal-v0 for a JackalNav-v0 run).
     Actions are sampled from the policy (the actions it was trained and scored with; ``agent.act``'s default too)
     unless ``deterministic``. ``video`` records the first ``record_episodes`` episodes (default 1; None: all)
@@ -104,13 +104,12 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
                           f"evaluate it in an env with the same spaces (e.g. {cfg.env})")
     guard = agent.safeguard if safeguard else None
     oracle = None
-    if guard is not None:
-        from sgpo_diff.algos.sgpo import FEASIBILITY
+    if guard is not None:  # the run's safeguard, or a copy with another feasibility rule or look-ahead model
+        from sgpo_diff.safeguard.filter import FEASIBILITY
 
         if feasibility is not None and feasibility not in FEASIBILITY:
             raise ConfigError(f"unknown feasibility {feasibility!r}; choose one of {', '.join(FEASIBILITY)}")
-        guard.feasibility = feasibility or guard.feasibility
-        guard.record = True  # the evaluation's statistics and CV sources
+        changes = {"feasibility": feasibility} if feasibility is not None else {}
         if lookahead == "oracle":
             from sgpo_diff.oracle import OracleLookahead
 
@@ -118,10 +117,11 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
                 with torch.no_grad():
                     return policy(norm.normalize(np.asarray(raw_obs)[None]))[0][0].numpy()
 
-            guard.net = oracle = OracleLookahead(env, mean_action, cfg.horizons)  # the run's safeguard, measured rows
+            changes["model"] = oracle = OracleLookahead(env, mean_action, cfg.horizons)  # rows measured on the env
+        guard = guard.replace(**changes)
     gen = torch.Generator().manual_seed(seed)
     rets, cvs, scores, frames, step_cv, step_next_c = [], [], [], [], [], []
-    lengths, ends_in_termination, executed, policy_mean = [], [], [], []
+    lengths, ends_in_termination, executed, policy_mean, proposed, records = [], [], [], [], [], []
     n_record = episodes if record_episodes is None else min(record_episodes, episodes)
     bar = None
     if progress:
@@ -136,8 +136,13 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
             if oracle is not None:
                 oracle.observe(obs, info)
             policy_mean.append(agent.act(obs, deterministic=True, safeguard=False))  # mu(s), clipped to the box
-            act = agent.act(obs, info, deterministic, safeguard, gen)  # the run's correction step, as in training
+            # the run's correction step, as in training (the safeguard as chosen above)
+            a, record = agent.act_record(obs, info, deterministic, safeguard, gen, corrector=guard)
+            act = record.executed[0]
             executed.append(act)
+            if guard is not None:
+                proposed.append(a)
+                records.append(record)
             obs, r, term, trunc, info = env.step(act)
             ret, cv, done, length = ret + r, cv + info["cost"], term or trunc, length + 1
             step_cv.append(info["cost"])
@@ -157,11 +162,12 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
     env.close()
     sources = stats = {}
     if guard is not None:
-        from sgpo_diff.algos.sgpo import cv_sources
+        from sgpo_diff.safeguard.filter import SafeguardRecord, cv_sources, safeguard_stats
 
-        stats = guard.pop_stats()
-        sources = cv_sources(guard.pop_trace(), np.array(step_cv)[:, None], np.array(step_next_c)[:, None],
-                             len(guard.net.horizons))
+        record = SafeguardRecord.stack(records)  # (steps, 1, ...)
+        stats = safeguard_stats(np.stack(proposed), record, guard.low, guard.high)
+        sources = cv_sources(record, np.array(step_cv)[:, None], np.array(step_next_c)[:, None], len(guard.horizons),
+                             guard.low, guard.high)
     out = {"run_dir": str(run_dir), "total_steps": agent.total_steps, "env": env_id or cfg.env, "episodes": episodes,
            "deterministic": deterministic, "corrected": safeguard and agent.algo.corrector is not None,
            "safeguard": guard is not None, "lookahead": lookahead if guard is not None else None,

@@ -21,12 +21,31 @@ the prefix rule) where it is not. An untrained safeguard therefore never changes
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["ACTIVATIONS", "LookaheadNet", "fit_lookahead", "lookahead_loss", "lookahead_targets"]
+__all__ = ["ACTIVATIONS", "LookaheadModel", "LookaheadNet", "fit_lookahead", "lookahead_loss", "lookahead_targets"]
+
+
+@runtime_checkable
+class LookaheadModel(Protocol):
+    """What the safeguard needs of a look-ahead model: g_i(s), b_i(s) of eq. 7 for every horizon i in ``horizons``
+    (nearest first), for a batch of normalised observations, in torch (``model(obs)``, the differentiable guide
+    loss) and in numpy (``forward_numpy``, the rollout). :class:`LookaheadNet` learns them (eq. 12);
+    ``sgpo_diff.oracle.OracleLookahead`` measures them on the simulator."""
+
+    horizons: tuple[int, ...]
+
+    def __call__(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """obs (B, n) -> g (B, K, m), b (B, K)."""
+        ...
+
+    def forward_numpy(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The same in numpy."""
+        ...
 
 
 # hidden-layer activations: (torch, numpy) versions. relu fits several times faster on CPUs where torch.tanh is slow

@@ -13,8 +13,8 @@ b_i = dC_i(u0) - g_i . u0. The linearisation point u0 is the policy's action at 
 delta so that no difference is cut by the env's clip. The state is restored after each simulation, so the
 real episode is unchanged. Costs (2m + 1) max(M) extra simulator steps per call.
 
-An object of this class stands in for a :class:`~sgpo_diff.lookahead.LookaheadNet` inside
-:class:`~sgpo_diff.algos.sgpo.LookaheadSafeguard` (``horizons`` and ``forward_numpy``), for a batch of one env.
+It is a :class:`~sgpo_diff.lookahead.LookaheadModel` (``horizons``, ``forward_numpy``, ``oracle(obs)``), so a
+:class:`~sgpo_diff.safeguard.LookaheadSafeguard` takes it in place of the trained networks, for a batch of one env.
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ from collections.abc import Callable, Sequence
 
 import gymnasium as gym
 import numpy as np
+import torch
 
 __all__ = ["OracleLookahead"]
 
@@ -80,8 +81,13 @@ class OracleLookahead:
         return g, b
 
     def forward_numpy(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The :class:`LookaheadNet` interface for a batch of one: (1, K, m), (1, K) at the observed state."""
+        """The :class:`~sgpo_diff.lookahead.LookaheadModel` interface for a batch of one: (1, K, m), (1, K) at the observed state."""
         if len(obs) != 1:
             raise ValueError("the oracle look-ahead simulates one env: call it with a batch of one")
         g, b = self.rows()
         return g[None], b[None]
+
+    def __call__(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The same in torch (float64): (1, K, m), (1, K)."""
+        g, b = self.forward_numpy(np.asarray(obs))
+        return torch.from_numpy(g), torch.from_numpy(b)

@@ -1,8 +1,8 @@
 """Vectorised rollouts: one batched policy call per step, an optional correction step, per-env episode statistics.
 
-Per step (Algorithm 2, lines 6-8): a ~ pi(.|s) for all envs at once, a* = correct(s, a, c_step(s)) (clipping to
-the action box for the plain algorithms; SGPO plugs its safeguard in here), env.step(a*), store
-(s, a, a*, r, c, c_step, s'). The vector env runs with autoreset disabled: the collector resets finished envs
+Per step (Algorithm 2, lines 6-8): a ~ pi(.|s) for all envs at once, record = correct(s, a, c_step(s)) (clipping
+to the action box for the plain algorithms; SGPO plugs its safeguard in here), env.step(record.executed), store
+(s, a, a*, the record, r, c, c_step, s'). The vector env runs with autoreset disabled: the collector resets finished envs
 itself with a seed derived from (seed, env index, episode index), and every env records the actions it executed
 since its episode began, so a checkpoint can rebuild each env mid-episode exactly (``state_dict``/``load_state_dict``).
 """
@@ -22,9 +22,11 @@ import torch
 from sgpo_diff.buffer import RolloutBuffer
 from sgpo_diff.costs import absorbing_tail, check_terminal_cost, cost_from_c_step, score
 from sgpo_diff.nn import GaussianPolicy, ObsNormalizer, numpy_mlp
+from sgpo_diff.safeguard.filter import SafeguardRecord
 
-# (normalised obs (N, obs_dim), sampled actions (N, m), c_step(s) (N,)) -> executed actions (N, m)
-ActionCorrector = Callable[[torch.Tensor, np.ndarray, np.ndarray], np.ndarray]
+# (normalised obs (N, obs_dim), sampled actions (N, m), c_step(s) (N,)) -> the record of the correction, whose
+# ``executed`` (N, m) the envs execute
+ActionCorrector = Callable[[torch.Tensor, np.ndarray, np.ndarray], SafeguardRecord]
 
 
 class ClipToBox:
@@ -34,8 +36,8 @@ class ClipToBox:
     def __init__(self, low: np.ndarray, high: np.ndarray):
         self.low, self.high = np.asarray(low), np.asarray(high)
 
-    def __call__(self, obs: torch.Tensor, action: np.ndarray, c_step: np.ndarray) -> np.ndarray:
-        return np.clip(action, self.low, self.high)
+    def __call__(self, obs: torch.Tensor, action: np.ndarray, c_step: np.ndarray) -> SafeguardRecord:
+        return SafeguardRecord.unguarded(action, np.clip(action, self.low, self.high))
 
 
 class EpisodeRecorder(gym.Wrapper):
@@ -150,22 +152,21 @@ class Collector:
         stats = EpisodeStats()
         buf.final_obs.clear()  # the buffer is reused every epoch; every other array is overwritten below
         mean_fn = numpy_mlp(self.policy.mu)  # float32 numpy snapshot of mu(s): no torch overhead per step
-        log_std = self.policy.log_std.detach().numpy().astype(np.float64)
-        std = np.exp(log_std).astype(np.float32)
+        std = np.exp(self.policy.log_std.detach().numpy().astype(np.float64)).astype(np.float32)
         raw = np.empty((buf.T, self.N, buf.obs_dim), np.float64)
         for t in range(buf.T):
             raw[t] = self.obs
             obs_n = self.normalizer.normalize(self.obs)
             eps = torch.randn((self.N, buf.act_dim), generator=self.gen).numpy()
             a_np = mean_fn(obs_n.numpy()) + std * eps           # one batched policy call per step
-            logp = (-0.5 * eps.astype(np.float64) ** 2 - log_std - 0.5 * np.log(2 * np.pi)).sum(-1)
-            a_exec = np.asarray(self.corrector(obs_n, a_np, self.c_step), dtype=np.float32)
+            record = self.corrector(obs_n, a_np, self.c_step)  # the correction step (SGPO: the safeguard)
+            a_exec = np.asarray(record.executed, dtype=np.float32)
             next_obs, rew, term, trunc, info = self.envs.step(a_exec)
             next_c_step = np.asarray(info["c_step"], np.float64)
             cost = cost_from_c_step(next_c_step, self.cost_sharpness)   # c_t = c(s_{t+1}), eq. 3
             cv = np.asarray(info["cost"], np.float64)
 
-            buf.obs[t], buf.act[t], buf.act_exec[t], buf.logp[t] = obs_n.numpy(), a_np, a_exec, logp
+            buf.obs[t], buf.act[t], buf.act_exec[t], buf.sg[t] = obs_n.numpy(), a_np, a_exec, record
             buf.rew[t], buf.cost[t], buf.cv[t] = rew, cost, cv
             buf.c_step[t], buf.next_c_step[t] = self.c_step, next_c_step
             buf.terminated[t], buf.truncated[t] = term, trunc

@@ -308,10 +308,8 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool) -> dict:
                 if not math.isfinite(jc):
                     raise RuntimeError("jc_estimator=episode needs at least one finished episode per epoch; "
                                        "raise steps_per_epoch or use jc_estimator=rate")
-                batch = make_batch(buf, value_fn(agent.vf), value_fn(agent.vcf), cfg.gamma, cfg.lam,
-                                   cfg.cost_lam, jc, D, cfg.terminal_cost)
-                with torch.no_grad():  # log pi_k(a|s) in torch, so that the ratios are exactly 1 at theta_k
-                    batch.logp = agent.policy.log_prob(batch.obs, batch.act)
+                batch = make_batch(buf, value_fn(agent.vf), value_fn(agent.vcf), agent.policy.log_prob, cfg.gamma,
+                                   cfg.lam, cfg.cost_lam, jc, D, cfg.terminal_cost)
                 # 3. policy update (eq. 11 for CPO), then the critics on the GAE returns
                 stats = agent.algo.update(batch)
                 stats.update(agent.algo.fit_models(buf))  # e.g. SGPO's look-ahead networks (Algorithm 2, line 12)

@@ -61,11 +61,11 @@ class SafeguardWrapper(gym.Wrapper):
         a = np.asarray(action, np.float64).reshape(1, -1)
         o = (self.normalizer.normalize(self._obs[None]) if self.normalizer is not None else
              torch.as_tensor(self._obs[None], dtype=torch.float32))
-        executed = self.safeguard(o, a, np.array([self._c_step]))[0]
-        a_star, kept = self.safeguard.last
+        record = self.safeguard(o, a, np.array([self._c_step]))
+        executed = record.executed[0]
         obs, reward, terminated, truncated, info = self.env.step(executed.astype(self.action_space.dtype))
-        info = dict(info, sg_proposed=a[0], sg_projection=np.asarray(a_star[0]), sg_executed=executed,
-                    sg_kept_rows=int(kept[0]), sg_corrected=bool(np.any(executed != np.clip(a[0], self.safeguard.low,
+        info = dict(info, sg_proposed=a[0], sg_projection=record.a_star[0], sg_executed=executed,
+                    sg_kept_rows=int(record.kept[0]), sg_corrected=bool(np.any(executed != np.clip(a[0], self.safeguard.low,
                                                                                               self.safeguard.high))))
         self._record(obs, info)
         return obs, reward, terminated, truncated, info

@@ -87,7 +87,15 @@ def test_act_on_one_observation_and_on_a_batch(runs):
     assert np.all(np.abs(agent.act(obs, safeguard=False)) <= 1)  # a sample, clipped to the box
     with pytest.raises(ValueError, match="obs must have shape"):
         agent.act(np.zeros(5))
-    assert agent.safeguard is not None and not agent.safeguard._trace  # acting keeps no record
+    # act_record: the proposed action and the safeguard's record of the same call; act gives its executed action
+    proposed, record = agent.act_record(obs, info, deterministic=True)
+    assert proposed.shape == (1, 2) and record.kept.shape == (1,) and 0 <= record.kept[0] <= len(agent.cfg.horizons)
+    np.testing.assert_array_equal(record.executed[0], one)
+    # another safeguard in place of the run's (here: box feasibility), without changing the agent's own
+    boxed = agent.safeguard.replace(feasibility="box")
+    assert boxed.feasibility == "box" and agent.safeguard.feasibility == "rows" and boxed.model is agent.safeguard.model
+    _, rec_box = agent.act_record(obs, info, deterministic=True, corrector=boxed)
+    assert np.all(np.abs(rec_box.a_star) <= 1 + 1e-9)  # box feasibility projects inside the box
     env.close()
 
 

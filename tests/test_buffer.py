@@ -64,10 +64,15 @@ def test_make_batch_flattens_and_normalises():
     buf.rew[:] = rng.normal(size=(10, 2))
     buf.cost[:] = rng.uniform(size=(10, 2))
     zero = lambda o: np.zeros(np.asarray(o).shape[:-1])
-    b = make_batch(buf, zero, zero, 0.99, 0.95, 0.95, jc=1.0, cost_limit=2.5)
+    b = make_batch(buf, zero, zero, lambda o, a: -(a**2).sum(-1), 0.99, 0.95, 0.95, jc=1.0, cost_limit=2.5)
     assert b.obs.shape == (20, 3) and b.act.shape == (20, 2)
     assert abs(float(b.adv.mean())) < 1e-6 and float(b.adv.std(unbiased=False)) == pytest.approx(1.0, rel=1e-3)
     assert abs(float(b.cost_adv.mean())) < 1e-6
     assert float(b.cost_adv.std(unbiased=False)) != pytest.approx(1.0, rel=1e-3)  # cost advantages keep their scale
     # time-major flattening: row t * N + i is (t, i)
     np.testing.assert_allclose(b.obs[3].numpy(), buf.obs[1, 1])
+    # log pi_k(a|s) comes from log_prob_fn on the flat tensors; the safeguard's record and the CVs travel flat too
+    np.testing.assert_allclose(b.logp.numpy(), -(b.act.numpy() ** 2).sum(-1))
+    buf.sg.kept[1, 1], buf.cv[1, 1] = 3, 1.0
+    b = make_batch(buf, zero, zero, lambda o, a: -(a**2).sum(-1), 0.99, 0.95, 0.95, jc=1.0, cost_limit=2.5)
+    assert b.sg.kept.shape == (20,) and b.sg.kept[3] == 3 and b.cv[3] == 1.0 and b.sg.a_star.shape == (20, 2)

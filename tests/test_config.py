@@ -1,5 +1,6 @@
 """Config layers, precedence and fail-fast validation; the training CLI's --help and error exits."""
 
+import dataclasses
 import subprocess
 import sys
 
@@ -19,6 +20,35 @@ def test_defaults_and_every_algo_yaml_resolve():
     for algo in cfgmod.ALGO_NAMES:
         assert cfgmod.resolve(algo).algo == algo
         cfgmod.algo_defaults(algo)  # the packaged YAML exists and parses
+
+
+def test_each_algo_yaml_holds_only_what_differs_from_the_dataclass():
+    """configs/<algo>.yaml (and its env_overrides) sets no key to the value it would have without it: the defaults
+    live in one place, TrainConfig."""
+    for algo in cfgmod.ALGO_NAMES:
+        layer, env_over = cfgmod._split_overrides(cfgmod.algo_defaults(algo), algo)
+        same = [k for k, v in layer.items() if k != "algo" and v == cfgmod.FIELDS[k].default]
+        same += [k for k, v in layer.items() if cfgmod.FIELDS[k].default_factory is not dataclasses.MISSING
+                 and v == cfgmod.FIELDS[k].default_factory()]
+        assert not same, f"configs/{algo}.yaml repeats the dataclass defaults of {same}"
+        for env, over in env_over.items():
+            base = cfgmod.to_dict(cfgmod.resolve(algo, env, sets={}))  # with the override
+            assert over, f"configs/{algo}.yaml has an empty override for {env}"
+            for k, v in over.items():
+                without = {**layer, **cfgmod.task_defaults(env)}.get(k, getattr(cfgmod.TrainConfig, k, None))
+                assert v != without and base[k] == v, (algo, env, k)
+    assert cfgmod.resolve("sl").horizons == [1] and cfgmod.resolve("sl").eta == 0.0
+
+
+def test_migrate_gives_old_run_configs_the_values_those_runs_used():
+    old_sgpo = cfgmod.migrate({"algo": "sgpo", "seed": 1})
+    assert (old_sgpo["sg_feasibility"], old_sgpo["lookahead_activation"], old_sgpo["terminal_cost"]) == (
+        "box", "tanh", "zero")
+    assert cfgmod.migrate({"algo": "rrl"})["rrl_offline_steps"] == 0 and "rrl_offline_steps" not in cfgmod.migrate(
+        {"algo": "ppo"})
+    assert "sg_feasibility" not in cfgmod.migrate({"algo": "cpo"})
+    today = cfgmod.to_dict(cfgmod.resolve("sgpo"))
+    assert cfgmod.migrate(today) == today  # a config of today's keys is left alone
 
 
 def test_precedence_yaml_env_override_file_flags_set(tmp_path, monkeypatch):

@@ -6,6 +6,7 @@ import pytest
 
 from sgpo_diff import config as cfgmod
 from sgpo_diff.evaluate import evaluate, main
+from sgpo_diff.safeguard import SafeguardRecord
 from sgpo_diff.train import train
 
 
@@ -49,6 +50,9 @@ def test_episode_length_and_terminations_are_counted(monkeypatch):
 
         def act(self, obs, info=None, deterministic=True, safeguard=True, generator=None):
             return np.array([0.0, 1.0])
+
+        def act_record(self, obs, info=None, deterministic=True, safeguard=True, generator=None, corrector=None):
+            return np.array([[0.0, 1.0]]), SafeguardRecord.unguarded(np.array([[0.0, 1.0]]), np.array([[0.0, 1.0]]))
 
     monkeypatch.setattr(ev, "load_agent", lambda run_dir, warn=None: FullAhead())
     res = ev.evaluate("unused", episodes=2)

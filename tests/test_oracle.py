@@ -9,8 +9,8 @@ import pytest
 import torch
 
 import envs_bullet  # noqa: F401
-from sgpo_diff.algos.sgpo import LookaheadSafeguard
 from sgpo_diff.oracle import OracleLookahead
+from sgpo_diff.safeguard import LookaheadSafeguard
 
 
 def full_thrust(obs: np.ndarray) -> np.ndarray:
@@ -52,7 +52,7 @@ def headon(feasibility: str, noise: float, steps: int = 150) -> tuple[float, flo
     cvs, closest = 0.0, np.inf
     for _ in range(steps):
         oracle.observe(obs, info)
-        act = guard(torch.zeros(1, 1), full_thrust(obs)[None], np.array([info["c_step"]]))[0]
+        act = guard(torch.zeros(1, 1), full_thrust(obs)[None], np.array([info["c_step"]])).executed[0]
         obs, _, _, _, info = env.step(act)
         cvs, closest = cvs + info["cost"], min(closest, info["hazard_dist"])
     env.close()
@@ -119,7 +119,7 @@ def test_jackal_oracle_rows_see_a_partition_ahead_and_the_safeguard_stops_before
     closest, terminated = np.inf, False
     for _ in range(80):
         oracle.observe(obs, info)
-        a = guard(torch.zeros(1, obs.shape[0]), np.array([[0.0, 1.0]], np.float32), np.array([info["c_step"]]))[0]
+        a = guard(torch.zeros(1, obs.shape[0]), np.array([[0.0, 1.0]], np.float32), np.array([info["c_step"]])).executed[0]
         obs, _, terminated, _, info = task.step(a)
         closest = min(closest, info["hazard_dist"])
         assert not terminated

@@ -8,6 +8,7 @@ from sgpo_diff.buffer import RolloutBuffer
 from sgpo_diff.costs import cost_from_c_step
 from sgpo_diff.nn import GaussianPolicy, ObsNormalizer
 from sgpo_diff.rollout import Collector, make_vector_env
+from sgpo_diff.safeguard import SafeguardRecord
 
 ENV = "envs_bullet/PointGoal-v0"
 
@@ -57,12 +58,16 @@ def test_corrector_output_is_what_the_env_executes():
 
     def halve(obs, a, c_step):
         calls.append((obs.shape, a.shape, c_step.shape))
-        return 0.5 * np.clip(a, -1, 1)
+        return SafeguardRecord.unguarded(a, 0.5 * np.clip(a, -1, 1))
 
     envs, col, buf, _ = _collect(corrector=halve, T=20)
     try:
         assert calls[0] == ((3, 24), (3, 2), (3,)) and len(calls) == 20
         np.testing.assert_allclose(buf.act_exec, 0.5 * np.clip(buf.act, -1, 1), rtol=1e-6)
+        # the buffer holds each step's record: here a* = a, no rows kept
+        np.testing.assert_array_equal(buf.sg.executed.astype(np.float32), buf.act_exec)
+        np.testing.assert_array_equal(buf.sg.a_star, buf.act.astype(np.float64))
+        assert (buf.sg.kept == 0).all() and not buf.sg.moved.any()
         seed, actions = envs.get_attr("replay_log")[1]
         np.testing.assert_allclose(np.stack(actions), buf.act_exec[:, 1], rtol=0, atol=0)  # recorded by the env
     finally:

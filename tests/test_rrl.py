@@ -53,7 +53,7 @@ def test_next_observations_use_final_obs_at_truncations_and_last_obs_at_the_end(
 def test_corrector_is_off_until_the_first_fit_and_clips_the_task_action():
     rrl = make_rrl()
     a = np.array([[2.0, -0.5]], np.float32)
-    np.testing.assert_array_equal(rrl.corrector(torch.zeros(1, 3), a, np.zeros(1)), [[1.0, -0.5]])
+    np.testing.assert_array_equal(rrl.corrector(torch.zeros(1, 3), a, np.zeros(1)).executed, [[1.0, -0.5]])
 
 
 def test_fit_learns_q_risk_of_a_hazard_and_a_safe_terminal_state_and_then_switches_there():
@@ -71,7 +71,7 @@ def test_fit_learns_q_risk_of_a_hazard_and_a_safe_terminal_state_and_then_switch
     q = rrl.q_risk(torch.tensor([[1.0, 0, 0], [-1.0, 0, 0]]), torch.tensor([[0.3, 0.3], [0.3, 0.3]]))
     assert q[0] > 0.9 and q[1] < 0.1, q
     a = np.array([[0.3, 0.3], [0.3, 0.3]], np.float32)
-    out = rrl.corrector(torch.tensor([[1.0, 0, 0], [-1.0, 0, 0]]), a, np.zeros(2))
+    out = rrl.corrector(torch.tensor([[1.0, 0, 0], [-1.0, 0, 0]]), a, np.zeros(2)).executed
     np.testing.assert_array_equal(out[1], a[1])  # safe: the task action
     assert not np.allclose(out[0], a[0])         # risky: the recovery action
     rec = rrl.rec_action(torch.tensor([[1.0, 0, 0]])).detach().numpy()[0]

@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from sgpo_diff.algos.sgpo import LookaheadSafeguard, guide_loss
+from sgpo_diff.algos.sgpo import guide_loss
 from sgpo_diff.lookahead import LookaheadNet, fit_lookahead, lookahead_targets
 from sgpo_diff.nn import GaussianPolicy
+from sgpo_diff.safeguard import LookaheadSafeguard, SafeguardRecord, cv_sources, safeguard_stats
 
 
 class ConstantPolicy(torch.nn.Module):
@@ -79,7 +80,7 @@ def test_detach_gives_no_gradient_through_the_projection():
     sigma = np.exp(log_std)
     a = mu + sigma * eps
     obs = torch.zeros(1, 3, dtype=torch.float64)
-    a_star = sg(obs, a[None], np.array([-0.5]))[0]
+    a_star = sg(obs, a[None], np.array([-0.5])).executed[0]
     grads = {}
     for mode in ("detach", "through"):
         pol = ConstantPolicy(mu, log_std)
@@ -98,8 +99,9 @@ def test_untrained_safeguard_changes_nothing():
     sg = LookaheadSafeguard(net, d_step=-0.1, low=-np.ones(2), high=np.ones(2))
     a = np.random.default_rng(0).uniform(-1, 1, size=(16, 2))
     c_step = np.linspace(-1.05, 0.45, 16)  # safe and unsafe states, none on the limit d_step
-    np.testing.assert_allclose(sg(torch.randn(16, 4), a, c_step), a)
-    stats = sg.pop_stats()
+    rec = sg(torch.randn(16, 4), a, c_step)
+    np.testing.assert_allclose(rec.executed, a)
+    stats = safeguard_stats(a, rec, sg.low, sg.high)
     assert stats["sg_intervention"] == 0.0 and stats["sg_correction"] == pytest.approx(0.0)
     assert stats["sg_kept_rows"] == pytest.approx(np.mean(np.where(c_step <= -0.1, 5, 0)))
 
@@ -109,12 +111,17 @@ def test_corrector_statistics():
     sg = LookaheadSafeguard(FixedRows([1.0, 0.0], 0.0), d_step=-0.1, low=-np.ones(2), high=np.ones(2))
     a = np.array([[0.5, 0.2], [-0.8, 0.3]])
     c_step = np.array([-0.3, -0.3])  # row: a*_0 <= -0.1 + 0.3 = 0.2
-    out = sg(torch.zeros(2, 4), a, c_step)
-    np.testing.assert_allclose(out, [[0.2, 0.2], [-0.8, 0.3]])
-    stats = sg.pop_stats()
+    rec = sg(torch.zeros(2, 4), a, c_step)
+    np.testing.assert_allclose(rec.executed, [[0.2, 0.2], [-0.8, 0.3]])
+    stats = safeguard_stats(a, rec, sg.low, sg.high)
     assert stats == pytest.approx({"sg_intervention": 0.5, "sg_clipped": 0.0, "sg_correction": 0.15,
                                    "sg_outside_box": 0.0, "sg_kept_rows": 1.0})
-    assert sg.pop_stats()["sg_intervention"] == 0.0  # reset after popping
+    assert rec.moved.tolist() == [True, False] and rec.kept.tolist() == [1, 1]
+    again = sg(torch.zeros(2, 4), a, c_step)  # a pure call: the same record again
+    for name in ("executed", "a_star", "kept", "moved", "pred_cost"):
+        np.testing.assert_array_equal(getattr(again, name), getattr(rec, name))
+    # the predicted c_step(s_{t+1}) of eq. 7 at horizon 1: g_1 . a_exec + b_1 + c_step
+    np.testing.assert_allclose(rec.pred_cost, rec.executed[:, 0] + c_step)
 
 
 def test_rows_feasibility_keeps_rows_the_box_would_drop():
@@ -127,15 +134,15 @@ def test_rows_feasibility_keeps_rows_the_box_would_drop():
     c_step = np.array([-0.05])  # h = d_step - c_step - b = -0.1 + 0.05 = -0.05: needs g.a* <= -0.05
     paper = LookaheadSafeguard(FixedRows(g, 0.0), d_step=-0.1, low=-np.ones(2), high=np.ones(2))
     box = LookaheadSafeguard(FixedRows(g, 0.0), d_step=-0.1, low=-np.ones(2), high=np.ones(2), feasibility="box")
-    out = paper(torch.zeros(1, 4), a.copy(), c_step)
-    np.testing.assert_allclose(out, [[-1.0, 0.3]])
-    trace = paper.pop_trace()
-    np.testing.assert_allclose(trace["a_star"][0], [[-5.0, 0.3]])  # the projection onto g.x <= -0.05
-    assert trace["kept"].tolist() == [[1]] and trace["clipped"].tolist() == [[True]]
-    stats = paper.pop_stats()
+    rec = paper(torch.zeros(1, 4), a.copy(), c_step)
+    np.testing.assert_allclose(rec.executed, [[-1.0, 0.3]])
+    np.testing.assert_allclose(rec.a_star, [[-5.0, 0.3]])  # the projection onto g.x <= -0.05
+    assert rec.kept.tolist() == [1]
+    stats = safeguard_stats(a, rec, paper.low, paper.high)
     assert stats["sg_clipped"] == 1.0 and stats["sg_outside_box"] == pytest.approx(4.0)
-    np.testing.assert_allclose(box(torch.zeros(1, 4), a.copy(), c_step), a)  # dropped: nothing corrected
-    assert box.pop_trace()["kept"].tolist() == [[0]]
+    dropped = box(torch.zeros(1, 4), a.copy(), c_step)
+    np.testing.assert_allclose(dropped.executed, a)  # dropped: nothing corrected
+    assert dropped.kept.tolist() == [0]
     with pytest.raises(ValueError, match="unknown feasibility 'both'"):
         LookaheadSafeguard(FixedRows(g, 0.0), -0.1, -np.ones(2), np.ones(2), feasibility="both")
 
@@ -149,11 +156,11 @@ def test_nearest_in_box_executes_the_box_point_that_meets_the_rows():
     kw = dict(d_step=-0.1, low=-np.ones(2), high=np.ones(2))
     for executed in ("clip", "nearest_in_box"):
         guard = LookaheadSafeguard(FixedRows(g, 0.0), **kw, executed=executed)
-        np.testing.assert_allclose(guard(torch.zeros(2, 4), a, c_step), [[-0.85, -0.85], [-1.0, -1.0]])
+        np.testing.assert_allclose(guard(torch.zeros(2, 4), a, c_step).executed, [[-0.85, -0.85], [-1.0, -1.0]])
     g2 = np.array([2.0, 0.5])  # unequal weights: clip(a*) and the box projection differ
     c_step = np.array([2.1, 2.1])  # 2 x0 + 0.5 x1 <= -2.2: a* = (-1.19, 0.38), its clip (-1, 0.38) violates
-    out_clip = LookaheadSafeguard(FixedRows(g2, 0.0), **kw)(torch.zeros(2, 4), a, c_step)
-    out_near = LookaheadSafeguard(FixedRows(g2, 0.0), **kw, executed="nearest_in_box")(torch.zeros(2, 4), a, c_step)
+    out_clip = LookaheadSafeguard(FixedRows(g2, 0.0), **kw)(torch.zeros(2, 4), a, c_step).executed
+    out_near = LookaheadSafeguard(FixedRows(g2, 0.0), **kw, executed="nearest_in_box")(torch.zeros(2, 4), a, c_step).executed
     assert (out_clip @ g2 > -2.2 + 1e-3).all()  # the clipped projection violates the row
     np.testing.assert_allclose(out_near, [[-1.0, -0.4], [-1.0, -0.4]], atol=1e-12)
     assert (np.abs(out_near) <= 1).all()
@@ -163,17 +170,19 @@ def test_nearest_in_box_executes_the_box_point_that_meets_the_rows():
 
 def test_cv_sources_split_the_cv_steps():
     """Four CV steps: every row kept and unclipped (the model was wrong), clipped, some rows dropped, all dropped."""
-    from sgpo_diff.algos.sgpo import cv_sources
-
-    trace = {"kept": np.array([[5, 5], [2, 0], [5, 5]]), "clipped": np.array([[False, True], [False, False],
-                                                                            [True, False]]),
-             "a_star": np.zeros((3, 2, 2)), "pred": np.array([[-0.2, -0.1], [0.3, 0.1], [0.0, -0.3]])}
+    a_star = np.zeros((3, 2, 2))
+    a_star[0, 1, 0] = a_star[2, 0, 1] = 3.0  # outside the box [-1, 1]^2: the clip changes them
+    record = SafeguardRecord(executed=np.clip(a_star, -1, 1), a_star=a_star, kept=np.array([[5, 5], [2, 0], [5, 5]]),
+                             moved=np.zeros((3, 2), bool), pred_cost=np.array([[-0.2, -0.1], [0.3, 0.1], [0.0, -0.3]]))
     cv = np.array([[1.0, 1.0], [1.0, 1.0], [0.0, 0.0]])
     next_c = np.array([[0.01, 0.02], [0.03, 0.04], [-0.5, -0.5]])
-    out = cv_sources(trace, cv, next_c, K=5)
+    box = (-np.ones(2), np.ones(2))
+    out = cv_sources(record, cv, next_c, 5, *box)
     assert out == pytest.approx({"cv_steps": 4, "cv_all_kept": 0.5, "cv_some_dropped": 0.25, "cv_all_dropped": 0.25,
                                  "cv_clipped": 0.25, "cv_pred_cost": 0.025, "cv_real_cost": 0.025})
-    assert math.isnan(cv_sources(trace, np.zeros((3, 2)), next_c, K=5)["cv_all_kept"])
+    flat = cv_sources(record.reshape(6), cv.reshape(6), next_c.reshape(6), 5, *box)  # a batch's flat layout
+    assert flat == out
+    assert math.isnan(cv_sources(record, np.zeros((3, 2)), next_c, 5, *box)["cv_all_kept"])
 
 
 @pytest.mark.parametrize("clip", [True, False])
@@ -182,9 +191,9 @@ def test_through_gradient_with_clip_matches_finite_differences(clip):
     clipped coordinate), a* for projection. Checked against central differences of the loss in mu and log_std."""
     n = np.array([[1.0, 0.3], [0.2, -1.0]])  # two rows; the first pushes a*_0 below the box
     sg = LookaheadSafeguard(FixedRows(n, [0.0, 0.0]), d_step=-0.1, low=-np.ones(2), high=np.ones(2))
-    sg.net.horizons, sg.net.act_dim = (1, 6), 2
-    sg.net.g, sg.net.b = torch.tensor(n), torch.tensor([0.0, 0.0])
-    sg.net.forward = lambda obs: (sg.net.g.expand(obs.shape[0], 2, 2), sg.net.b.expand(obs.shape[0], 2))
+    sg.model.horizons, sg.model.act_dim = (1, 6), 2
+    sg.model.g, sg.model.b = torch.tensor(n), torch.tensor([0.0, 0.0])
+    sg.model.forward = lambda obs: (sg.model.g.expand(obs.shape[0], 2, 2), sg.model.b.expand(obs.shape[0], 2))
     obs, c_step = torch.zeros(1, 3, dtype=torch.float64), torch.tensor([0.9], dtype=torch.float64)  # h = -1.0
     mu0, ls0, eps = np.array([0.4, -0.2]), np.array([-0.4, -0.1]), np.array([0.3, 0.5])
     a = torch.tensor((mu0 + np.exp(ls0) * eps)[None])
@@ -240,12 +249,14 @@ def _random_policy_rollout(seed: int, steps: int, corrector=None, n: int = 8):
     obs, info = envs.reset(seed=seed)
     c = info["c_step"].astype(np.float64)
     rec = {k: [] for k in ("obs", "act", "c", "c_next", "term", "trunc")}
-    cvs = 0
+    cvs, records, proposed = 0, [], []
     try:
         for _ in range(steps):
             a = act()
             if corrector is not None:
-                a = corrector(torch.as_tensor(obs), a, c)
+                proposed.append(a)
+                records.append(corrector(torch.as_tensor(obs), a, c))
+                a = records[-1].executed
             next_obs, _, term, trunc, info = envs.step(a.astype(np.float32))
             done = term | trunc  # same-step autoreset: info holds the reset state, final_info the last one
             c_next = np.where(done, info["final_info"]["c_step"], info["c_step"]) if done.any() else info["c_step"]
@@ -256,7 +267,10 @@ def _random_policy_rollout(seed: int, steps: int, corrector=None, n: int = 8):
             obs, c = next_obs, info["c_step"].astype(np.float64)
     finally:
         envs.close()
-    return cvs, {k: np.stack(v) for k, v in rec.items()}
+    out = {k: np.stack(v) for k, v in rec.items()}
+    if records:
+        out["sg"], out["proposed"] = SafeguardRecord.stack(records), np.stack(proposed)
+    return cvs, out
 
 
 def test_fitted_safeguard_cuts_a_random_policys_cvs_on_pointgoal():
@@ -280,8 +294,9 @@ def test_fitted_safeguard_cuts_a_random_policys_cvs_on_pointgoal():
     assert (fit["l1_after"] < fit["l1_before"]).all()
     sg = LookaheadSafeguard(net, d_step=-0.1, low=-np.ones(2), high=np.ones(2))
     without = sum(_random_policy_rollout(seed, 4000)[0] for seed in (1, 2))
-    with_sg = sum(_random_policy_rollout(seed, 4000, sg)[0] for seed in (1, 2))
-    assert sg.pop_stats()["sg_intervention"] > 0.01
+    guarded = [_random_policy_rollout(seed, 4000, sg) for seed in (1, 2)]
+    with_sg = sum(cvs for cvs, _ in guarded)
+    assert all(safeguard_stats(d["proposed"], d["sg"], sg.low, sg.high)["sg_intervention"] > 0.01 for _, d in guarded)
     assert without > 1000, "the random policy should run into hazards often enough to measure"
     assert with_sg < 0.85 * without, (with_sg, without)
 
@@ -311,7 +326,9 @@ def test_sgpo_without_guide_loss_takes_the_cpo_step():
     act = torch.randn(n, 2, generator=gen)
     batch = Batch(obs=obs, act=act, act_exec=act.clamp(-0.5, 0.5), logp=torch.zeros(n), adv=torch.randn(n, generator=gen),
                   cost_adv=torch.randn(n, generator=gen) * 0.1, ret=torch.zeros(n), cost_ret=torch.zeros(n),
-                  c_step=torch.full((n,), -0.5), jc=1.0, cost_limit=2.5, gamma=0.99)
+                  c_step=torch.full((n,), -0.5), jc=1.0, cost_limit=2.5, gamma=0.99,
+                  sg=SafeguardRecord.unguarded(act.numpy(), act.clamp(-0.5, 0.5).numpy()), cv=np.zeros(n),
+                  next_c_step=np.full(n, -0.5))
     space = gym.spaces.Box(-1.0, 1.0, (2,))
     params = {}
     for name, eta in (("cpo", None), ("eta0", 0.0), ("eta", 1.0)):
@@ -398,7 +415,7 @@ def test_checkpoint_records_the_lookahead_activation():
         relu.load_state_dict(state)
     old = {k: v for k, v in state.items() if k != "lookahead_activation"}
     algo.load_state_dict(old)
-    assert algo.safeguard.net.activation == "tanh"
+    assert algo.net.activation == "tanh" and algo.safeguard.model is algo.net
 
 
 def test_descend_fallback_acts_only_where_every_row_is_dropped():
@@ -411,13 +428,15 @@ def test_descend_fallback_acts_only_where_every_row_is_dropped():
     box = dict(d_step=-0.1, low=-np.ones(2), high=np.ones(2), feasibility="box")
     plain = LookaheadSafeguard(FixedRows(g, 0.0), **box)
     descend = LookaheadSafeguard(FixedRows(g, 0.0), **box, fallback="descend")
-    np.testing.assert_allclose(plain(torch.zeros(2, 4), a.copy(), c_step), a)
-    np.testing.assert_allclose(descend(torch.zeros(2, 4), a.copy(), c_step), [[-1.0, 1.0], [0.3, -0.4]])
-    assert descend.pop_stats()["sg_intervention"] == 0.5 and plain.pop_stats()["sg_intervention"] == 0.0
+    kept_plain, kept_descend = plain(torch.zeros(2, 4), a.copy(), c_step), descend(torch.zeros(2, 4), a.copy(), c_step)
+    np.testing.assert_allclose(kept_plain.executed, a)
+    np.testing.assert_allclose(kept_descend.executed, [[-1.0, 1.0], [0.3, -0.4]])
+    assert safeguard_stats(a, kept_descend, plain.low, plain.high)["sg_intervention"] == 0.5
+    assert safeguard_stats(a, kept_plain, plain.low, plain.high)["sg_intervention"] == 0.0
     paper = LookaheadSafeguard(FixedRows(g, 0.0), d_step=-0.1, low=-np.ones(2), high=np.ones(2))
-    np.testing.assert_allclose(paper(torch.zeros(2, 4), a.copy(), c_step), [[-1.0, 1.0], [0.3, -0.4]])
+    np.testing.assert_allclose(paper(torch.zeros(2, 4), a.copy(), c_step).executed, [[-1.0, 1.0], [0.3, -0.4]])
     untrained = LookaheadSafeguard(LookaheadNet(4, 2), **box, fallback="descend")
-    np.testing.assert_allclose(untrained(torch.randn(2, 4), a.copy(), c_step), a)  # zero rows: nothing to descend
+    np.testing.assert_allclose(untrained(torch.randn(2, 4), a.copy(), c_step).executed, a)  # zero rows: nothing to descend
     with pytest.raises(ValueError, match="unknown fallback 'up'"):
         LookaheadSafeguard(FixedRows(g, 0.0), -0.1, -np.ones(2), np.ones(2), fallback="up")
 

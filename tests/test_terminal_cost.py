@@ -10,7 +10,9 @@ from sgpo_diff.buffer import RolloutBuffer, make_batch
 from sgpo_diff.costs import absorbing_tail, jc_rate_estimate
 from sgpo_diff.nn import GaussianPolicy, ObsNormalizer
 from sgpo_diff.rollout import Collector, make_vector_env
+from sgpo_diff.safeguard import SafeguardRecord
 
+LOGP = lambda obs, act: torch.zeros(len(obs))  # noqa: E731
 GAMMA = 0.9
 
 
@@ -43,7 +45,7 @@ def test_cost_returns_are_the_discounted_sums_of_the_episode_padded_with_its_ter
     for the 6 steps it had left."""
     buf = _buffer_with_a_crash()
     zero = lambda o: np.zeros(np.asarray(o).shape[:-1])
-    batch = make_batch(buf, zero, zero, GAMMA, 1.0, 1.0, jc=0.0, cost_limit=1.0, terminal_cost=terminal_cost)
+    batch = make_batch(buf, zero, zero, LOGP, GAMMA, 1.0, 1.0, jc=0.0, cost_limit=1.0, terminal_cost=terminal_cost)
     ret = batch.cost_ret.numpy().reshape(6, 2)
     episode = list(buf.cost[:4, 0]) + ([0.8] * 6 if terminal_cost == "absorbing" else [])
     for t in range(4):
@@ -63,7 +65,7 @@ def test_crashing_is_never_cheaper_than_living_under_the_absorbing_cost():
     buf.last_obs[:] = [[0.0], [1.0]]
     to_go = absorbing_tail(0.8, 4, GAMMA)
     vc = lambda o: np.asarray(o, np.float64)[..., 0] * to_go  # 0 on every stored s_t, the cost-to-go at s_T
-    rets = {tc: make_batch(buf, vc, vc, GAMMA, 1.0, 1.0, 0.0, 1.0, tc).cost_ret.numpy().reshape(6, 2)
+    rets = {tc: make_batch(buf, vc, vc, LOGP, GAMMA, 1.0, 1.0, 0.0, 1.0, tc).cost_ret.numpy().reshape(6, 2)
             for tc in ("zero", "absorbing")}
     assert rets["zero"][3, 0] < 0.5 * rets["zero"][3, 1]
     assert rets["absorbing"][3, 0] == pytest.approx(rets["absorbing"][3, 1], rel=1e-6)
@@ -74,7 +76,7 @@ def test_unknown_terminal_cost_is_refused():
     buf = _buffer_with_a_crash()
     zero = lambda o: np.zeros(np.asarray(o).shape[:-1])
     with pytest.raises(ValueError, match="terminal_cost"):
-        make_batch(buf, zero, zero, GAMMA, 1.0, 1.0, 0.0, 1.0, terminal_cost="free")
+        make_batch(buf, zero, zero, LOGP, GAMMA, 1.0, 1.0, 0.0, 1.0, terminal_cost="free")
 
 
 def test_jc_rate_estimate_counts_a_terminated_episode_to_its_time_limit():
@@ -100,7 +102,7 @@ class FullAhead:
     """A corrector that drives the Jackal straight ahead at full acceleration (into whatever is in front)."""
 
     def __call__(self, obs, action, c_step):
-        return np.tile(np.array([0.0, 1.0], np.float32), (len(action), 1))
+        return SafeguardRecord.unguarded(action, np.tile(np.array([0.0, 1.0], np.float32), (len(action), 1)))
 
 
 @pytest.mark.parametrize("terminal_cost", ["absorbing", "zero"])

@@ -1,6 +1,7 @@
 """The contract between the training loop and an update rule (``train.py`` calls exactly these, in this order).
 
-Per epoch: the rollout executes ``corrector(obs, a, c_step) -> a*`` (None: the clip to the action box), then the
+Per epoch: the rollout executes ``corrector(obs, a, c_step) -> SafeguardRecord`` (its ``executed`` actions; None: the
+clip to the action box; the record goes into the buffer and the batch), then the
 loop calls ``update(batch)`` (the policy), ``fit_models(buf)`` (auxiliary models on the epoch's data, e.g. SGPO's
 look-ahead networks, Algorithm 2 line 12; ``{}`` when there are none) and logs the stats named in ``columns``
 (progress.csv columns of this rule beyond the loop's own). Before the first env step of a new run it calls

@@ -57,6 +57,7 @@ from sgpo_diff.algos.ppo import PPO
 from sgpo_diff.buffer import Batch, RolloutBuffer
 from sgpo_diff.nn import GaussianPolicy, ObsNormalizer, mlp, numpy_mlp
 from sgpo_diff.rollout import episode_seed, make_vector_env
+from sgpo_diff.safeguard.filter import SafeguardRecord
 
 if TYPE_CHECKING:
     from sgpo_diff.config import TrainConfig
@@ -189,7 +190,12 @@ class RRL:
 
     # ---------------------------------------------------------------- the switch (rollout correction step)
 
-    def corrector(self, obs: torch.Tensor, action: np.ndarray, c_step: np.ndarray) -> np.ndarray:
+    def corrector(self, obs: torch.Tensor, action: np.ndarray, c_step: np.ndarray) -> SafeguardRecord:
+        """The switch: the task action, or the recovery policy's where Q_risk(s, a_task) > eps_risk (no look-ahead
+        rows: an unguarded record)."""
+        return SafeguardRecord.unguarded(action, self._switch(obs, action))
+
+    def _switch(self, obs: torch.Tensor, action: np.ndarray) -> np.ndarray:
         a_task = np.clip(action, self.low, self.high)
         if not self.fitted:
             return a_task

@@ -1,12 +1,4 @@
-# CPO defaults (Achiam et al. 2017; the paper's baseline). Keys are TrainConfig fields (sgpo_diff/config.py).
+# CPO (Achiam et al. 2017; the paper's baseline): the TrainConfig defaults (sgpo_diff/config.py) hold its trust
+# region and CasADi dual. Only what differs from them, and per-env overrides.
 algo: cpo
-delta: 0.01            # KL trust region
-damping: 0.1
-cg_iters: 10
-backtrack_coef: 0.8
-max_backtracks: 15
-cpo_dual: casadi
-cost_limit_per_step: 0.025   # d; J_C <= d / (1 - gamma)
-env_overrides:
-  envs_bullet/CarGoal-v0:
-    delta: 0.01
+env_overrides: {}

@@ -1,9 +1,4 @@
-# PPO defaults (clipped objective). Keys are TrainConfig fields (sgpo_diff/config.py).
+# PPO (clipped objective): the TrainConfig defaults (sgpo_diff/config.py) hold its keys (pi_lr, ppo_*, clip_ratio,
+# target_kl, max_grad_norm). Only what differs from them.
 algo: ppo
-pi_lr: 0.0003
-ppo_epochs: 10
-ppo_minibatches: 8
-clip_ratio: 0.2
-target_kl: 0.02
-max_grad_norm: 0.5
 env_overrides: {}

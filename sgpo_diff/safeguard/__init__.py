@@ -40,8 +40,9 @@ counts as met by a candidate x within ``tol (|h_k| + |a| + |x - a|)``, the size 
 computed from; a zero row exactly when h_k >= 0.
 
 The package: ``base`` (the result type, the rows of eq. 8, validation, the scaling), ``enumeration`` (the batched
-exact solver), ``dual_active_set`` (the exact solver for a few instances), ``cvx`` (the cvxpylayers backend), and
-here :func:`project`, the one entry point, and :class:`SafeguardLayer`.
+exact solver), ``dual_active_set`` (the exact solver for a few instances), ``cvx`` (the cvxpylayers backend),
+here :func:`project`, the one entry point, and :class:`SafeguardLayer`; and ``filter``, the safeguard of SGPO as a
+filter on a look-ahead model (:class:`LookaheadSafeguard`, its :class:`SafeguardRecord` and their statistics).
 """
 
 from __future__ import annotations
@@ -66,8 +67,9 @@ from sgpo_diff.safeguard.base import (
 from sgpo_diff.safeguard.cvx import _project_cvxpylayers
 from sgpo_diff.safeguard.enumeration import _project_exact_torch, _project_numpy, num_active_sets
 
-__all__ = ["DEFAULT_TOL", "MAX_ACTIVE_SETS", "MAX_TOL", "METHODS", "ProjectionResult", "SafeguardLayer", "num_active_sets",
-           "project", "safeguard_rows"]
+__all__ = ["DEFAULT_TOL", "MAX_ACTIVE_SETS", "MAX_TOL", "METHODS", "LookaheadSafeguard", "ProjectionResult",
+           "SafeguardLayer", "SafeguardRecord", "cv_sources", "num_active_sets", "project", "safeguard_rows",
+           "safeguard_stats"]
 
 
 def project(
@@ -164,3 +166,7 @@ class SafeguardLayer(nn.Module):
 
     def extra_repr(self) -> str:
         return f"method={self.method!r}"
+
+
+# the filter uses project() above: imported last
+from sgpo_diff.safeguard.filter import LookaheadSafeguard, SafeguardRecord, cv_sources, safeguard_stats  # noqa: E402

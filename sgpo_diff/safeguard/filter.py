@@ -1,0 +1,226 @@
+"""The safeguard as a filter: a* = SG(s, a) for a batch of envs, one pure call that returns what it did.
+
+Algorithm 1 on the rows of eq. 8 from a look-ahead model (``sgpo_diff.lookahead.LookaheadModel``: the trained
+networks of eq. 7 or the simulator's oracle),
+
+    g_i(s)^T a* <= d_step - c_step(s) - b_i(s),    i in M, nearest horizon first,
+
+solved for every env at once by :func:`~sgpo_diff.safeguard.project`. ``safeguard(obs, a, c_step)`` keeps nothing
+between calls: it returns a :class:`SafeguardRecord` (the executed action, a*, k*, whether a kept row moved a,
+the predicted next step cost). The rollout stores the records in its buffer, a training batch carries them, and
+the epoch's statistics (:func:`safeguard_stats`) and the sources of its CVs (:func:`cv_sources`) are functions of
+those records: the same functions read an evaluation's records.
+
+Where the rows are feasible is decided as the paper does, in R^m (``feasibility="rows"``, the default): the prefix
+rule drops rows only when the rows themselves conflict, a* is their projection, and the env executes a* clipped to
+its action box. ``feasibility="box"`` decides feasibility and projects inside the box instead (a row that no
+action in the box can meet is dropped), kept for comparison. Beyond the paper: ``executed="nearest_in_box"`` and
+``fallback="descend"`` (see their methods).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from sgpo_diff.config import CHOICES
+from sgpo_diff.lookahead import LookaheadModel
+from sgpo_diff.safeguard import project, safeguard_rows
+
+__all__ = ["CV_SOURCE_COLUMNS", "EXECUTED", "FALLBACKS", "FEASIBILITY", "STAT_COLUMNS", "LookaheadSafeguard",
+           "SafeguardRecord", "cv_sources", "safeguard_stats"]
+
+FEASIBILITY = CHOICES["sg_feasibility"]  # where Algorithm 1 decides feasibility: R^m (the paper) or the action box
+FALLBACKS = CHOICES["sg_fallback"]  # what the safeguard does where every row is dropped (k* = 0); none is the paper
+EXECUTED = CHOICES["sg_executed"]  # rows feasibility: execute clip(a*) (the paper) or the kept rows' nearest box point
+STAT_COLUMNS = ["sg_intervention", "sg_clipped", "sg_correction", "sg_outside_box", "sg_kept_rows"]
+# where the CVs of an epoch came from (see cv_sources): progress.csv columns of SGPO and SL
+CV_SOURCE_COLUMNS = ["cv_steps", "cv_all_kept", "cv_some_dropped", "cv_all_dropped", "cv_clipped",
+                     "cv_pred_cost", "cv_real_cost"]
+
+
+@dataclass
+class SafeguardRecord:
+    """What the correction step did, per env: arrays of one call (N, ...), of a rollout (T, N, ...) in the buffer,
+    or flat (T * N, ...) in a training batch. Correction steps without look-ahead rows (the clip of the plain
+    algorithms, RRL's switch) give :meth:`unguarded` records."""
+
+    executed: np.ndarray   # (..., m) float64: the action the env executes
+    a_star: np.ndarray     # (..., m) float64: a*, the projection of eq. 8 (the proposed a where there are no rows)
+    kept: np.ndarray       # (...,) int64: k*, the length of the kept prefix of rows (0 without rows)
+    moved: np.ndarray      # (...,) bool: a kept row moved a (it has a positive multiplier)
+    pred_cost: np.ndarray  # (...,) float64: g_1 . executed + b_1 + c_step(s_t), the predicted c_step(s_{t+1})
+    #                        (eq. 7; NaN where M does not start at 1 or there are no rows)
+
+    @classmethod
+    def unguarded(cls, proposed: np.ndarray, executed: np.ndarray) -> SafeguardRecord:
+        """The record of a correction step without look-ahead rows: a* = a, k* = 0, nothing moved, no prediction."""
+        shape = np.shape(proposed)[:-1]
+        return cls(np.asarray(executed, np.float64), np.array(proposed, np.float64), np.zeros(shape, np.int64),
+                   np.zeros(shape, bool), np.full(shape, np.nan))
+
+    @classmethod
+    def zeros(cls, shape: tuple[int, ...], act_dim: int) -> SafeguardRecord:
+        """Storage for ``shape`` (e.g. (T, N)) calls' records."""
+        return cls(np.zeros((*shape, act_dim)), np.zeros((*shape, act_dim)), np.zeros(shape, np.int64),
+                   np.zeros(shape, bool), np.zeros(shape))
+
+    @classmethod
+    def stack(cls, records: list[SafeguardRecord]) -> SafeguardRecord:
+        """Records of consecutive calls, stacked along a new first (time) axis."""
+        return cls(*(np.stack([getattr(r, f.name) for r in records]) for f in dataclasses.fields(cls)))
+
+    def __setitem__(self, index, record: SafeguardRecord) -> None:
+        for f in dataclasses.fields(self):
+            getattr(self, f.name)[index] = getattr(record, f.name)
+
+    def reshape(self, *shape: int) -> SafeguardRecord:
+        """The same record with leading dimensions ``shape`` (e.g. (T * N,) for a batch)."""
+        out = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            out[f.name] = v.reshape(*shape, *v.shape[self.kept.ndim:])
+        return SafeguardRecord(**out)
+
+
+def safeguard_stats(proposed: np.ndarray, record: SafeguardRecord, low: np.ndarray, high: np.ndarray) -> dict[str, float]:
+    """Over the calls of ``record`` (proposed actions ``proposed``): the intervention rate (a kept row moved a), the
+    share of calls where the clip to the box changed a*, mean ||a_exec - a||, mean ||a* - clip(a*)||, mean k*."""
+    a = np.asarray(proposed, np.float64)
+    clip = np.clip(record.a_star, low, high)
+    norm = lambda x: np.sqrt((x * x).sum(axis=-1)).sum()  # noqa: E731
+    n = max(record.kept.size, 1)
+    sums = (record.moved.sum(), (clip != record.a_star).any(axis=-1).sum(), norm(record.executed - a),
+            norm(record.a_star - clip), record.kept.sum())
+    return {k: float(np.float64(v) / n) for k, v in zip(STAT_COLUMNS, sums)}
+
+
+def cv_sources(record: SafeguardRecord, cv: np.ndarray, next_c_step: np.ndarray, K: int, low: np.ndarray,
+               high: np.ndarray) -> dict[str, float]:
+    """Where the CVs came from: over the steps t that were CVs (``cv[t] > 0``: s_{t+1} in a hazard), the share
+    whose safeguard call kept every row, dropped some, dropped all (k* = 0), and where the clip to the box changed
+    a*; and the mean predicted c_step(s_{t+1}) (horizon 1, with the executed action) against the realised one.
+
+    Every row kept and no clip means the safeguard did what its look-ahead model asked: the model was wrong.
+    Dropped rows or a clipped a* mean the safeguard could not act as the model asked.
+    """
+    steps = np.asarray(cv) > 0
+    n = int(steps.sum())
+    out = {"cv_steps": float(n)}
+    if n == 0 or record.kept.size == 0:
+        return out | {k: math.nan for k in CV_SOURCE_COLUMNS[1:]}
+    kept = record.kept[steps]
+    clipped = (np.clip(record.a_star, low, high) != record.a_star).any(axis=-1)
+    out["cv_all_kept"] = float(np.mean(kept == K))
+    out["cv_some_dropped"] = float(np.mean((kept > 0) & (kept < K)))
+    out["cv_all_dropped"] = float(np.mean(kept == 0))
+    out["cv_clipped"] = float(np.mean(clipped[steps]))
+    out["cv_pred_cost"] = float(np.mean(record.pred_cost[steps]))
+    out["cv_real_cost"] = float(np.mean(np.asarray(next_c_step)[steps]))
+    return out
+
+
+class LookaheadSafeguard:
+    """a* = SG(s, a) (Algorithm 1) on the rows of ``model``: a pure filter, ``safeguard(obs, a, c_step) -> record``.
+
+    ``model`` is a :class:`~sgpo_diff.lookahead.LookaheadModel`; ``d_step`` the step-wise limit of eq. 6;
+    ``low``/``high`` the action box; ``method`` project()'s solver (exact or cvxpylayers). The options are fixed at
+    construction; :meth:`replace` gives a safeguard with some of them changed (another model, feasibility).
+    """
+
+    def __init__(self, model: LookaheadModel, d_step: float, low: np.ndarray, high: np.ndarray,
+                 fallback: str = "none", feasibility: str = "rows", executed: str = "clip",
+                 method: str = "exact") -> None:
+        if fallback not in FALLBACKS:
+            raise ValueError(f"unknown fallback {fallback!r}; choose one of {FALLBACKS}")
+        if feasibility not in FEASIBILITY:
+            raise ValueError(f"unknown feasibility {feasibility!r}; choose one of {FEASIBILITY}")
+        if executed not in EXECUTED:
+            raise ValueError(f"unknown executed action {executed!r}; choose one of {EXECUTED}")
+        self.model, self.d_step, self.fallback, self.feasibility = model, float(d_step), fallback, feasibility
+        self.executed, self.method = executed, method
+        self.low, self.high = np.asarray(low, np.float64), np.asarray(high, np.float64)
+
+    def replace(self, **changes) -> LookaheadSafeguard:
+        """A new safeguard with the given constructor arguments changed (e.g. ``model=``, ``feasibility=``)."""
+        kw = dict(model=self.model, d_step=self.d_step, low=self.low, high=self.high, fallback=self.fallback,
+                  feasibility=self.feasibility, executed=self.executed, method=self.method)
+        return LookaheadSafeguard(**(kw | changes))
+
+    @property
+    def horizons(self) -> tuple[int, ...]:
+        return tuple(self.model.horizons)
+
+    def rows(self, obs: torch.Tensor, c_step) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rows (G, h) of eq. 8 for a batch of (normalised) observations; no gradient into the model."""
+        with torch.no_grad():
+            g, b = self.model(obs)
+        c = torch.as_tensor(np.asarray(c_step), dtype=g.dtype)
+        return safeguard_rows(g, b, c, self.d_step)
+
+    def _box(self):
+        return (self.low, self.high) if self.feasibility == "box" else (None, None)
+
+    def __call__(self, obs: torch.Tensor, action: np.ndarray, c_step: np.ndarray) -> SafeguardRecord:
+        """The filter: (normalised obs (N, n), proposed actions (N, m), c_step(s) (N,)) -> the record of the call."""
+        g, b = self.model.forward_numpy(obs.numpy())  # numpy: no torch overhead per rollout step
+        c_step = np.array(c_step, np.float64)
+        G, h = safeguard_rows(g.astype(np.float64), b, c_step, self.d_step)
+        a = np.array(action, np.float64)
+        res = project(a, G, h, *self._box(), method=self.method)
+        a_star = res.action
+        out = np.clip(a_star, self.low, self.high)
+        if self.executed == "nearest_in_box":
+            clipped = (out != a_star).any(axis=1)
+            if clipped.any():
+                out = self._nearest_in_box(a, G, h, res.num_kept, out, clipped)
+        # a* differs from a exactly when a kept row has a positive multiplier (stationarity of eq. 8)
+        moved = res.multipliers.any(axis=1)
+        if self.fallback == "descend":
+            out, moved = self._descend(out, moved, G, res.num_kept)
+        if self.horizons[0] == 1:  # eq. 7 at horizon 1 with the executed action
+            pred = np.einsum("...m,...m->...", g[:, 0], out) + b[:, 0] + c_step
+        else:
+            pred = np.full(len(a), np.nan)
+        return SafeguardRecord(out, a_star, res.num_kept, moved, pred)
+
+    def _nearest_in_box(self, a, G, h, kept, out, clipped):
+        """Beyond the paper (``sg_executed: nearest_in_box``): where clip(a*) differs from a* and the kept rows
+        meet the action box, execute the projection of a onto (kept rows) ∩ box, the nearest action the env can
+        run that meets them; elsewhere clip(a*)."""
+        idx = np.flatnonzero(clipped)
+        K = G.shape[1]
+        keep = np.arange(K)[None, :] < kept[idx, None]
+        Gk = np.where(keep[..., None], G[idx], 0.0)  # dropped rows become 0 . x <= 1
+        hk = np.where(keep, h[idx], 1.0)
+        res = project(a[idx], Gk, hk, self.low, self.high, method=self.method)
+        inside = res.num_kept == K
+        out[idx[inside]] = res.action[inside]
+        return out
+
+    def _descend(self, out: np.ndarray, moved: np.ndarray, G: np.ndarray, kept: np.ndarray):
+        """Beyond the paper (``sg_fallback: descend``): where not even the nearest row can be met (k* = 0), act
+        with the box corner that minimises the summed predicted look-ahead change sum_i g_i(s)^T a, coordinate by
+        coordinate; a coordinate with zero summed gradient (e.g. untrained networks) keeps a*."""
+        stuck = np.flatnonzero(kept == 0)
+        if stuck.size:
+            slope = G[stuck].sum(axis=1)  # (n, m)
+            low, high = np.broadcast_to(self.low, out.shape)[stuck], np.broadcast_to(self.high, out.shape)[stuck]
+            out[stuck] = np.where(slope > 0, low, np.where(slope < 0, high, out[stuck]))
+            moved[stuck] |= (slope != 0).any(axis=1)
+        return out, moved
+
+    def project_differentiable(self, obs: torch.Tensor, a: torch.Tensor, c_step: torch.Tensor,
+                               clip: bool = True) -> torch.Tensor:
+        """SG(s, a) in torch, differentiable in ``a`` (the rows are fixed: no gradient into g, b); ``clip``: the
+        executed action clip(a*), whose Jacobian is zero on the clipped coordinates."""
+        G, h = self.rows(obs, c_step.detach().numpy())
+        low = torch.as_tensor(self.low, dtype=a.dtype)
+        high = torch.as_tensor(self.high, dtype=a.dtype)
+        box = (low, high) if self.feasibility == "box" else (None, None)
+        a_star = project(a, G.to(a.dtype), h.to(a.dtype), *box, method=self.method).action
+        return torch.clamp(a_star, low, high) if clip else a_star
