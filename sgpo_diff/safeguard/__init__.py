@@ -143,7 +143,7 @@ def _project_torch(a, G, h, low, high, method, tol, solver_args) -> ProjectionRe
     if method == "cvxpylayers":
         if B == 0 or G.shape[1] == 0:  # nothing for the conic solver: the exact path's answer (the clip)
             return _project_exact_torch(a, G, h, low, high, tol)
-        return _project_cvxpylayers(a, G, h, low, high, solver_args)
+        return _project_cvxpylayers(a, G, h, low, high, solver_args, tol)
     return _project_exact_torch(a, G, h, low, high, tol)
 
 

@@ -29,6 +29,16 @@ _SMALL_BATCH = 8  # numpy batches with at most this many hard instances use the 
 _DUAL_PENALTY = 1e30  # added to a candidate's distance when its multipliers are negative (a tie-break)
 
 
+MAX_EXPONENT = 1023  # 2**1023 is the largest finite power of two: the instance scale is at most that
+
+
+# Unit normals closer than this sine (about 1e-6 rad, the pivot 1e-12 of the normal equations) are solved by the
+# orthogonalising path (dual_active_set._orthogonalise); closer than DEPENDENT_SINE they count as linearly dependent
+# (a few hundred roundings of a unit vector).
+NEAR_DEPENDENT_SINE = 1e-6
+DEPENDENT_SINE = 1e-13
+
+
 @dataclass
 class ProjectionResult:
     """Output of :func:`project`. Arrays are torch tensors for torch input, numpy arrays for numpy input."""
@@ -105,14 +115,37 @@ def _unit_rows(G: np.ndarray, h: np.ndarray):
     """Rows scaled to unit norm (zero rows stay zero): ``(G_k / |G_k|, h_k / |G_k|, |G_k|)``, overflow-safe.
 
     The projection and the prefix rule are invariant to scaling a row by a positive factor, so the solvers
-    only ever see unit rows.
+    only ever see unit rows. At the ends of the float64 range: a row whose norm overflows is scaled through its
+    largest entry; a row whose |h_k| / |G_k| overflows (a tiny G_k against a finite h_k) is met by every action the
+    solvers can represent when h_k > 0 and by none when h_k < 0, so it becomes the zero row with h = sign(h_k).
     """
     big = np.abs(G).max(axis=-1, initial=0.0)
     safe_big = np.where(big > 0, big, 1.0)
     Gs = G / safe_big[..., None]
-    norms = np.sqrt(np.einsum("...m,...m->...", Gs, Gs)) * safe_big
+    sq = Gs[..., 0] * Gs[..., 0]  # the sum of squares in index order, as the plain-Python copy adds them
+    for j in range(1, G.shape[-1]):
+        sq = sq + Gs[..., j] * Gs[..., j]
+    r = np.sqrt(sq)
+    norms = r * safe_big
     safe = np.where(norms > 0, norms, 1.0)
-    return G / safe[..., None], h / safe, norms
+    Gn, hn = G / safe[..., None], h / safe
+    if not (np.isfinite(norms).all() and np.isfinite(hn).all()):  # the ends of the float64 range (rare)
+        huge = ~np.isfinite(norms)  # |G_k| > max float: through the largest entry, r in [1, sqrt(m)]
+        r_safe = np.where(huge, r, 1.0)
+        Gn = np.where(huge[..., None], Gs / r_safe[..., None], Gn)
+        hn = np.where(huge, (h / safe_big) / r_safe, hn)
+        beyond = ~np.isfinite(hn)
+        Gn = np.where(beyond[..., None], 0.0, Gn)
+        hn = np.where(beyond, np.sign(h), hn)
+    return Gn, hn, norms
+
+
+def _slack(b: np.ndarray, size: np.ndarray, nonzero: np.ndarray, tol: float) -> np.ndarray:
+    """The feasibility test of every method (its one definition; ``dual_active_set._Slack`` is the plain-Python
+    copy, tested bit-equal): on the scaled unit-row problem, constraint k counts as violated by a candidate x when
+    its residual ``A_k x - b_k`` exceeds ``tol (|b_k| + |a| + |x - a|)`` (``size = |a| + |x - a|``), the size of the
+    terms the residual is computed from; a zero row (``nonzero`` False) exactly when its residual -b_k > 0."""
+    return tol * (np.abs(b) + size) * nonzero
 
 
 def _row_norms_torch(A: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -125,15 +158,17 @@ def _row_norms_torch(A: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 def _instance_scale(a, hn, norms, low, high) -> np.ndarray:
     """A power of two per instance near max(|a|, |h_k| of the non-zero rows, |box|); 1 where all are zero.
 
-    Dividing by it is exact, keeps every number of the scaled problem below 1 in magnitude (no overflow in
-    the squared terms at any scale) and makes the solver's arithmetic the same at every scale.
+    Dividing by it is exact, keeps every number of the scaled problem below 1 in magnitude (below 2 when the
+    instance's largest number is beyond 2**1023; no overflow in the squared terms at any scale) and makes the
+    solver's arithmetic the same at every scale. ``dual_active_set._scaled_instance`` is the plain-Python copy.
     """
     v = np.abs(a).max(axis=1, initial=0.0)
     v = np.maximum(v, np.where(norms > 0, np.abs(hn), 0.0).max(axis=1, initial=0.0))
     for bound in (low, high):
         if bound is not None:
             v = np.maximum(v, np.abs(bound).max(axis=1, initial=0.0))
-    return np.where(v > 0, np.ldexp(1.0, np.frexp(v)[1]), 1.0)
+    # 2**e > v >= 2**(e - 1); e is capped at 1023, the largest finite power of two (v < 2**1024)
+    return np.where(v > 0, np.ldexp(1.0, np.minimum(np.frexp(v)[1], MAX_EXPONENT)), 1.0)
 
 
 _DTYPES = (np.float32, np.float64)

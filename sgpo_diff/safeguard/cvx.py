@@ -2,12 +2,15 @@
 
 The prefix k* is decided first by LP feasibility checks (scipy's HiGHS), dropped rows become 0 . x <= 1, the
 returned actions are checked for feasibility, and the multipliers come from non-negative least squares on the
-stationarity condition.
+stationarity condition. An instance that the conic solver or the LP cannot solve (diffcp's SolverError, a HiGHS
+failure, an infeasible or non-finite answer) does not fail its batch: the batch is solved again instance by
+instance, and those that still fail take the exact method's answer, with a warning that names them.
 """
 
 from __future__ import annotations
 
 import functools
+import warnings
 
 import numpy as np
 import torch
@@ -53,7 +56,7 @@ def _prefix_feasible(G: np.ndarray, h: np.ndarray, low, high) -> bool:
 
 
 def _kept_prefix_lp(G, h, low, high) -> np.ndarray:
-    """k* for each instance by binary search over prefixes (feasibility is monotone in k).
+    """k* for each instance by binary search over prefixes (feasibility is monotone in k), and where the LP failed.
 
     A zero row is decided exactly, as in the exact method: it holds iff h >= 0 (an LP solver would accept a
     slightly negative h within its feasibility tolerance), so the first zero row with h < 0 caps the prefix.
@@ -62,21 +65,25 @@ def _kept_prefix_lp(G, h, low, high) -> np.ndarray:
     out = np.empty(B, dtype=np.int64)
     zero_bad = ~(np.abs(G).max(axis=-1, initial=0.0) > 0) & (h < 0)
     cap = np.where(zero_bad.any(axis=1), zero_bad.argmax(axis=1), K)
+    failed = np.zeros(B, dtype=bool)
     for i in range(B):
         lo_i = None if low is None else low[i]
         hi_i = None if high is None else high[i]
-        if _prefix_feasible(G[i, : cap[i]], h[i, : cap[i]], lo_i, hi_i):
-            out[i] = cap[i]
-            continue
-        good, bad = 0, int(cap[i])  # prefix `good` is feasible, prefix `bad` is not
-        while bad - good > 1:
-            mid = (good + bad) // 2
-            if _prefix_feasible(G[i, :mid], h[i, :mid], lo_i, hi_i):
-                good = mid
-            else:
-                bad = mid
-        out[i] = good
-    return out
+        try:
+            if _prefix_feasible(G[i, : cap[i]], h[i, : cap[i]], lo_i, hi_i):
+                out[i] = cap[i]
+                continue
+            good, bad = 0, int(cap[i])  # prefix `good` is feasible, prefix `bad` is not
+            while bad - good > 1:
+                mid = (good + bad) // 2
+                if _prefix_feasible(G[i, :mid], h[i, :mid], lo_i, hi_i):
+                    good = mid
+                else:
+                    bad = mid
+            out[i] = good
+        except RuntimeError:  # HiGHS could not decide: the instance takes the exact method's answer
+            out[i], failed[i] = 0, True
+    return out, failed
 
 
 def _multipliers_nnls(a, x, A, b, tol=1e-6):
@@ -93,7 +100,7 @@ def _multipliers_nnls(a, x, A, b, tol=1e-6):
     return lam
 
 
-def _project_cvxpylayers(a, G, h, low, high, solver_args) -> ProjectionResult:
+def _project_cvxpylayers(a, G, h, low, high, solver_args, tol) -> ProjectionResult:
     """The kept problem solved by a CvxpyLayer on the scaled unit-row instance (so that the conic solver's
     absolute tolerances mean the same at every scale), mapped back like :func:`_solve`."""
     B, K, m = G.shape
@@ -108,7 +115,7 @@ def _project_cvxpylayers(a, G, h, low, high, solver_args) -> ProjectionResult:
     sc = lambda t: None if t is None else t / s  # noqa: E731
     a_s, h_s, lo_s, hi_s = sc(a64), hn / s, sc(low64), sc(high64)
     Gnp, hnp, lon, hin = host(Gn), host(h_s), host(lo_s), host(hi_s)
-    kstar = _kept_prefix_lp(Gnp, hnp, lon, hin)
+    kstar, failed = _kept_prefix_lp(Gnp, hnp, lon, hin)
 
     keep = torch.from_numpy(np.arange(K)[None, :] < kstar[:, None]).to(a.device)
     G_kept = torch.where(keep[..., None], Gn, torch.zeros_like(Gn))  # dropped row: 0 . x <= 1
@@ -116,22 +123,53 @@ def _project_cvxpylayers(a, G, h, low, high, solver_args) -> ProjectionResult:
     params = [a_s, G_kept, h_kept] + [t for t in (lo_s, hi_s) if t is not None]
     args = {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iters": 100_000}
     args.update(solver_args or {})
-    (y,) = _layer(m, K, has_low, has_high)(*params, solver_args=args)
+    layer = _layer(m, K, has_low, has_high)
+    from diffcp import SolverError
+
+    try:
+        (y,) = layer(*params, solver_args=args)
+    except SolverError:  # one instance fails the whole batch: solve them one by one
+        rows = []
+        for i in range(B):
+            try:
+                rows.append(layer(*(p[i : i + 1] for p in params), solver_args=args)[0])
+            except SolverError:
+                failed[i] = True
+                rows.append(a_s[i : i + 1])  # a placeholder, replaced by the exact method's answer below
+        y = torch.cat(rows)
     if has_low or has_high:
         y = torch.clamp(y, lo_s, hi_s)  # the conic solver meets the box only to its tolerance
 
     yn = y.detach().cpu().numpy()
     A, b = _constraints(host(G_kept), host(h_kept), lon, hin)
     viol = np.einsum("bnm,bm->bn", A, yn) - b
-    bad = ~np.isfinite(yn).all(axis=1) | (viol > 1e-6 * (1 + np.abs(b))).any(axis=1)
-    if bad.any():
-        i = int(np.flatnonzero(bad)[0])
-        raise RuntimeError(
-            f"cvxpylayers returned an infeasible or non-finite action at batch index {i} "
-            f"(max violation {viol[i].max():.3g} on the scaled problem); try tighter solver_args or method='exact'"
-        )
+    failed |= ~np.isfinite(yn).all(axis=1) | (viol > 1e-6 * (1 + np.abs(b))).any(axis=1)
+    yn = np.where(failed[:, None], 0.0, yn)
     lam_full = _multipliers_nnls(host(a_s), yn, A, b)
     row_scale = np.concatenate([host(safe), np.ones((B, A.shape[1] - K))], axis=1)
     lam_rows, lam_box = _split_multipliers(lam_full * s_np[:, None] / row_scale, K, m, has_low, has_high)
     as_t = lambda v: torch.as_tensor(v, dtype=a.dtype, device=a.device)  # noqa: E731
-    return ProjectionResult((y * s).to(a.dtype), as_t(lam_rows), as_t(lam_box), torch.from_numpy(kstar).to(a.device))
+    out = ProjectionResult((y * s).to(a.dtype), as_t(lam_rows), as_t(lam_box), torch.from_numpy(kstar).to(a.device))
+    if failed.any():
+        out = _exact_where(failed, out, a, G, h, low, high, tol)
+    return out
+
+
+def _exact_where(failed: np.ndarray, res: ProjectionResult, a, G, h, low, high, tol) -> ProjectionResult:
+    """``res`` with the exact method's answer for the instances ``failed`` (a warning names them)."""
+    from sgpo_diff.safeguard.enumeration import _project_exact_torch
+
+    idx = np.flatnonzero(failed)
+    warnings.warn(f"cvxpylayers could not solve batch instance(s) {idx[:10].tolist()}"
+                  f"{' ...' if idx.size > 10 else ''} ({idx.size} of {len(failed)}); they take the exact method's "
+                  f"answer (method='exact')", RuntimeWarning, stacklevel=4)
+    t = torch.from_numpy(idx).to(a.device)
+    pick = lambda v: None if v is None else v[t]  # noqa: E731
+    exact = _project_exact_torch(a[t], G[t], h[t], pick(low), pick(high), tol)
+    mask = torch.from_numpy(failed).to(a.device)
+    merged = []
+    for got, alt in zip((res.action, res.multipliers, res.box_multipliers, res.num_kept),
+                        (exact.action, exact.multipliers, exact.box_multipliers, exact.num_kept)):
+        full = torch.zeros_like(got).index_copy(0, t, alt.to(got.dtype))
+        merged.append(torch.where(mask.view(-1, *([1] * (got.dim() - 1))), full, got))
+    return ProjectionResult(*merged)

@@ -11,6 +11,8 @@ import operator
 
 import numpy as np
 
+from sgpo_diff.safeguard.base import DEPENDENT_SINE, MAX_EXPONENT, NEAR_DEPENDENT_SINE
+
 
 def _dot(u, v) -> float:
     return sum(map(operator.mul, u, v))
@@ -37,14 +39,42 @@ def _solve_small(M: list, c: list) -> list:
     return x
 
 
+def _orthogonalise(N: list, v: list) -> tuple[list, list]:
+    """``v = sum_i r_i N_i + z`` with z orthogonal to the rows of N (independent unit normals), by modified
+    Gram-Schmidt applied twice: ``(r, z)`` accurate to the rounding of the rows where the normal equations
+    (N N^T) r = N v lose twice as many digits (normals nearly dependent, the angle below NEAR_DEPENDENT_SINE)."""
+    s = len(N)
+    Q, R = [], [[0.0] * s for _ in range(s)]  # N_i = sum_j R[i][j] Q_j, R lower triangular
+    for i, row in enumerate(N):
+        w = list(row)
+        for _ in range(2):
+            for j, q in enumerate(Q):
+                c = _dot(q, w)
+                R[i][j] += c
+                w = [wk - c * qk for wk, qk in zip(w, q)]
+        R[i][i] = math.sqrt(_dot(w, w))
+        Q.append([wk / R[i][i] for wk in w])
+    z, c = list(v), [0.0] * s
+    for _ in range(2):
+        for j, q in enumerate(Q):
+            cj = _dot(q, z)
+            c[j] += cj
+            z = [zk - cj * qk for zk, qk in zip(z, q)]
+    r = [0.0] * s  # sum_i r_i N_i = sum_j c_j Q_j  <=>  R^T r = c
+    for i in reversed(range(s)):
+        r[i] = (c[i] - sum(R[k][i] * r[k] for k in range(i + 1, s))) / R[i][i]
+    return r, z
+
+
 class _Slack:
-    """The feasibility test of :func:`_select` for the plain-Python path: row i is violated at x when
+    """The plain-Python copy of ``base._slack`` (tested bit-equal): row i is violated at x when
     ``A_i x - b_i > tol (|b_i| + |a| + |x - a|)``; a zero row when ``b_i < 0``, exactly."""
 
     def __init__(self, a: list, A: list, b: list, tol: float) -> None:
         self.a, self.b, self.tol = a, b, tol
         self.norm_a = math.sqrt(_dot(a, a))
         self.zero = [not any(row) for row in A]
+        self.orthogonalise = False  # set once nearly dependent normals are active (the instance's state)
 
     def base(self, x: list) -> float:
         """|a| + |x - a|, the part of the tolerance that depends on x."""
@@ -95,7 +125,12 @@ def _dual_active_set(a: list, A: list, b: list, K: int, tol: float, max_iter: in
 
 
 def _dual_active_set_solve(x, active, u, A, b, considered, slack, max_iter) -> bool:
-    """Goldfarb-Idnani iterations over ``considered`` (in place). False when they are infeasible."""
+    """Goldfarb-Idnani iterations over ``considered`` (in place). False when they are infeasible.
+
+    The step direction comes from the normal equations of the active normals; where they are nearly dependent
+    (the new normal within NEAR_DEPENDENT_SINE of their span, and from then on in this instance:
+    ``slack.orthogonalise``) it is recomputed by :func:`_orthogonalise`, and only a sine below DEPENDENT_SINE
+    counts as dependent."""
     m = len(x)
     for _ in range(max_iter):
         p, worst, base = -1, 0.0, slack.base(x)
@@ -109,13 +144,24 @@ def _dual_active_set_solve(x, active, u, A, b, considered, slack, max_iter) -> b
         while True:
             if active:
                 N = [A[i] for i in active]
-                r = _solve_small([[_dot(Ni, Nj) for Nj in N] for Ni in N], [_dot(Ni, n_p) for Ni in N])
-                # m independent active normals span R^m: n_p lies in their span (exactly 0, whatever rounding says)
-                z = [0.0] * m if len(active) >= m else [n_p[c] - sum(ri * Ni[c] for ri, Ni in zip(r, N)) for c in range(m)]
+                if not slack.orthogonalise:
+                    try:
+                        r = _solve_small([[_dot(Ni, Nj) for Nj in N] for Ni in N], [_dot(Ni, n_p) for Ni in N])
+                    except ZeroDivisionError:  # normal equations singular to float64
+                        slack.orthogonalise = True
+                if not slack.orthogonalise:
+                    # m independent active normals span R^m: n_p lies in their span (exactly 0, whatever rounding says)
+                    z = [0.0] * m if len(active) >= m else [n_p[c] - sum(ri * Ni[c] for ri, Ni in zip(r, N)) for c in range(m)]
+                if slack.orthogonalise or (len(active) < m and _dot(z, z) <= NEAR_DEPENDENT_SINE**2):
+                    r, z = _orthogonalise(N, n_p)
+                    if len(active) >= m:
+                        z = [0.0] * m
             else:
                 r, z = [], list(n_p)
             zz = _dot(z, z)
-            t2 = (_dot(n_p, x) - b[p]) / zz if zz > 1e-12 else float("inf")  # full step: row p active
+            if NEAR_DEPENDENT_SINE**2 >= zz > DEPENDENT_SINE**2:
+                slack.orthogonalise = True  # p joins nearly dependent normals: orthogonalise from here on
+            t2 = (_dot(n_p, x) - b[p]) / zz if zz > DEPENDENT_SINE**2 else float("inf")  # full step: row p active
             t1, drop = float("inf"), -1  # partial step: an active multiplier reaches zero
             for q, rq in enumerate(r):
                 if rq > 1e-12 and u[q] / rq < t1:
@@ -137,10 +183,36 @@ def _dual_active_set_solve(x, active, u, A, b, considered, slack, max_iter) -> b
     raise RuntimeError("the dual active-set method did not converge; use the batched exact path")
 
 
+def _scaled_instance(a_i: list, G_i: list, h_i: list, hi_i: list, lo_i: list):
+    """The plain-Python copy of ``base._unit_rows`` and ``base._instance_scale`` for one instance (tested bit-equal):
+    ``(unit rows, their right-hand sides, the row norms or 1, the power of two s)``."""
+    rows, rhs, norms = [], [], []
+    for g, hk in zip(G_i, h_i):
+        big = max(map(abs, g))
+        big = big if big > 0 else 1.0
+        gs = [u / big for u in g]
+        r = math.sqrt(sum(v * v for v in gs))
+        nk = r * big
+        safe = nk if nk > 0 else 1.0
+        row, rk = [u / safe for u in g], hk / safe
+        if nk == math.inf:  # the norm overflows: through the largest entry
+            row, rk = [u / r for u in gs], (hk / big) / r
+        if not math.isfinite(rk):  # |h| / |G| overflows: the zero row with h = sign(h)
+            row, rk = [0.0] * len(g), math.copysign(1.0, hk)
+        rows.append(row)
+        rhs.append(rk)
+        norms.append(safe)
+    v = max(map(abs, a_i), default=0.0)
+    v = max(v, max((abs(r) for r, row in zip(rhs, G_i) if any(row)), default=0.0))
+    v = max(v, max(map(abs, hi_i), default=0.0), max(map(abs, lo_i), default=0.0))
+    sc = math.ldexp(1.0, min(math.frexp(v)[1], MAX_EXPONENT)) if v > 0 else 1.0
+    return rows, rhs, norms, sc
+
+
 def _solve_few(a, G, h, low, high, tol):
     """Instances one by one with the dual active-set method, all in plain Python (a rollout step's few
-    corrections): each is scaled as :func:`_unit_rows` and :func:`_instance_scale` do, with the same floating-point
-    operations, solved, and mapped back. Returns ``(actions, kept, support, nu)`` in the original units: the support
+    corrections): each is scaled by :func:`_scaled_instance` (the operations of ``base._unit_rows`` and
+    ``base._instance_scale``), solved, and mapped back. Returns ``(actions, kept, support, nu)`` in the original units: the support
     padded like :class:`_ActiveSets` and the multipliers ``nu`` (B, n) of 1/2 ||x - a||^2.
     """
     B, K, m = G.shape
@@ -151,19 +223,7 @@ def _solve_few(a, G, h, low, high, tol):
     low_l = low.tolist() if low is not None else [[]] * B
     actions, kept, support, nu = [], [], [], []
     for a_i, G_i, h_i, hi_i, lo_i in zip(a.tolist(), G.tolist(), h.tolist(), high_l, low_l):
-        rows, rhs, norms = [], [], []
-        for g, hk in zip(G_i, h_i):  # unit rows (zero rows stay zero), overflow-safe
-            big = max(map(abs, g))
-            big = big if big > 0 else 1.0
-            nk = math.sqrt(sum(v * v for v in (u / big for u in g))) * big
-            safe = nk if nk > 0 else 1.0
-            rows.append([u / safe for u in g])
-            rhs.append(hk / safe)
-            norms.append(safe)
-        v = max(map(abs, a_i), default=0.0)
-        v = max(v, max((abs(r) for r, row in zip(rhs, G_i) if any(row)), default=0.0))
-        v = max(v, max(map(abs, hi_i), default=0.0), max(map(abs, lo_i), default=0.0))
-        sc = math.ldexp(1.0, math.frexp(v)[1]) if v > 0 else 1.0  # the power of two of _instance_scale
+        rows, rhs, norms, sc = _scaled_instance(a_i, G_i, h_i, hi_i, lo_i)
         x, active, u, k = _dual_active_set([c / sc for c in a_i], rows + box_rows,
                                            [r / sc for r in rhs] + [c / sc for c in hi_i] + [-(c / sc) for c in lo_i],
                                            K, tol)

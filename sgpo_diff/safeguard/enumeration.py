@@ -20,10 +20,13 @@ from sgpo_diff.safeguard.base import (
     _CHUNK_ELEMENTS,
     _DUAL_PENALTY,
     _SMALL_BATCH,
+    DEPENDENT_SINE,
     MAX_ACTIVE_SETS,
+    NEAR_DEPENDENT_SINE,
     ProjectionResult,
     _instance_scale,
     _row_norms_torch,
+    _slack,
     _unit_rows,
 )
 from sgpo_diff.safeguard.dual_active_set import _solve_few
@@ -148,8 +151,7 @@ def _select(a: np.ndarray, A: np.ndarray, b: np.ndarray, K: int, sets: _ActiveSe
         resid -= nu[k][:, None, :] * P[sup[:, k], :n]
     dist2 = sum(nu[k] * rS[k] for k in range(m))  # (C, B)
     size = np.sqrt((a * a).sum(axis=1))[None] + np.sqrt(np.abs(dist2))  # |a| + |x_S - a|
-    slack = tol * (np.abs(b).T[None] + size[:, None, :]) * nonzero[None]
-    violated = resid > slack
+    violated = resid > _slack(b.T[None], size[:, None, :], nonzero[None], tol)
 
     row_bad = violated[:, :K]
     first_bad = np.where(row_bad.any(axis=1), row_bad.argmax(axis=1), K)  # (C, B), K: no row violated
@@ -215,7 +217,7 @@ def _fast_path(x, a, G, h, low, high, tol):
     K = G.shape[1]
     nonzero = np.abs(G).max(axis=-1, initial=0.0) > 0
     size = np.sqrt((a * a).sum(axis=1)) + np.sqrt(((x - a) ** 2).sum(axis=1))
-    slack = tol * (np.abs(h) + size[:, None]) * nonzero  # the test of _select
+    slack = _slack(h, size[:, None], nonzero, tol)
     violated = np.einsum("bkm,bm->bk", G, x) - h > slack
     if low is None or high is None:
         alone_infeasible = ~nonzero & (h < 0)
@@ -225,6 +227,25 @@ def _fast_path(x, a, G, h, low, high, tol):
     k_inf = np.where(alone_infeasible.any(axis=1), alone_infeasible.argmax(axis=1), K)
     ok = ~(violated & (np.arange(K) < k_inf[:, None])).any(axis=1)
     return ok, k_inf
+
+
+def _near_dependent(A: np.ndarray) -> np.ndarray:
+    """Instances (B,) with two unit normals of A (B, n, m) (rows or box faces) whose sine lies in
+    [DEPENDENT_SINE, NEAR_DEPENDENT_SINE): closer than the enumeration's normal equations resolve, yet not parallel
+    (their vertex exists, far away). Pairs only: in m >= 3 three normals can be nearly dependent without a close
+    pair, which this test does not see."""
+    B, n, _ = A.shape
+    P = np.abs(A @ np.swapaxes(A, 1, 2))
+    P[:, range(n), range(n)] = 0.0
+    out = np.zeros(B, dtype=bool)
+    close = np.argwhere(P >= 1.0 - NEAR_DEPENDENT_SINE**2)  # 1 - |cos| ~ sine^2 / 2
+    close = close[close[:, 1] < close[:, 2]]
+    if len(close):
+        ui, uj = A[close[:, 0], close[:, 1]], A[close[:, 0], close[:, 2]]
+        w = ui - np.einsum("km,km->k", ui, uj)[:, None] * uj  # accurate where 1 - cos^2 is not
+        sine = np.sqrt(np.einsum("km,km->k", w, w))
+        out[close[(sine >= DEPENDENT_SINE) & (sine < NEAR_DEPENDENT_SINE), 0]] = True
+    return out
 
 
 def _solve(a, G, h, low, high, tol, sets: _ActiveSets, need_support: bool = False):
@@ -258,11 +279,17 @@ def _solve(a, G, h, low, high, tol, sets: _ActiveSets, need_support: bool = Fals
         easy, k_easy = _fast_path(action[todo] / s[:, None], a_s, Gn, h_s, lo_s, hi_s, tol)
         kstar[todo] = k_easy
         hard = np.flatnonzero(~easy)
-        few = todo[hard] if hard.size <= _SMALL_BATCH else few[:0]
+        enumerate_ = np.zeros(hard.size, dtype=bool)  # the rest: few corrections, or nearly dependent normals
         if hard.size > _SMALL_BATCH:  # many corrections: the enumeration, vectorised
-            idx = todo[hard]
             pick = lambda v: None if v is None else v[hard]  # noqa: E731
             A, b = _constraints(Gn[hard], h_s[hard], pick(lo_s), pick(hi_s))
+            enumerate_ = ~_near_dependent(A)  # their vertices are lost by the enumeration's normal equations
+            if enumerate_.sum() <= _SMALL_BATCH:
+                enumerate_[:] = False
+        few = todo[hard[~enumerate_]]  # the dual active-set method
+        if enumerate_.any():
+            hard, A, b = hard[enumerate_], A[enumerate_], b[enumerate_]
+            idx = todo[hard]
             best, k, x, nu_s = _select_batch(a_s[hard], A, b, K, sets, tol)
             nu_h = np.zeros((hard.size, n + m))
             np.put_along_axis(nu_h, sets.support[best], nu_s, axis=1)  # padding lands in columns n..
@@ -295,12 +322,16 @@ def _project_numpy(a, G, h, low, high, tol) -> ProjectionResult:
 
 def _project_exact_torch(a, G, h, low, high, tol) -> ProjectionResult:
     """Select the active set in float64 numpy, then re-solve it in torch (float64) so that autograd gives the
-    exact Jacobian: the projection onto the active face, ``x = a - A_S^T (A_S A_S^T)^{-1} (A_S a - b_S)``."""
+    exact Jacobian: the projection onto the active face, ``x = a - A_S^T (A_S A_S^T)^{-1} (A_S a - b_S)``.
+
+    Where the active normals are nearly dependent (a vertex far away, ``A_S A_S^T`` singular to float64 or the
+    re-solve off the selection's a* by more than 1e-9 relative), a* is the selection's value; where singular,
+    without a gradient."""
     B, K, m = G.shape
     has_low, has_high = low is not None, high is not None
     host = lambda t: None if t is None else t.detach().cpu().numpy().astype(np.float64, copy=False)  # noqa: E731
     sets = _active_sets(m, K, has_low, has_high)
-    _, kstar, support, _, _ = _solve(host(a), host(G), host(h), host(low), host(high), tol, sets, need_support=True)
+    x_np, kstar, support, _, _ = _solve(host(a), host(G), host(h), host(low), host(high), tol, sets, need_support=True)
 
     f64 = lambda t: None if t is None else t.to(torch.float64)  # noqa: E731
     a64 = f64(a)
@@ -318,6 +349,14 @@ def _project_exact_torch(a, G, h, low, high, tol) -> ProjectionResult:
     bS = torch.gather(bn, 1, idx) * mask
     # x = a - A_S^T nu  with  (A_S A_S^T) nu = A_S a - b_S;  padded slots solve nu = 0
     M = AS @ AS.transpose(1, 2) + torch.diag_embed(1.0 - mask)
+    # nearly dependent active normals (a far vertex): their normal equations are singular to float64; such an
+    # instance takes a* from the selection, as a constant (no gradient), below
+    singular = torch.linalg.cholesky_ex(M.detach())[1] != 0
+    if bool(singular.any()):
+        eye = torch.eye(m, dtype=M.dtype, device=M.device).expand(B, m, m)
+        M = torch.where(singular[:, None, None], eye, M)
+        AS = torch.where(singular[:, None, None], torch.zeros_like(AS), AS)
+        bS = torch.where(singular[:, None], torch.zeros_like(bS), bS)
     nu = torch.linalg.solve(M, (AS @ a64[..., None])[..., 0] - bS) * mask
     action = a64 - (AS.transpose(1, 2) @ nu[..., None])[..., 0]
     if has_low or has_high:  # a bound in the support is met exactly; the rest stays in the box
@@ -328,6 +367,14 @@ def _project_exact_torch(a, G, h, low, high, tol) -> ProjectionResult:
         if lo is not None:
             action = torch.where((sup[:, :, None] == K + m * has_high + face).any(dim=1), lo, action)
         action = torch.clamp(action, lo, hi)
+    # nearly dependent active normals: the normal equations above lose digits that the selection kept; take its
+    # value (the gradient stays that of the face projection)
+    x64 = torch.from_numpy(x_np).to(a.device)
+    off = ~((action.detach() - x64).abs() <= 1e-9 * (1.0 + x64.abs())).all(dim=1, keepdim=True)
+    if bool(off.any()):
+        action = torch.where(off, action + (x64 - action).detach(), action)
+    if bool(singular.any()):
+        action = torch.where(singular[:, None], x64, action)
     lam_full = torch.zeros(B, n + 1, dtype=torch.float64, device=a.device)
     lam_full = lam_full.scatter_add(1, idx, 2 * nu / torch.gather(scale, 1, idx))[:, :n]
     lam_rows, lam_box = _split_multipliers(lam_full, K, m, has_low, has_high)
