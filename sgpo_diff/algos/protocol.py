@@ -1,10 +1,10 @@
 """The contract between the training loop and an update rule (``train.py`` calls exactly these, in this order).
 
-Per epoch: the rollout executes ``corrector(obs, a, c_step) -> SafeguardRecord`` (its ``executed`` actions; None: the
-clip to the action box; the record goes into the buffer and the batch), then the
-loop calls ``update(batch)`` (the policy), ``fit_models(buf)`` (auxiliary models on the epoch's data, e.g. SGPO's
-look-ahead networks, Algorithm 2 line 12; ``{}`` when there are none) and logs the stats named in ``columns``
-(progress.csv columns of this rule beyond the loop's own). Before the first env step of a new run it calls
+Per epoch: the rollout executes the ``executed`` actions of ``corrector(obs, a, c_step) -> SafeguardRecord`` (None:
+the clip to the action box; the record goes into the buffer and the batch), then the loop calls ``update(batch)``
+(the policy), ``fit_models(buf)`` (auxiliary models on the epoch's data, e.g. SGPO's look-ahead networks,
+Algorithm 2 line 12; ``{}`` when there are none) and logs the stats named in ``columns`` (progress.csv columns of
+this rule beyond the loop's own). Before the first env step of a new run it calls
 ``pretrain(normalizer)`` (RRL's offline phase; None when there is none). ``state_dict``/``load_state_dict`` make
 resume exact.
 """

@@ -63,8 +63,9 @@ def _shape_error(name: str, got: tuple, expected: str) -> ValueError:
 
 def _check_finite(name: str, x: np.ndarray, dims: str, sizes: tuple) -> None:
     """Raise naming ``name``, the first offending batch index and the expected shape ``dims = sizes``."""
-    if math.isfinite(x.sum()):  # NaN or Inf anywhere makes the sum non-finite (overflow: check properly)
-        return
+    with np.errstate(over="ignore", invalid="ignore"):
+        if math.isfinite(x.sum()):  # NaN or Inf anywhere makes the sum non-finite (overflow: check properly)
+            return
     finite = np.isfinite(x)
     if not finite.all():
         bad = int(np.flatnonzero(~finite.reshape(x.shape[0], -1).all(axis=1))[0]) if x.ndim > 1 else 0
@@ -83,7 +84,9 @@ def _validate(a: np.ndarray, G: np.ndarray, h: np.ndarray, low, high) -> tuple:
     K = G.shape[1]
     if h.shape != (B, K):
         raise _shape_error("h", h.shape, f"(B, K) = ({B}, {K}) to match G of shape {G.shape}")
-    if not math.isfinite(a.sum() + G.sum() + h.sum()):  # one test for the common all-finite case
+    with np.errstate(over="ignore", invalid="ignore"):  # huge finite inputs may overflow the sum: checked properly
+        total = a.sum() + G.sum() + h.sum()
+    if not math.isfinite(total):  # one test for the common all-finite case
         _check_finite("a", a, "(B, m)", (B, m))
         _check_finite("G", G, "(B, K, m)", (B, K, m))
         _check_finite("h", h, "(B, K)", (B, K))
@@ -126,14 +129,17 @@ def _unit_rows(G: np.ndarray, h: np.ndarray):
     for j in range(1, G.shape[-1]):
         sq = sq + Gs[..., j] * Gs[..., j]
     r = np.sqrt(sq)
-    norms = r * safe_big
+    with np.errstate(over="ignore"):  # a norm beyond float64 is handled below
+        norms = r * safe_big
     safe = np.where(norms > 0, norms, 1.0)
-    Gn, hn = G / safe[..., None], h / safe
+    with np.errstate(over="ignore", invalid="ignore"):  # the ends of the float64 range, handled below
+        Gn, hn = G / safe[..., None], h / safe
     if not (np.isfinite(norms).all() and np.isfinite(hn).all()):  # the ends of the float64 range (rare)
         huge = ~np.isfinite(norms)  # |G_k| > max float: through the largest entry, r in [1, sqrt(m)]
         r_safe = np.where(huge, r, 1.0)
         Gn = np.where(huge[..., None], Gs / r_safe[..., None], Gn)
-        hn = np.where(huge, (h / safe_big) / r_safe, hn)
+        with np.errstate(over="ignore"):
+            hn = np.where(huge, (h / safe_big) / r_safe, hn)
         beyond = ~np.isfinite(hn)
         Gn = np.where(beyond[..., None], 0.0, Gn)
         hn = np.where(beyond, np.sign(h), hn)
