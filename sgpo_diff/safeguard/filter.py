@@ -58,10 +58,15 @@ class SafeguardRecord:
 
     @classmethod
     def unguarded(cls, proposed: np.ndarray, executed: np.ndarray) -> SafeguardRecord:
-        """The record of a correction step without look-ahead rows: a* = a, k* = 0, nothing moved, no prediction."""
+        """The record of a correction step without look-ahead rows: a* = a, k* = 0, nothing moved, no prediction
+        (those three read-only, shared by every record of the same shape: one per rollout step)."""
         shape = np.shape(proposed)[:-1]
-        return cls(np.asarray(executed, np.float64), np.array(proposed, np.float64), np.zeros(shape, np.int64),
-                   np.zeros(shape, bool), np.full(shape, np.nan))
+        if shape not in _UNGUARDED:
+            constants = (np.zeros(shape, np.int64), np.zeros(shape, bool), np.full(shape, np.nan))
+            for v in constants:
+                v.flags.writeable = False
+            _UNGUARDED[shape] = constants
+        return cls(np.asarray(executed, np.float64), np.array(proposed, np.float64), *_UNGUARDED[shape])
 
     @classmethod
     def zeros(cls, shape: tuple[int, ...], act_dim: int) -> SafeguardRecord:
@@ -75,8 +80,8 @@ class SafeguardRecord:
         return cls(*(np.stack([getattr(r, f.name) for r in records]) for f in dataclasses.fields(cls)))
 
     def __setitem__(self, index, record: SafeguardRecord) -> None:
-        for f in dataclasses.fields(self):
-            getattr(self, f.name)[index] = getattr(record, f.name)
+        for name in _RECORD_FIELDS:
+            getattr(self, name)[index] = getattr(record, name)
 
     def reshape(self, *shape: int) -> SafeguardRecord:
         """The same record with leading dimensions ``shape`` (e.g. (T * N,) for a batch)."""
@@ -85,6 +90,10 @@ class SafeguardRecord:
             v = getattr(self, f.name)
             out[f.name] = v.reshape(*shape, *v.shape[self.kept.ndim:])
         return SafeguardRecord(**out)
+
+
+_RECORD_FIELDS = tuple(f.name for f in dataclasses.fields(SafeguardRecord))
+_UNGUARDED: dict[tuple[int, ...], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}  # k*, moved, predicted cost
 
 
 def safeguard_stats(proposed: np.ndarray, record: SafeguardRecord, low: np.ndarray, high: np.ndarray) -> dict[str, float]:
