@@ -166,10 +166,6 @@ def _exact_where(failed: np.ndarray, res: ProjectionResult, a, G, h, low, high, 
     t = torch.from_numpy(idx).to(a.device)
     pick = lambda v: None if v is None else v[t]  # noqa: E731
     exact = _project_exact_torch(a[t], G[t], h[t], pick(low), pick(high), tol)
-    mask = torch.from_numpy(failed).to(a.device)
-    merged = []
-    for got, alt in zip((res.action, res.multipliers, res.box_multipliers, res.num_kept),
-                        (exact.action, exact.multipliers, exact.box_multipliers, exact.num_kept)):
-        full = torch.zeros_like(got).index_copy(0, t, alt.to(got.dtype))
-        merged.append(torch.where(mask.view(-1, *([1] * (got.dim() - 1))), full, got))
-    return ProjectionResult(*merged)
+    return ProjectionResult(*(got.index_copy(0, t, alt.to(got.dtype)) for got, alt in zip(
+        (res.action, res.multipliers, res.box_multipliers, res.num_kept),
+        (exact.action, exact.multipliers, exact.box_multipliers, exact.num_kept))))

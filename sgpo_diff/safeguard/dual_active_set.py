@@ -149,9 +149,8 @@ def _dual_active_set_solve(x, active, u, A, b, considered, slack, max_iter) -> b
                         r = _solve_small([[_dot(Ni, Nj) for Nj in N] for Ni in N], [_dot(Ni, n_p) for Ni in N])
                     except ZeroDivisionError:  # normal equations singular to float64
                         slack.orthogonalise = True
-                if not slack.orthogonalise:
-                    # m independent active normals span R^m: n_p lies in their span (exactly 0, whatever rounding says)
-                    z = [0.0] * m if len(active) >= m else [n_p[c] - sum(ri * Ni[c] for ri, Ni in zip(r, N)) for c in range(m)]
+                    else:  # m independent active normals span R^m: n_p lies in their span (exactly 0)
+                        z = [0.0] * m if len(active) >= m else [n_p[c] - sum(ri * Ni[c] for ri, Ni in zip(r, N)) for c in range(m)]
                 if slack.orthogonalise or (len(active) < m and _dot(z, z) <= NEAR_DEPENDENT_SINE**2):
                     r, z = _orthogonalise(N, n_p)
                     if len(active) >= m:
