@@ -143,6 +143,12 @@ def bench_safeguard(quick: bool = False) -> str:
     npres = project(*(v.numpy() for v in args))
     d_np = float(np.abs(npres.action - ex.action.numpy()).max())
 
+    us = {(method, batch, what, note.split(" ")[0]): v for method, batch, what, v, note in rows}
+    targets = [
+        ("exact torch f32, B = 65536, forward+backward", us[("exact torch f32", "65536", "forward+backward", "")], 5.0),
+        ("exact torch f32, B = 64, forward+backward", us[("exact torch f32", "64", "forward+backward", "")], 30.0),
+        ("exact numpy, batch of 1, random (hard) instances", us[("exact numpy", "1", "forward", "random")], 60.0),
+    ]
     lines = [
         "| method | batch | pass | µs per action | note |",
         "|---|---:|---|---:|---|",
@@ -155,6 +161,9 @@ def bench_safeguard(quick: bool = False) -> str:
         f"max disagreement on 256 instances: exact vs cvxpylayers actions {d_act:.2e}, multipliers {d_lam:.2e}, "
         f"kept prefixes differing {d_kept}; numpy vs torch actions {d_np:.2e}",
         f"torch threads: {torch.get_num_threads()}; {machine_reference()}",
+        "",
+        "Targets (µs per action):",
+        *(f"- {what}: {v:,.2f} (target <= {t:g}: {'met' if v <= t else 'not met'})" for what, v, t in targets),
     ]
     return "\n".join(lines)
 

@@ -1,7 +1,8 @@
 """``bench train``: end-to-end env steps/s (rollout + GAE + update + critics + logging + checkpoint) of CPO on
-PointGoal with 1, 4 and 8 Sync envs, and of SGPO with 8 envs (its wall time per env step against CPO's). Each row
-trains a fresh run in a temporary directory; the first epoch (warm up: CasADi solver build, allocator) is left out
-of the figures. Targets on the 2-core machine: CPO >= 2500 steps/s, SGPO <= 1.3x CPO's time per step.
+PointGoal with 1, 4 and 8 Sync envs, and of SGPO with 8 envs (its wall time per env step against CPO's, and its steps/s
+against the bare env's). Each row trains a fresh run in a temporary directory; the first epoch (warm up: CasADi
+solver build, allocator) is left out of the figures. Targets on the 2-core machine: CPO >= 2500 steps/s, SGPO <=
+1.2x CPO's time per step, SGPO end to end >= 0.4 of the bare env's steps/s.
 """
 
 from __future__ import annotations
@@ -12,8 +13,11 @@ import tempfile
 import time
 from pathlib import Path
 
+from envs_bullet.benchmark import single_process
 from sgpo_diff import config as cfgmod
 from sgpo_diff.train import train
+
+BARE_ENV = "envs_bullet/PointGoal-v0"
 
 
 def measure(num_envs: int, epochs: int, steps_per_epoch: int, algo: str = "cpo",
@@ -53,14 +57,24 @@ def run(quick: bool = False) -> str:
     epochs, spe = (3, 4000) if quick else (5, 8000)
     lines = ["| algo | env | num_envs | measured steps | end to end (steps/s) | rollout only (steps/s) | "
              "update per epoch (s) | target |", "|---|---|---:|---:|---:|---:|---:|---:|"]
+    bare: list[float] = []
     for algo, n in (("cpo", 1), ("cpo", 4), ("cpo", 8), ("sgpo", 8)):
+        if algo == "sgpo":
+            bare.append(single_process(BARE_ENV, 1.0 if quick else 2.0))
         m = measure(n, epochs, spe, algo)
+        if algo == "sgpo":
+            bare.append(single_process(BARE_ENV, 1.0 if quick else 2.0))
+            sgpo_rate = m["end_to_end"]
         lines.append(f"| {algo} | PointGoal-v0 | {n} | {m['steps']} | {m['end_to_end']:,.0f} | {m['rollout']:,.0f} | "
                      f"{m['update_s_per_epoch']:.2f} | {'2,500' if algo == 'cpo' else '-'} |")
     lines.append(f"\n{epochs} epochs of {spe} steps per row, Sync vector env, torch_threads=1; first epoch excluded.")
+    bare_rate = statistics.mean(bare)
+    lines.append(f"SGPO end to end / bare PointGoal-v0 (1 process, random actions, timed just before and after the SGPO "
+                 f"row, mean): {sgpo_rate:,.0f} / {bare_rate:,.0f} steps/s = {sgpo_rate / bare_rate:.2f} "
+                 f"(target >= 0.4, goal 0.5)")
     ratio, cpo, sgpo = sgpo_cpo_ratio(epochs, spe)
     lines.append(f"SGPO / CPO wall time per env step (8 envs, median epoch of two alternating runs each): {ratio:.2f}x "
-                 f"({sgpo:.2f} s vs {cpo:.2f} s per epoch of {spe}; target <= 1.3x)")
+                 f"({sgpo:.2f} s vs {cpo:.2f} s per epoch of {spe}; target <= 1.2x)")
     # the conic reference in the loop: safeguard_method=cvxpylayers (2 epochs of 2000 steps: it is slow)
     exact = measure(8, 2, 2000, "sgpo")
     conic = measure(8, 2, 2000, "sgpo", sets={"safeguard_method": "cvxpylayers"})

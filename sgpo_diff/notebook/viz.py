@@ -110,8 +110,8 @@ def projection_jacobians(a: np.ndarray, G: np.ndarray, h: np.ndarray, low: np.nd
                          methods: Sequence[str] = ("exact", "cvxpylayers", "fd")) -> dict[str, dict[str, np.ndarray]]:
     """Jacobians of ``a* = SG(a; G, h)`` (one instance: ``a`` ``(m,)``, ``G`` ``(K, m)``, ``h`` ``(K,)``).
 
-    Returns ``{method: {"a": (m, m), "G": (m, K, m), "h": (m, K)}}`` for ``"exact"`` (torch autograd through
-    the re-solved active face), ``"cvxpylayers"`` (its implicit differentiation) and ``"fd"`` (central
+    Returns ``{method: {"a": (m, m), "G": (m, K, m), "h": (m, K)}}`` for ``"exact"`` (torch autograd with the
+    exact method's backward, the projection onto the active face), ``"cvxpylayers"`` (its implicit differentiation) and ``"fd"`` (central
     differences ``(a*(x + eps) - a*(x - eps)) / 2 eps`` of the exact numpy projection). On the active face
     ``A x = b`` (m_A rows), ``da*/da = I - A^T (A A^T)^-1 A`` (the projector onto the face); on a vertex it is 0.
     """

@@ -22,9 +22,10 @@ Two methods solve the same problem:
   feasible candidate of smallest distance (ties broken towards non-negative multipliers). The same candidates
   decide feasibility: P_k is non-empty iff some candidate using rows < k satisfies rows < k and the box, so
   k* = max over candidates of the index of their first violated row. The selection runs in vectorised numpy
-  without autograd; the chosen active set is then re-solved in torch so that gradients with respect to
-  ``a``, ``G``, ``h``, ``low`` and ``high`` are exact (the Jacobian of the projection on its active face).
-  With numpy inputs the whole path stays in numpy: the batch-1 rollout path with no torch overhead.
+  without autograd; for torch inputs its a* and multipliers are the values (the same bits as the numpy path's),
+  and the gradients with respect to ``a``, ``G``, ``h``, ``low`` and ``high`` are exact: those of the projection
+  onto the active face, written out in a custom backward on the inputs' device (no autograd graph). With numpy
+  inputs the whole path stays in numpy, and a batch of one instance (a rollout with one env) in plain Python.
   A few instances (a rollout step) take the dual active-set method of Goldfarb and Idnani instead.
 * ``method="cvxpylayers"`` solves the kept problem with a DPP ``CvxpyLayer`` (built once per shape, cached).
   The prefix k* is decided *before* the layer solves, by LP feasibility checks (scipy's HiGHS), because an
@@ -65,7 +66,13 @@ from sgpo_diff.safeguard.base import (
     safeguard_rows,
 )
 from sgpo_diff.safeguard.cvx import _project_cvxpylayers
-from sgpo_diff.safeguard.enumeration import _project_exact_torch, _project_numpy, num_active_sets
+from sgpo_diff.safeguard.enumeration import (
+    _is_single,
+    _project_exact_torch,
+    _project_numpy,
+    _project_single,
+    num_active_sets,
+)
 
 __all__ = ["DEFAULT_TOL", "MAX_ACTIVE_SETS", "MAX_TOL", "METHODS", "LookaheadSafeguard", "ProjectionResult",
            "SafeguardLayer", "SafeguardRecord", "cv_sources", "num_active_sets", "project", "safeguard_rows",
@@ -99,7 +106,7 @@ def project(
         solver_args: extra solver arguments for ``method="cvxpylayers"``.
 
     Torch tensors in give torch tensors out (differentiable in a, G, h, low, high). Numpy arrays in run
-    the exact method entirely in numpy (the fast batch-1 rollout path) and give numpy arrays out. Inputs are
+    the exact method entirely in numpy (one instance in plain Python) and give numpy arrays out. Inputs are
     float32 or float64 (integers are read as float64); B = 0 and K = 0 are allowed.
     """
     if method not in METHODS:
@@ -120,6 +127,10 @@ def project(
         return ProjectionResult(*(v.numpy() for v in (res.action, res.multipliers, res.box_multipliers, res.num_kept)))
     conv = lambda v: None if v is None else np.asarray(v, dtype=a.dtype)  # noqa: E731
     G, h, low, high = map(conv, (G, h, low, high))
+    if _is_single(a, G, h, low, high):  # one instance (a rollout with one env): plain Python throughout
+        res = _project_single(a, G, h, low, high, tol)
+        if res is not None:
+            return res
     low, high = _validate(a, G, h, low, high)
     return _project_numpy(a, G, h, low, high, tol)
 

@@ -61,11 +61,19 @@ def _shape_error(name: str, got: tuple, expected: str) -> ValueError:
     return ValueError(f"{name} has shape {tuple(got)}; expected {expected}")
 
 
+def _sum(x: np.ndarray) -> float:
+    """The sum of x's entries, inf or NaN where one is not finite (and where finite numbers overflow the sum: the
+    callers then check properly), without numpy's warnings; small arrays (a rollout step) in plain Python."""
+    if x.size <= 256:
+        return sum(x.ravel().tolist())
+    with np.errstate(over="ignore", invalid="ignore"):
+        return float(x.sum())
+
+
 def _check_finite(name: str, x: np.ndarray, dims: str, sizes: tuple) -> None:
     """Raise naming ``name``, the first offending batch index and the expected shape ``dims = sizes``."""
-    with np.errstate(over="ignore", invalid="ignore"):
-        if math.isfinite(x.sum()):  # NaN or Inf anywhere makes the sum non-finite (overflow: check properly)
-            return
+    if math.isfinite(_sum(x)):  # NaN or Inf anywhere makes the sum non-finite (overflow: check properly)
+        return
     finite = np.isfinite(x)
     if not finite.all():
         bad = int(np.flatnonzero(~finite.reshape(x.shape[0], -1).all(axis=1))[0]) if x.ndim > 1 else 0
@@ -84,9 +92,7 @@ def _validate(a: np.ndarray, G: np.ndarray, h: np.ndarray, low, high) -> tuple:
     K = G.shape[1]
     if h.shape != (B, K):
         raise _shape_error("h", h.shape, f"(B, K) = ({B}, {K}) to match G of shape {G.shape}")
-    with np.errstate(over="ignore", invalid="ignore"):  # huge finite inputs may overflow the sum: checked properly
-        total = a.sum() + G.sum() + h.sum()
-    if not math.isfinite(total):  # one test for the common all-finite case
+    if not math.isfinite(_sum(a) + _sum(G) + _sum(h)):  # one test for the common all-finite case
         _check_finite("a", a, "(B, m)", (B, m))
         _check_finite("G", G, "(B, K, m)", (B, K, m))
         _check_finite("h", h, "(B, K)", (B, K))
@@ -151,7 +157,8 @@ def _slack(b: np.ndarray, size: np.ndarray, nonzero: np.ndarray, tol: float) -> 
     copy, tested bit-equal): on the scaled unit-row problem, constraint k counts as violated by a candidate x when
     its residual ``A_k x - b_k`` exceeds ``tol (|b_k| + |a| + |x - a|)`` (``size = |a| + |x - a|``), the size of the
     terms the residual is computed from; a zero row (``nonzero`` False) exactly when its residual -b_k > 0."""
-    return tol * (np.abs(b) + size) * nonzero
+    slack = tol * (np.abs(b) + size)
+    return slack if nonzero.all() else slack * nonzero  # (multiplying by True changes nothing)
 
 
 def _row_norms_torch(A: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -132,11 +132,16 @@ def _dual_active_set_solve(x, active, u, A, b, considered, slack, max_iter) -> b
     ``slack.orthogonalise``) it is recomputed by :func:`_orthogonalise`, and only a sine below DEPENDENT_SINE
     counts as dependent."""
     m = len(x)
+    zero, tol, mul = slack.zero, slack.tol, operator.mul
     for _ in range(max_iter):
         p, worst, base = -1, 0.0, slack.base(x)
-        for i in considered:
-            v = slack.excess(A, x, i, base)
-            if v > worst and i not in active:
+        for i in considered:  # slack.excess(A, x, i, base), inlined (the hot loop of a rollout's corrections)
+            if i in active:
+                continue
+            v = sum(map(mul, A[i], x)) - b[i]
+            if not zero[i]:
+                v -= tol * (abs(b[i]) + base)
+            if v > worst:
                 p, worst = i, v
         if p < 0:
             return True
@@ -208,6 +213,26 @@ def _scaled_instance(a_i: list, G_i: list, h_i: list, hi_i: list, lo_i: list):
     return rows, rhs, norms, sc
 
 
+def _box_rows(m: int, has_low: bool, has_high: bool) -> list:
+    """The box faces' unit normals in the constraint order of :class:`enumeration._ActiveSets`: +e_j, then -e_j."""
+    eye = [[float(j == c) for c in range(m)] for j in range(m)]
+    return (eye if has_high else []) + ([[-v for v in e] for e in eye] if has_low else [])
+
+
+def _solve_one(a_i: list, G_i: list, h_i: list, hi_i: list, lo_i: list, box_rows: list, tol: float):
+    """One instance (plain lists) scaled by :func:`_scaled_instance`, solved and mapped back: ``(x, k*, active,
+    nu)`` in the original units, with the multipliers ``nu`` (n,) of 1/2 ||x - a||^2 and the active indices."""
+    K = len(G_i)
+    rows, rhs, norms, sc = _scaled_instance(a_i, G_i, h_i, hi_i, lo_i)
+    x, active, u, k = _dual_active_set([c / sc for c in a_i], rows + box_rows,
+                                       [r / sc for r in rhs] + [c / sc for c in hi_i] + [-(c / sc) for c in lo_i],
+                                       K, tol)
+    lam = [0.0] * (K + len(box_rows))
+    for q, uq in zip(active, u):
+        lam[q] = uq * sc / (norms[q] if q < K else 1.0)
+    return [c * sc for c in x], k, active, lam
+
+
 def _solve_few(a, G, h, low, high, tol):
     """Instances one by one with the dual active-set method, all in plain Python (a rollout step's few
     corrections): each is scaled by :func:`_scaled_instance` (the operations of ``base._unit_rows`` and
@@ -215,21 +240,14 @@ def _solve_few(a, G, h, low, high, tol):
     padded like :class:`_ActiveSets` and the multipliers ``nu`` (B, n) of 1/2 ||x - a||^2.
     """
     B, K, m = G.shape
-    n = K + m * ((low is not None) + (high is not None))
-    eye = [[float(j == c) for c in range(m)] for j in range(m)]
-    box_rows = (eye if high is not None else []) + ([[-v for v in e] for e in eye] if low is not None else [])
+    box_rows = _box_rows(m, low is not None, high is not None)
+    n = K + len(box_rows)
     high_l = high.tolist() if high is not None else [[]] * B
     low_l = low.tolist() if low is not None else [[]] * B
     actions, kept, support, nu = [], [], [], []
     for a_i, G_i, h_i, hi_i, lo_i in zip(a.tolist(), G.tolist(), h.tolist(), high_l, low_l):
-        rows, rhs, norms, sc = _scaled_instance(a_i, G_i, h_i, hi_i, lo_i)
-        x, active, u, k = _dual_active_set([c / sc for c in a_i], rows + box_rows,
-                                           [r / sc for r in rhs] + [c / sc for c in hi_i] + [-(c / sc) for c in lo_i],
-                                           K, tol)
-        lam = [0.0] * n
-        for q, uq in zip(active, u):
-            lam[q] = uq * sc / (norms[q] if q < K else 1.0)
-        actions.append([c * sc for c in x])
+        x, k, active, lam = _solve_one(a_i, G_i, h_i, hi_i, lo_i, box_rows, tol)
+        actions.append(x)
         kept.append(k)
         support.append(active + list(range(n + len(active), n + m)))
         nu.append(lam)

@@ -3,13 +3,16 @@
     x_S = a - A_S^T (A_S A_S^T)^{-1} (A_S a - b_S);
 
 the optimum is the feasible candidate nearest to a, and P_k is non-empty iff some candidate using rows < k meets
-them, so one vectorised pass gives k* and a*. The chosen set is re-solved in torch for exact gradients.
+them, so one vectorised pass gives k* and a*. For torch inputs the gradients are those of the projection onto the
+chosen face (:class:`_FaceProjection`); a batch of one numpy instance runs in plain Python (:func:`_project_single`).
 """
 
 from __future__ import annotations
 
 import functools
 import itertools
+import math
+import operator
 from dataclasses import dataclass
 from math import comb
 
@@ -29,7 +32,7 @@ from sgpo_diff.safeguard.base import (
     _slack,
     _unit_rows,
 )
-from sgpo_diff.safeguard.dual_active_set import _solve_few
+from sgpo_diff.safeguard.dual_active_set import _box_rows, _dot, _solve_few, _solve_one
 
 
 @dataclass(frozen=True)
@@ -140,7 +143,7 @@ def _select(a: np.ndarray, A: np.ndarray, b: np.ndarray, K: int, sets: _ActiveSe
     P[range(n, n + m), range(n, n + m)] = 1.0
     r = np.zeros((n + m, B))
     r[:n] = (np.einsum("bnm,bm->bn", A, a) - b).T
-    nonzero = (np.abs(A).max(axis=2) > 0).T  # (n, B)
+    nonzero = functools.reduce(np.logical_or, [A[..., j] != 0 for j in range(m)]).T  # (n, B)
 
     sup = sets.support
     M = [[P[sup[:, i], sup[:, j]] for j in range(m)] for i in range(m)]  # (C, B) each
@@ -153,9 +156,12 @@ def _select(a: np.ndarray, A: np.ndarray, b: np.ndarray, K: int, sets: _ActiveSe
     size = np.sqrt((a * a).sum(axis=1))[None] + np.sqrt(np.abs(dist2))  # |a| + |x_S - a|
     violated = resid > _slack(b.T[None], size[:, None, :], nonzero[None], tol)
 
-    row_bad = violated[:, :K]
-    first_bad = np.where(row_bad.any(axis=1), row_bad.argmax(axis=1), K)  # (C, B), K: no row violated
-    usable = independent & ~violated[:, K:].any(axis=1) & (first_bad > sets.maxrow[:, None])
+    first_bad = np.full(violated.shape[::2], K)  # (C, B): the first violated row, K where none is
+    for k in range(K - 1, -1, -1):  # (slices of the last axis: faster than argmax over the middle one)
+        np.copyto(first_bad, k, where=violated[:, k])
+    usable = independent & (first_bad > sets.maxrow[:, None])
+    for k in range(K, n):  # the box must hold
+        usable &= ~violated[:, k]
     kstar = np.where(usable, first_bad, -1).max(axis=0)  # the longest feasible prefix, >= 0
 
     # among candidates feasible for the kept prefix, the nearest is a*; ties prefer non-negative duals
@@ -229,17 +235,19 @@ def _fast_path(x, a, G, h, low, high, tol):
     return ok, k_inf
 
 
-def _near_dependent(A: np.ndarray) -> np.ndarray:
-    """Instances (B,) with two unit normals of A (B, n, m) (rows or box faces) whose sine lies in
+def _near_dependent(A: np.ndarray, K: int) -> np.ndarray:
+    """Instances (B,) with two unit normals of A (B, n, m) (rows 0..K-1, then box faces) whose sine lies in
     [DEPENDENT_SINE, NEAR_DEPENDENT_SINE): closer than the enumeration's normal equations resolve, yet not parallel
     (their vertex exists, far away). Pairs only: in m >= 3 three normals can be nearly dependent without a close
-    pair, which this test does not see."""
-    B, n, _ = A.shape
-    P = np.abs(A @ np.swapaxes(A, 1, 2))
-    P[:, range(n), range(n)] = 0.0
+    pair, which this test does not see. Box faces are orthogonal or opposite to each other, so only pairs with a
+    row are tested; |cos| >= 1 - NEAR_DEPENDENT_SINE**2 is a pre-filter (a close pair has 1 - |cos| < 5e-13)."""
+    B = A.shape[0]
+    rows = A[:, :K]
+    P = np.abs(rows @ np.swapaxes(A, 1, 2))  # (B, K, n): every row against every constraint
+    P[:, range(K), range(K)] = 0.0
     out = np.zeros(B, dtype=bool)
     close = np.argwhere(P >= 1.0 - NEAR_DEPENDENT_SINE**2)  # 1 - |cos| ~ sine^2 / 2
-    close = close[close[:, 1] < close[:, 2]]
+    close = close[(close[:, 1] < close[:, 2])]  # each pair once (row i < constraint j)
     if len(close):
         ui, uj = A[close[:, 0], close[:, 1]], A[close[:, 0], close[:, 2]]
         w = ui - np.einsum("km,km->k", ui, uj)[:, None] * uj  # accurate where 1 - cos^2 is not
@@ -283,7 +291,7 @@ def _solve(a, G, h, low, high, tol, sets: _ActiveSets, need_support: bool = Fals
         if hard.size > _SMALL_BATCH:  # many corrections: the enumeration, vectorised
             pick = lambda v: None if v is None else v[hard]  # noqa: E731
             A, b = _constraints(Gn[hard], h_s[hard], pick(lo_s), pick(hi_s))
-            enumerate_ = ~_near_dependent(A)  # their vertices are lost by the enumeration's normal equations
+            enumerate_ = ~_near_dependent(A, K)  # their vertices are lost by the enumeration's normal equations
             if enumerate_.sum() <= _SMALL_BATCH:
                 enumerate_[:] = False
         few = todo[hard[~enumerate_]]  # the dual active-set method
@@ -320,63 +328,148 @@ def _project_numpy(a, G, h, low, high, tol) -> ProjectionResult:
     return ProjectionResult(out(action), out(lam_rows), out(lam_box), kstar)
 
 
+def _is_single(a, G, h, low, high) -> bool:
+    """Whether the numpy inputs are one well-shaped instance: a (1, m), G (1, K, m), h (1, K), box (m,) or (1, m)."""
+    if a.ndim != 2 or a.shape[0] != 1 or a.shape[1] == 0 or G.ndim != 3 or G.shape[0] != 1:
+        return False
+    m = a.shape[1]
+    return (G.shape[2] == m and h.shape == (1, G.shape[1])
+            and all(v is None or v.shape == (m,) or v.shape == (1, m) for v in (low, high)))
+
+
+def _project_single(a, G, h, low, high, tol) -> ProjectionResult | None:
+    """One numpy instance (B = 1: a rollout with one env) in plain Python from its inputs to its outputs, the same
+    operations as :func:`_solve` on a batch of one: the clip, the exact test that it meets every row, else the dual
+    active-set method. ``None`` where an input is not finite or the box is empty (the batched path then raises the
+    error that names it, or, for finite numbers whose sum overflows, solves it)."""
+    K, m = G.shape[1], G.shape[2]
+    a_l, G_l, h_l = a[0].tolist(), G[0].tolist(), h[0].tolist()
+    hi_l = [] if high is None else high.reshape(m).tolist()
+    lo_l = [] if low is None else low.reshape(m).tolist()
+    if not math.isfinite(sum(a_l) + sum(map(sum, G_l)) + sum(h_l) + sum(hi_l) + sum(lo_l)):
+        return None
+    if any(lo > hi for lo, hi in zip(lo_l, hi_l)):
+        return None
+    _active_sets(m, K, low is not None, high is not None)  # the size limit of every path
+    x = list(a_l)
+    for bound, beyond in ((hi_l, operator.gt), (lo_l, operator.lt)):  # np.clip: min(max(a, low), high)
+        for j, v in enumerate(bound):
+            if beyond(x[j], v):
+                x[j] = v
+    if all(_dot(g, x) <= hk for g, hk in zip(G_l, h_l)):  # the rollout's usual case: clip(a) meets every row
+        kstar, lam = K, [0.0] * K + [max(c - v, 0.0) for c, v in zip(a_l, hi_l)] + [max(v - c, 0.0) for c, v in zip(a_l, lo_l)]
+    else:
+        x, kstar, _, lam = _solve_one(a_l, G_l, h_l, hi_l, lo_l, _box_rows(m, low is not None, high is not None), tol)
+        for bound, beyond in ((lo_l, operator.lt), (hi_l, operator.gt)):  # the box holds exactly
+            for j, v in enumerate(bound):
+                if beyond(x[j], v):
+                    x[j] = v
+    lam_high = lam[K : K + len(hi_l)] if hi_l else [0.0] * m
+    lam_low = lam[K + len(hi_l) :] if lo_l else [0.0] * m
+    out = lambda v: np.array(v, dtype=a.dtype)  # noqa: E731
+    return ProjectionResult(out([x]), out([[2 * v for v in lam[:K]]]),
+                            out([[[2 * lo, 2 * hi] for lo, hi in zip(lam_low, lam_high)]]), np.array([kstar], np.int64))
+
+
+_UNROLLED_M = 4  # the torch backward factorises faces of up to this many normals elementwise (no LAPACK call)
+
+
+def _face_solve(M: torch.Tensor, r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Solve the SPD systems M nu = r, M (B, m, m) (the lower triangle is read): ``(nu, singular)``, where
+    ``singular`` (B,) marks a Cholesky pivot that is not positive (normals dependent to float64; nu there is finite
+    but meaningless). Up to m = 4 by Cholesky unrolled over the batch (elementwise tensor operations: batched LAPACK
+    calls on tiny matrices cost milliseconds of dispatch and threading at small B); beyond, ``torch.linalg``."""
+    m = M.shape[-1]
+    if m > _UNROLLED_M:
+        singular = torch.linalg.cholesky_ex(M.detach())[1] != 0
+        eye = torch.eye(m, dtype=M.dtype, device=M.device).expand_as(M)
+        return torch.linalg.solve(torch.where(singular[:, None, None], eye, M), r), singular
+    L = [[None] * m for _ in range(m)]
+    singular = torch.zeros(M.shape[0], dtype=torch.bool, device=M.device)
+    for j in range(m):
+        d = M[:, j, j] - sum(L[j][k] * L[j][k] for k in range(j)) if j else M[:, j, j]
+        bad = ~(d.detach() > 0)
+        singular = singular | bad
+        L[j][j] = torch.sqrt(torch.where(bad, 1.0, d))
+        for i in range(j + 1, m):
+            dot = M[:, i, j] - sum(L[i][k] * L[j][k] for k in range(j)) if j else M[:, i, j]
+            L[i][j] = dot / L[j][j]
+    y = [None] * m
+    for i in range(m):
+        y[i] = (r[:, i] - sum(L[i][k] * y[k] for k in range(i))) / L[i][i] if i else r[:, i] / L[i][i]
+    nu = [None] * m
+    for i in reversed(range(m)):
+        rest = sum(L[k][i] * nu[k] for k in range(i + 1, m)) if i + 1 < m else 0.0
+        nu[i] = (y[i] - rest) / L[i][i]
+    return torch.stack(nu, dim=1), singular
+
+
 def _project_exact_torch(a, G, h, low, high, tol) -> ProjectionResult:
-    """Select the active set in float64 numpy, then re-solve it in torch (float64) so that autograd gives the
-    exact Jacobian: the projection onto the active face, ``x = a - A_S^T (A_S A_S^T)^{-1} (A_S a - b_S)``.
+    """The exact method for torch tensors: the selection of :func:`_solve` (float64, on the host) gives a*, k* and
+    the multipliers, bit for bit those of the numpy path; :class:`_FaceProjection` gives their exact gradients."""
+    lam_rows, lam_box, action, kstar = _FaceProjection.apply(a, G, h, low, high, tol)
+    return ProjectionResult(action, lam_rows, lam_box, kstar)
 
-    Where the active normals are nearly dependent (a vertex far away, ``A_S A_S^T`` singular to float64 or the
-    re-solve off the selection's a* by more than 1e-9 relative), a* is the selection's value; where singular,
-    without a gradient."""
-    B, K, m = G.shape
-    has_low, has_high = low is not None, high is not None
-    host = lambda t: None if t is None else t.detach().cpu().numpy().astype(np.float64, copy=False)  # noqa: E731
-    sets = _active_sets(m, K, has_low, has_high)
-    x_np, kstar, support, _, _ = _solve(host(a), host(G), host(h), host(low), host(high), tol, sets, need_support=True)
 
-    f64 = lambda t: None if t is None else t.to(torch.float64)  # noqa: E731
-    a64 = f64(a)
-    A, b = _constraints(f64(G), f64(h), f64(low), f64(high))  # (B, n, m), (B, n) with autograd
-    _, scale = _row_norms_torch(A)
-    n = sets.n  # a zero row n stands in for the padded slots (and for every slot when there is no constraint)
-    An = torch.cat([A / scale[..., None], A.new_zeros(B, 1, m)], dim=1)
-    bn = torch.cat([b / scale, b.new_zeros(B, 1)], dim=1)
-    scale = torch.cat([scale, scale.new_ones(B, 1)], dim=1)
-    sup = torch.from_numpy(support).to(a.device)  # (B, m), padded with n..n+m-1
-    real = sup < n
-    mask = real.to(torch.float64)
-    idx = torch.where(real, sup, torch.full_like(sup, n))
-    AS = torch.gather(An, 1, idx[..., None].expand(B, m, m)) * mask[..., None]  # active unit normals (rows)
-    bS = torch.gather(bn, 1, idx) * mask
-    # x = a - A_S^T nu  with  (A_S A_S^T) nu = A_S a - b_S;  padded slots solve nu = 0
-    M = AS @ AS.transpose(1, 2) + torch.diag_embed(1.0 - mask)
-    # nearly dependent active normals (a far vertex): their normal equations are singular to float64; such an
-    # instance takes a* from the selection, as a constant (no gradient), below
-    singular = torch.linalg.cholesky_ex(M.detach())[1] != 0
-    if bool(singular.any()):
-        eye = torch.eye(m, dtype=M.dtype, device=M.device).expand(B, m, m)
-        M = torch.where(singular[:, None, None], eye, M)
-        AS = torch.where(singular[:, None, None], torch.zeros_like(AS), AS)
-        bS = torch.where(singular[:, None], torch.zeros_like(bS), bS)
-    nu = torch.linalg.solve(M, (AS @ a64[..., None])[..., 0] - bS) * mask
-    action = a64 - (AS.transpose(1, 2) @ nu[..., None])[..., 0]
-    if has_low or has_high:  # a bound in the support is met exactly; the rest stays in the box
-        lo, hi = f64(low), f64(high)
-        face = torch.arange(m, device=a.device)
-        if hi is not None:
-            action = torch.where((sup[:, :, None] == K + face).any(dim=1), hi, action)
-        if lo is not None:
-            action = torch.where((sup[:, :, None] == K + m * has_high + face).any(dim=1), lo, action)
-        action = torch.clamp(action, lo, hi)
-    # nearly dependent active normals: the normal equations above lose digits that the selection kept; take its
-    # value (the gradient stays that of the face projection)
-    x64 = torch.from_numpy(x_np).to(a.device)
-    off = ~((action.detach() - x64).abs() <= 1e-9 * (1.0 + x64.abs())).all(dim=1, keepdim=True)
-    if bool(off.any()):
-        action = torch.where(off, action + (x64 - action).detach(), action)
-    if bool(singular.any()):
-        action = torch.where(singular[:, None], x64, action)
-    lam_full = torch.zeros(B, n + 1, dtype=torch.float64, device=a.device)
-    lam_full = lam_full.scatter_add(1, idx, 2 * nu / torch.gather(scale, 1, idx))[:, :n]
-    lam_rows, lam_box = _split_multipliers(lam_full, K, m, has_low, has_high)
-    cast = lambda t: t.to(a.dtype)  # noqa: E731
-    return ProjectionResult(cast(action), cast(lam_rows), cast(lam_box), torch.from_numpy(kstar).to(a.device))
+class _FaceProjection(torch.autograd.Function):
+    """a* and its multipliers as a differentiable function of (a, G, h, low, high): on the active face of the
+    selection (constraints N x = b_S, unnormalised rows, multipliers nu = lambda / 2 of 1/2 ||x - a||^2),
+
+        x = a - N^T nu,    nu = (N N^T)^{-1} (N a - b_S).
+
+    Given dL/dx = g and dL/dnu = q, with y = (N N^T)^{-1} (N g - q):
+
+        dL/da = g - N^T y,    dL/db_S = y,    dL/dN_i = -(y_i x + nu_i dL/da),
+
+    computed on the inputs' device with unit rows (N = D N_hat, y = y_hat / D). Where the active normals are
+    dependent to float64 (a Cholesky pivot of N_hat N_hat^T not positive) the instance has no gradient."""
+
+    @staticmethod
+    def forward(ctx, a, G, h, low, high, tol):
+        B, K, m = G.shape
+        host = lambda t: None if t is None else t.detach().cpu().numpy().astype(np.float64, copy=False)  # noqa: E731
+        sets = _active_sets(m, K, low is not None, high is not None)
+        x, kstar, support, lam_rows, lam_box = _solve(host(a), host(G), host(h), host(low), host(high), tol, sets,
+                                                      need_support=True)
+        dev = lambda v, dtype=a.dtype: torch.from_numpy(v).to(device=a.device, dtype=dtype)  # noqa: E731
+        out = dev(lam_rows), dev(lam_box), dev(x), dev(kstar, torch.int64)
+        ctx.mark_non_differentiable(out[3])
+        ctx.save_for_backward(a, G, h, low, high, dev(x, torch.float64), dev(lam_rows, torch.float64),
+                              dev(lam_box, torch.float64), dev(support, torch.int64))
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g_rows, g_box, g_x, _):
+        a, G, h, low, high, x, lam_rows, lam_box, sup = ctx.saved_tensors
+        B, K, m = G.shape
+        has_low, has_high = low is not None, high is not None
+        f64 = lambda t: None if t is None else t.to(torch.float64)  # noqa: E731
+        A, _ = _constraints(f64(G), f64(h), f64(low), f64(high))  # (B, n, m), constraint order rows, high, low
+        n = A.shape[1]
+        lam = [lam_rows] + ([lam_box[..., 1]] if has_high else []) + ([lam_box[..., 0]] if has_low else [])
+        dlam = [g_rows] + ([g_box[..., 1]] if has_high else []) + ([g_box[..., 0]] if has_low else [])
+        pad = lambda parts, v: torch.cat([*parts, torch.full((B, 1), v, dtype=torch.float64, device=A.device)], 1)  # noqa: E731
+        real = sup < n
+        mask = real.to(torch.float64)
+        idx = torch.where(real, sup, torch.full_like(sup, n))  # slot -> constraint; n: a zero row for padding
+        N = torch.gather(torch.cat([A, A.new_zeros(B, 1, m)], 1), 1, idx[..., None].expand(B, m, m))  # (B, slots, m)
+        _, nrm = _row_norms_torch(N)  # 1 on the padded (zero) slots
+        N = N / nrm[..., None] * mask[..., None]  # unit normals of the active face
+        nu = torch.gather(pad(lam, 0.0), 1, idx) * mask / 2
+        q = torch.gather(pad([t.to(torch.float64) for t in dlam], 0.0), 1, idx) * mask * 2  # dL/dnu = 2 dL/dlambda
+        g = g_x.to(torch.float64)
+        gram = N @ N.transpose(1, 2) + torch.diag_embed(1.0 - mask)
+        y_hat, singular = _face_solve(gram, (N @ g[..., None])[..., 0] - q / nrm)
+        keep = (~singular).to(torch.float64)[:, None]
+        y_hat = y_hat * mask * keep
+        da = (g - (N.transpose(1, 2) @ y_hat[..., None])[..., 0]) * keep
+        y = y_hat / nrm
+        dN = -(y[..., None] * x[:, None, :] + nu[..., None] * da[:, None, :])  # (B, slots, m)
+        dA = A.new_zeros(B, n + 1, m).scatter_add(1, idx[..., None].expand(B, m, m), dN)
+        db = A.new_zeros(B, n + 1).scatter_add(1, idx, y)
+        cast = lambda t, like: None if like is None or not ctx.needs_input_grad[like[0]] else t.to(like[1].dtype)  # noqa: E731
+        d_low = -db[:, K + m * has_high : n] if has_low else None
+        d_high = db[:, K : K + m] if has_high else None
+        return (cast(da, (0, a)), cast(dA[:, :K], (1, G)), cast(db[:, :K], (2, h)),
+                None if low is None else cast(d_low, (3, low)), None if high is None else cast(d_high, (4, high)), None)

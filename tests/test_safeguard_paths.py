@@ -1,0 +1,174 @@
+"""The exact method's fast paths agree with its general ones: the single-instance numpy path with the batched one
+(bit for bit), the torch path's values with the numpy path's (bit for bit), its hand-written gradients with
+autograd's and finite differences, and the unrolled face solve with torch.linalg."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from test_safeguard import KINDS, check_kkt, make_instances
+
+from sgpo_diff.safeguard import project
+from sgpo_diff.safeguard.enumeration import _face_solve, _project_numpy, _project_single
+
+BOXES = ("box", "none", "high", "low", "batch box")
+
+
+def _box(kind: str, m: int, scale: float, dtype):
+    lo, hi = -np.ones(m) * scale, np.ones(m) * scale
+    box = {"box": (lo, hi), "none": (None, None), "high": (None, hi), "low": (lo * 0.5, None),
+           "batch box": (lo[None] * 2, hi[None])}[kind]
+    return tuple(None if v is None else v.astype(dtype) for v in box)
+
+
+def _bits(res) -> list[bytes]:
+    return [np.asarray(v).tobytes() for v in (res.action, res.multipliers, res.box_multipliers, res.num_kept)]
+
+
+@pytest.mark.parametrize("m,K", [(1, 3), (2, 5), (3, 4), (4, 2), (2, 0)])
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_one_instance_takes_the_plain_path_with_the_batched_paths_result(m, K, dtype):
+    """project() on a batch of one (the rollout with one env) runs in plain Python from its inputs to its outputs;
+    every number is the one the batched numpy path gives for the same instance, at every scale and box."""
+    rng = np.random.default_rng(m * 10 + K)
+    compared = corrected = 0
+    for kind in KINDS:
+        a, G, h = make_instances(m * 100 + K, 25, m, K, kind)
+        for i in range(len(a)):
+            scale = 10.0 ** rng.integers(-30, 31)
+            lo, hi = _box(BOXES[i % len(BOXES)], m, scale, dtype)
+            args = (a[i : i + 1] * scale).astype(dtype), G[i : i + 1].astype(dtype), (h[i : i + 1] * scale).astype(dtype)
+            single = _project_single(*args, lo, hi, 1e-9)
+            batched = _project_numpy(*args, lo, hi, 1e-9)
+            assert single is not None
+            assert _bits(single) == _bits(batched), (kind, i)
+            assert single.action.dtype == dtype and single.num_kept.dtype == np.int64
+            assert _bits(project(*args, lo, hi)) == _bits(batched)
+            compared += 1
+            corrected += bool((single.action != args[0]).any())
+    assert compared == 4 * 25 and corrected > 25
+
+
+def test_one_instance_with_bad_or_huge_numbers_takes_the_batched_path():
+    """Non-finite inputs raise the batched path's error naming them; finite numbers whose sum overflows are solved;
+    an empty box is refused as on every path."""
+    a, G, h = make_instances(3, 1, 2, 3, "conflict")
+    bad = G.copy()
+    bad[0, 1, 0] = np.nan
+    assert _project_single(a, bad, h, None, None, 1e-9) is None
+    with pytest.raises(ValueError, match="G contains NaN or Inf at batch index 0"):
+        project(a, bad, h)
+    a_big, h_big = np.array([[1.5e308, -1.5e308]]), h * 1e300  # their sum overflows; every number is finite
+    huge = project(a_big, G, h_big)
+    small = project(a_big * 2.0**-1000, G, h_big * 2.0**-1000)  # the same problem scaled by a power of two
+    assert np.isfinite(huge.action).all()
+    assert (huge.action == small.action * 2.0**1000).all() and (huge.num_kept == small.num_kept).all()
+    with pytest.raises(ValueError, match="low > high at batch index 0, coordinate 1"):
+        project(a, G, h, np.array([0.0, 1.0]), np.array([1.0, 0.5]))
+
+
+@pytest.mark.parametrize("m,K", [(2, 5), (3, 4), (1, 2)])
+@pytest.mark.parametrize("box", [True, False])
+def test_torch_values_are_the_numpy_paths_bit_for_bit(m, K, box):
+    """The torch path's a*, multipliers and k* are the selection's (float64), identical to the numpy path's."""
+    for kind in KINDS:
+        a, G, h = make_instances(20 + m, 96, m, K, kind)
+        lo, hi = (-np.ones(m), np.ones(m)) if box else (None, None)
+        ref = project(a, G, h, lo, hi)
+        t = lambda v: None if v is None else torch.tensor(v, dtype=torch.float64)  # noqa: E731
+        res = project(t(a), t(G), t(h), t(lo), t(hi))
+        assert _bits(res) == _bits(ref), kind
+
+
+def _autograd_face_projection(a, G, h, low, high, res):
+    """The reference gradient: the active face of ``res`` re-solved with torch.linalg under autograd."""
+    K, m = G.shape[1:]
+    x = np.asarray(res.action.detach())
+    lam, mu = res.multipliers.detach().numpy(), res.box_multipliers.detach().numpy()
+    out = []
+    for i in range(a.shape[0]):
+        rows, rhs = [], []
+        for k in range(int(res.num_kept[i])):
+            if lam[i, k] > 0:
+                rows.append(G[i, k])
+                rhs.append(h[i, k])
+        for j in range(m):
+            if mu[i, j, 1] > 0:
+                rows.append(torch.eye(m, dtype=a.dtype)[j])
+                rhs.append(high[i, j])
+            if mu[i, j, 0] > 0:
+                rows.append(-torch.eye(m, dtype=a.dtype)[j])
+                rhs.append(-low[i, j])
+        if not rows:
+            out.append(a[i])
+            continue
+        N, b = torch.stack(rows), torch.stack(rhs)
+        nu = torch.linalg.solve(N @ N.T, N @ a[i] - b)
+        out.append(a[i] - N.T @ nu)
+    assert np.allclose(torch.stack(out).detach().numpy(), x, atol=1e-9)
+    return torch.stack(out)
+
+
+def test_torch_gradients_are_those_of_the_active_face():
+    """The hand-written backward (a, G, h, low, high; actions and multipliers) against autograd through an explicit
+    re-solve of the same active face, on instances with rows and box faces active, and finite differences."""
+    a0, G0, h0 = make_instances(31, 64, 2, 5, "conflict")
+    rng = np.random.default_rng(0)
+    w = torch.tensor(rng.normal(size=(64, 2)))
+    t = lambda v: torch.tensor(v, dtype=torch.float64, requires_grad=True)  # noqa: E731
+    lo, hi = np.tile(-np.ones(2), (64, 1)), np.tile(np.ones(2), (64, 1))
+    args = [t(v) for v in (a0, G0, h0, lo, hi)]
+    res = project(*args)
+    (res.action * w).sum().backward()
+    ours = [v.grad.clone() for v in args]
+    ref_args = [t(v) for v in (a0, G0, h0, lo, hi)]
+    ref = _autograd_face_projection(*ref_args, res)
+    (ref * w).sum().backward()
+    for name, g, r in zip(("a", "G", "h", "low", "high"), ours, ref_args):
+        np.testing.assert_allclose(g.numpy(), r.grad.numpy(), atol=1e-9, err_msg=name)
+    assert all(g.abs().sum() > 0 for g in ours)  # rows and both box sides were active somewhere
+    sub = [torch.tensor(v[:6], dtype=torch.float64, requires_grad=True) for v in (a0, G0, h0, lo, hi)]
+    assert torch.autograd.gradcheck(lambda *z: project(*z).box_multipliers, sub, eps=1e-6, atol=1e-5)
+
+
+@pytest.mark.parametrize("m", [1, 2, 3, 4, 5, 6])
+def test_the_face_solve_agrees_with_torch_linalg_and_flags_dependent_normals(m):
+    """Unrolled Cholesky (m <= 4) or torch.linalg (m > 4): the solution of N N^T nu = r for independent unit normals,
+    and the flag (with a finite nu) where two normals coincide."""
+    rng = np.random.default_rng(m)
+    N = rng.normal(size=(32, m, m))
+    N /= np.linalg.norm(N, axis=-1, keepdims=True)
+    if m > 1:
+        N[:4, 1] = N[:4, 0]  # dependent: singular Gram matrix
+    M = torch.tensor(N @ np.swapaxes(N, 1, 2))
+    r = torch.tensor(rng.normal(size=(32, m)))
+    nu, singular = _face_solve(M, r)
+    assert singular.tolist() == [m > 1] * 4 + [False] * 28
+    ok = ~singular
+    np.testing.assert_allclose(nu[ok].numpy(), torch.linalg.solve(M[ok], r[ok]).numpy(), rtol=1e-7, atol=1e-9)
+    assert torch.isfinite(nu).all()
+
+
+def test_kkt_of_the_single_path_with_a_box():
+    """The plain single-instance path meets the KKT conditions of the kept problem."""
+    a, G, h = make_instances(41, 200, 2, 5, "conflict")
+    lo, hi = -np.ones(2), np.ones(2)
+    res = [project(a[i : i + 1], G[i : i + 1], h[i : i + 1], lo, hi) for i in range(len(a))]
+    stacked = type(res[0])(*(np.concatenate([getattr(r, f) for r in res]) for f in
+                              ("action", "multipliers", "box_multipliers", "num_kept")))
+    check_kkt(a, G, h, lo, hi, stacked)
+
+
+def test_gradients_beyond_the_unrolled_size_match_finite_differences():
+    """m = 5 (the backward's face solve by torch.linalg): actions and multipliers against finite differences."""
+    a, G, h = make_instances(51, 64, 5, 6, "conflict")
+    res = project(a, G, h)
+    slack = h - np.einsum("bkm,bm->bk", G, res.action)
+    kept = np.arange(6)[None] < res.num_kept[:, None]
+    clear = np.where(kept, (res.multipliers > 1e-3) | (slack > 1e-3), True).all(axis=1)
+    idx = np.flatnonzero(clear & (res.multipliers > 1e-3).any(axis=1))[:3]
+    assert len(idx) == 3
+    args = [torch.tensor(v[idx], dtype=torch.float64, requires_grad=True) for v in (a, G, h)]
+    assert torch.autograd.gradcheck(lambda *z: project(*z).action, args, eps=1e-6, atol=1e-6)
+    assert torch.autograd.gradcheck(lambda *z: project(*z).multipliers, args, eps=1e-6, atol=1e-5)
