@@ -172,3 +172,24 @@ def test_gradients_beyond_the_unrolled_size_match_finite_differences():
     args = [torch.tensor(v[idx], dtype=torch.float64, requires_grad=True) for v in (a, G, h)]
     assert torch.autograd.gradcheck(lambda *z: project(*z).action, args, eps=1e-6, atol=1e-6)
     assert torch.autograd.gradcheck(lambda *z: project(*z).multipliers, args, eps=1e-6, atol=1e-5)
+
+
+def test_bench_compare_times_every_row_in_both_trees(tmp_path, capsys):
+    """`python -m sgpo_diff.bench compare --other PATH` against this same checkout: every row timed in both workers;
+    a path that is not a checkout and a missing --other are one-line errors."""
+    from pathlib import Path
+
+    from sgpo_diff.bench import main
+    from sgpo_diff.bench.compare import compare
+
+    root = Path(__file__).resolve().parents[1]
+    table = compare(root, rounds=1, quick=True)
+    rows = [line for line in table.splitlines() if line.startswith("| exact")]
+    assert len(rows) == 12  # 2 x batch 1, 4 x batch 8, B = 64 and 1024 forward and forward+backward, f64 B = 1 and 64
+    for line in rows:
+        other, this = (float(v.replace(",", "")) for v in line.split("|")[2:4])
+        assert other > 0 and this > 0
+    assert main(["compare", "--other", str(tmp_path)]) == 2
+    assert "is not a checkout of this project" in capsys.readouterr().err
+    assert main(["compare"]) == 2
+    assert "compare needs --other PATH" in capsys.readouterr().err

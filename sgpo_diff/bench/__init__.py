@@ -1,4 +1,4 @@
-"""Benchmarks: ``python -m sgpo_diff.bench {safeguard,envs,train,safety_gymnasium,all}``.
+"""Benchmarks: ``python -m sgpo_diff.bench {safeguard,envs,train,safety_gymnasium,all}``, and ``compare``.
 
 Speed is measured here, never asserted in tests. Each figure is the best (minimum) over repeats of the wall
 time per action, as ``timeit`` recommends: other processes on the machine only ever add time.
@@ -7,8 +7,10 @@ time per action, as ``timeit`` recommends: other processes on the machine only e
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -192,15 +194,32 @@ BENCHES = {"safeguard": bench_safeguard, "envs": bench_envs, "train": bench_trai
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m sgpo_diff.bench", description=__doc__.splitlines()[0])
-    parser.add_argument("which", choices=[*BENCHES, "all"], help="what to benchmark")
+    parser.add_argument("which", choices=[*BENCHES, "all", "compare"],
+                        help="what to benchmark (compare: the safeguard rows against another checkout's code)")
     parser.add_argument("--quick", action="store_true", help="shorter timings (noisier), for smoke runs")
+    parser.add_argument("--other", type=Path, help="compare: the root of the other checkout (e.g. a git worktree)")
+    parser.add_argument("--rounds", type=int, default=5, help="compare: alternating rounds per row (default 5)")
+    parser.add_argument("--threads", type=int, default=1, help="compare: torch threads in each worker (default 1)")
     return parser
 
 
-def main(argv: list[str] | None = None) -> None:
+def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.which == "compare":
+        from sgpo_diff.bench.compare import compare
+
+        if args.other is None:
+            print("error: compare needs --other PATH, the root of the checkout to compare with", file=sys.stderr)
+            return 2
+        try:
+            print(compare(args.other, args.rounds, args.threads, quick=args.quick))
+        except (ValueError, RuntimeError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        return 0
     for name in BENCHES if args.which == "all" else [args.which]:
         print(f"## {name}\n")
         print(BENCHES[name](quick=args.quick))
         print()
+    return 0
 

@@ -1,5 +1,7 @@
-"""``python -m sgpo_diff.bench {safeguard,envs,train,safety_gymnasium,all}``."""
+"""``python -m sgpo_diff.bench {safeguard,envs,train,safety_gymnasium,all,compare}``."""
+
+import sys
 
 from sgpo_diff.bench import main
 
-main()
+sys.exit(main())

@@ -247,7 +247,7 @@ def _near_dependent(A: np.ndarray, K: int) -> np.ndarray:
     P[:, range(K), range(K)] = 0.0
     out = np.zeros(B, dtype=bool)
     close = np.argwhere(P >= 1.0 - NEAR_DEPENDENT_SINE**2)  # 1 - |cos| ~ sine^2 / 2
-    close = close[(close[:, 1] < close[:, 2])]  # each pair once (row i < constraint j)
+    close = close[close[:, 1] < close[:, 2]]  # each pair once (row i < constraint j)
     if len(close):
         ui, uj = A[close[:, 0], close[:, 1]], A[close[:, 0], close[:, 2]]
         w = ui - np.einsum("km,km->k", ui, uj)[:, None] * uj  # accurate where 1 - cos^2 is not
