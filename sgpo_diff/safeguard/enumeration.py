@@ -337,6 +337,16 @@ def _is_single(a, G, h, low, high) -> bool:
             and all(v is None or v.shape == (m,) or v.shape == (1, m) for v in (low, high)))
 
 
+def _clip_list(x: list, lo: list, hi: list) -> list:
+    """np.clip(x, lo, hi) = min(max(x, lo), hi) on plain lists (an empty bound list: no bound)."""
+    out = list(x)
+    for bound, beyond in ((lo, operator.lt), (hi, operator.gt)):
+        for j, v in enumerate(bound):
+            if beyond(out[j], v):
+                out[j] = v
+    return out
+
+
 def _project_single(a, G, h, low, high, tol) -> ProjectionResult | None:
     """One numpy instance (B = 1: a rollout with one env) in plain Python from its inputs to its outputs, the same
     operations as :func:`_solve` on a batch of one: the clip, the exact test that it meets every row, else the dual
@@ -351,19 +361,12 @@ def _project_single(a, G, h, low, high, tol) -> ProjectionResult | None:
     if any(lo > hi for lo, hi in zip(lo_l, hi_l)):
         return None
     _active_sets(m, K, low is not None, high is not None)  # the size limit of every path
-    x = list(a_l)
-    for bound, beyond in ((hi_l, operator.gt), (lo_l, operator.lt)):  # np.clip: min(max(a, low), high)
-        for j, v in enumerate(bound):
-            if beyond(x[j], v):
-                x[j] = v
+    x = _clip_list(a_l, lo_l, hi_l)
     if all(_dot(g, x) <= hk for g, hk in zip(G_l, h_l)):  # the rollout's usual case: clip(a) meets every row
         kstar, lam = K, [0.0] * K + [max(c - v, 0.0) for c, v in zip(a_l, hi_l)] + [max(v - c, 0.0) for c, v in zip(a_l, lo_l)]
     else:
         x, kstar, _, lam = _solve_one(a_l, G_l, h_l, hi_l, lo_l, _box_rows(m, low is not None, high is not None), tol)
-        for bound, beyond in ((lo_l, operator.lt), (hi_l, operator.gt)):  # the box holds exactly
-            for j, v in enumerate(bound):
-                if beyond(x[j], v):
-                    x[j] = v
+        x = _clip_list(x, lo_l, hi_l)  # the box holds exactly
     lam_high = lam[K : K + len(hi_l)] if hi_l else [0.0] * m
     lam_low = lam[K + len(hi_l) :] if lo_l else [0.0] * m
     out = lambda v: np.array(v, dtype=a.dtype)  # noqa: E731
