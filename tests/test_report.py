@@ -244,3 +244,35 @@ def test_figures_are_grids_of_three_with_a_legend_and_the_limit_on_every_panel(r
     with Image.open(tmp_path / "f5" / "figure5.png") as im:  # panels a and f: one row
         w, h = im.size
     assert w < 2.2 * h and (tmp_path / "f5" / "figure5.pdf").exists()
+
+
+def test_several_runs_dirs_read_as_one_and_a_seed_counts_once(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    write_run(a / "cpo0", "cpo", 0, [1, 1], [1, 2], 0.0)
+    write_run(b / "cpo1", "cpo", 1, [3, 3], [3, 4], 0.0)
+    write_run(b / "ppo0", "ppo", 0, [5, 5], [5, 6], 0.0)
+    g = report.group(report.load_runs([a, b, a]))[ENV]  # a directory given twice: its runs once
+    assert list(g) == ["cpo", "ppo"] and [r.seed for r in g["cpo"]] == [0, 1]
+    out = tmp_path / "out"
+    assert report.main([str(a), str(b), "--out", str(out)]) == 0
+    assert "| CPO |" in (out / "results.md").read_text() and "| PPO |" in (out / "results.md").read_text()
+    write_run(b / "again", "cpo", 0, [2, 2], [1, 1], 0.0)  # seed 0 of CPO in both directories
+    with pytest.raises(ValueError, match="two runs of cpo .* with seed 0"):
+        report.load_runs([a, b])
+    assert report.main([str(a), str(tmp_path / "none"), "--out", str(out)]) == 2
+
+
+def test_figure5_panel_f_shows_the_default_sgpo_as_its_default_horizons(tmp_path):
+    """M = {1, 6, ..., 21} is SGPO's default: panel f takes panel a's SGPO runs for it, unless it has its own."""
+    r = tmp_path / "runs"
+    write_run(r / "sgpo0", "sgpo", 0, [1, 1], [2, 2], 0.0)
+    write_run(r / "m1", "sgpo", 0, [4, 4], [2, 2], 0.0, label="sgpo-M1")
+    groups = report.group(report.load_runs(r))
+    f = next(p for p in report.FIGURE5 if p.key == "f")
+    g = report.panel_groups(f, groups)
+    assert list(g) == ["sgpo-M1", "sgpo-M5"] and g["sgpo-M5"][0].title == "SGPO M={1,6,...,21}"
+    assert g["sgpo-M5"][0].run_dir == r / "sgpo0" and groups[ENV]["sgpo"][0].title == "SGPO"  # a copy, retitled
+    missing = "\n".join(report.missing_runs(f, groups))
+    assert "sgpo-M5: no run for seeds 1, 2, 3, 4" in missing and "sgpo-M5: no run for seeds 0" not in missing
+    write_run(r / "m5", "sgpo", 0, [9, 9], [2, 2], 0.0, label="sgpo-M5")  # its own runs come first
+    assert report.panel_groups(f, report.group(report.load_runs(r)))["sgpo-M5"][0].run_dir == r / "m5"

@@ -15,7 +15,7 @@ from test_safeguard_scale import assert_safe
 
 from sgpo_diff.safeguard import project
 from sgpo_diff.safeguard.base import _instance_scale, _slack, _unit_rows
-from sgpo_diff.safeguard.dual_active_set import _dot, _scaled_instance, _Slack
+from sgpo_diff.safeguard.dual_active_set import _dot, _scaled_instance, _Slack, _sq_dist
 
 EXACT_PATHS = ("numpy1", "numpy", "torch64")
 
@@ -177,6 +177,25 @@ def test_the_plain_slack_test_is_bit_equal_to_its_definition(m):
         want = (np.einsum("km,m->k", A, x) - b) > _slack(b, size, nonzero, tol)
         resid_same = [(_dot(A[i].tolist(), x.tolist()) - b[i]) == (A[i] @ x - b[i]) for i in range(4)]
         assert [g for g, r in zip(got, resid_same) if r] == [w for w, r in zip(want.tolist(), resid_same) if r]
+
+
+@pytest.mark.parametrize("m", [1, 2, 3, 4, 6])
+def test_the_plain_dot_adds_in_index_order_on_every_python(m):
+    """dual_active_set._dot and _sq_dist add their terms in index order from 0.0, as the vectorised definitions'
+    explicit sums do (Python 3.12's sum() would compensate: 1e16 + 1 - 1e16 gives 1 there, 0 in index order)."""
+    rng = np.random.default_rng(m)
+    for _ in range(300):
+        u, v = (rng.normal(size=m) * 10.0 ** rng.integers(-5, 17, size=m)).tolist(), rng.normal(size=m).tolist()
+        want = 0.0
+        for p, q in zip(u, v):
+            want += p * q
+        assert _dot(u, v) == want
+        d2 = 0.0
+        for p, q in zip(u, v):
+            d2 += (p - q) ** 2
+        assert _sq_dist(u, v) == d2
+    if m >= 3:
+        assert _dot([1e16, 1.0, -1e16] + [0.0] * (m - 3), [1.0] * m) == 0.0
 
 
 def test_random_nearly_parallel_pairs_keep_every_prefix_an_lp_finds_and_witness_the_rest():

@@ -1,6 +1,7 @@
-"""``python -m sgpo_diff.experiments.report RUNS_DIR --out DIR``: Figure-5-style plots and Markdown result tables.
+"""``python -m sgpo_diff.experiments.report RUNS_DIR [RUNS_DIR ...] --out DIR``: Figure-5-style plots and Markdown
+result tables.
 
-Reads every run directory under RUNS_DIR (a directory with ``config.yaml`` and ``progress.csv``, as written by
+Reads every run directory under each RUNS_DIR (a directory with ``config.yaml`` and ``progress.csv``, as written by
 ``sgpo_diff.train`` or ``sgpo_diff.sweep``) and groups the runs by env and curve label (the sweep's label from
 ``sweep.json``, e.g. ``sgpo-M3`` of the horizon ablation, else the algorithm). Per env it writes ``<Env>.png``:
 score (eq. 14, upper panel) and CVs per episode (lower) against env steps, the mean over seeds as a line and a
@@ -33,17 +34,22 @@ table and ``<Env>_real.png``; with several envs ``figure5.png`` puts them side b
 CarGoal, DoggoGoal, JackalNav; SGPO, CPO, RRL, PPO), e (JackalNav's real-variant evaluations) and f (the horizon
 ablation on PointGoal), a PNG and a table per panel, ``figure5.png`` with every panel, and a list of the runs
 still missing or short of the panel's budget, so a partial sweep gives a partial report that says what is left.
+Panel f's M = {1, 6, ..., 21} is SGPO's default: without runs of its own (label ``sgpo-M5``) it shows panel a's
+SGPO runs. Several RUNS_DIRs read as one (e.g. each panel's runs kept in its own results folder); a curve with two
+runs of one seed is an error.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import csv
 import io
 import json
 import math
 import sys
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -140,16 +146,29 @@ def _load_run(d: Path) -> tuple[Run | None, dict]:
                float(cfg["cost_limit_per_step"]) * T, rows, real, offline_rows[0] if offline_rows else {}), diff
 
 
-def load_runs(runs_dir: Path) -> list[Run]:
-    """Every run directory below ``runs_dir`` with at least one progress row (a run whose env cannot be resolved,
-    ``config.env_spec``, is skipped with a line that names it). A run whose config differs from its
-    algorithm's defaults (beyond the sweep variant's own keys) is its own curve, titled with the difference, e.g.
-    "SGPO (sg_fallback=descend)"."""
+def _run_dirs(runs_dirs: str | Path | Sequence[str | Path]) -> list[Path]:
+    """The run directories (a config.yaml beside a progress.csv) below each of ``runs_dirs``, each once."""
+    roots = [Path(runs_dirs)] if isinstance(runs_dirs, (str, Path)) else [Path(r) for r in runs_dirs]
+    seen, out = set(), []
+    for root in roots:
+        if not root.is_dir():
+            raise FileNotFoundError(f"no run directories under {root}: it is not a directory")
+        for prog in sorted(root.rglob("progress.csv")):
+            d = prog.parent
+            if (d / "config.yaml").exists() and d.resolve() not in seen:
+                seen.add(d.resolve())
+                out.append(d)
+    return out
+
+
+def load_runs(runs_dir: str | Path | Sequence[str | Path]) -> list[Run]:
+    """Every run directory below ``runs_dir`` (one directory or several) with at least one progress row (a run
+    whose env cannot be resolved, ``config.env_spec``, is skipped with a line that names it). A run whose config
+    differs from its algorithm's defaults (beyond the sweep variant's own keys) is its own curve, titled with the
+    difference, e.g. "SGPO (sg_fallback=descend)". Two runs of one curve with the same seed are an error (each
+    seed counts once in a mean)."""
     runs, diffs = [], []
-    for prog in sorted(runs_dir.rglob("progress.csv")):
-        d = prog.parent
-        if not (d / "config.yaml").exists():
-            continue
+    for d in _run_dirs(runs_dir):
         try:
             run, diff = _load_run(d)
         except (ConfigError, RunDirError, OSError, ValueError, KeyError, TypeError) as e:  # one bad run: skip it
@@ -159,7 +178,8 @@ def load_runs(runs_dir: Path) -> list[Run]:
             runs.append(run)
             diffs.append(diff)
     if not runs:
-        raise FileNotFoundError(f"no run directories (config.yaml + progress.csv with rows) under {runs_dir}")
+        where = runs_dir if isinstance(runs_dir, (str, Path)) else ", ".join(map(str, runs_dir))
+        raise FileNotFoundError(f"no run directories (config.yaml + progress.csv with rows) under {where}")
     for env in {r.env for r in runs}:  # settings every run of an env shares are no variant: leave them out
         idx = [i for i, r in enumerate(runs) if r.env == env]
         common = {k for k in diffs[idx[0]] if all(k in diffs[i] and diffs[i][k] == diffs[idx[0]][k] for i in idx)}
@@ -167,6 +187,12 @@ def load_runs(runs_dir: Path) -> list[Run]:
             diff = {k: v for k, v in diffs[i].items() if k not in common}
             if diff:
                 runs[i].label, runs[i].title = f"{runs[i].label} ({_suffix(diff)})", f"{runs[i].title} ({_suffix(diff)})"
+    first: dict[tuple[str, str, int], Path] = {}
+    for r in runs:
+        other = first.setdefault((r.env, r.label, r.seed), r.run_dir)
+        if other != r.run_dir:
+            raise ValueError(f"two runs of {r.label} on {r.env} with seed {r.seed}: {other} and {r.run_dir}; "
+                             "give each run once")
     return runs
 
 
@@ -496,6 +522,7 @@ class Panel:
     total_steps: int
     real: bool = False          # the real-variant evaluations (eval_real.csv) instead of the training curves
     title: str = ""
+    same_as: tuple[tuple[str, str, str], ...] = ()  # (label, label of the same runs, title): one run, two curves
 
     @property
     def env_id(self) -> str:
@@ -514,13 +541,24 @@ FIGURE5 = [
     Panel("c", "DoggoGoal", PAPER_LABELS, 5, 500_000, title="(c) DoggoGoal"),
     Panel("d", "JackalNav", PAPER_LABELS, 5, 1_200_000, title="(d) JackalNav (simulation)"),
     Panel("e", "JackalNav", PAPER_LABELS, 5, 1_200_000, real=True, title="(e) JackalNav"),
-    Panel("f", "PointGoal", ABLATION_LABELS, 5, 1_000_000, title="(f) PointGoal: horizons M and SL"),
+    # M = {1, 6, ..., 21} is SGPO's default: the runs of panel (a) are that curve where it has none of its own
+    Panel("f", "PointGoal", ABLATION_LABELS, 5, 1_000_000, title="(f) PointGoal: horizons M and SL",
+          same_as=(("sgpo-M5", "sgpo", "SGPO M={1,6,...,21}"),)),
 ]
+
+
+def _panel_runs(panel: Panel, groups: dict[str, dict[str, list[Run]]]) -> dict[str, list[Run]]:
+    """The env's curves with the panel's ``same_as`` curves filled in (runs copied, retitled)."""
+    g = dict(groups.get(panel.env_id, {}))
+    for label, source, title in panel.same_as:
+        if label not in g and source in g:
+            g[label] = [dataclasses.replace(r, label=label, title=title) for r in g[source]]
+    return g
 
 
 def panel_groups(panel: Panel, groups: dict[str, dict[str, list[Run]]]) -> dict[str, list[Run]]:
     """The panel's curves that have runs (real panels: runs with real-variant evaluations), in its order."""
-    g = groups.get(panel.env_id, {})
+    g = _panel_runs(panel, groups)
     out = {lab: g[lab] for lab in panel.labels if lab in g}
     if panel.real:
         out = {lab: [r for r in runs if r.real] for lab, runs in out.items()}
@@ -531,7 +569,7 @@ def panel_groups(panel: Panel, groups: dict[str, dict[str, list[Run]]]) -> dict[
 def missing_runs(panel: Panel, groups: dict[str, dict[str, list[Run]]]) -> list[str]:
     """What the panel still lacks against its budget: per curve, the seeds 0..seeds-1 without a run, and the runs
     short of total_steps (with how far they are)."""
-    g = groups.get(panel.env_id, {})
+    g = _panel_runs(panel, groups)
     lines = []
     for lab in panel.labels:
         have = {r.seed: r for r in g.get(lab, [])}
@@ -555,7 +593,7 @@ def figure5_report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3,
     runs, and the list of what is missing; returns {name: path}."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    groups = group(load_runs(Path(runs_dir)))
+    groups = group(load_runs(runs_dir))
     written, parts, drawn, missing = {}, ["# Figure 5", "", "![every panel](figure5.png)", ""], [], []
     for panel in FIGURE5:
         g = panel_groups(panel, groups)
@@ -589,8 +627,9 @@ def report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3,
     ``sgpo_diff.evaluate --csv``); returns {name: path}."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    groups = group(load_runs(Path(runs_dir)))
-    written, parts = {}, [f"# Results: {runs_dir}", ""]
+    groups = group(load_runs(runs_dir))
+    where = runs_dir if isinstance(runs_dir, (str, Path)) else ", ".join(map(str, runs_dir))
+    written, parts = {}, [f"# Results: {where}", ""]
     for env, g in groups.items():
         short = env.split("/")[-1]
         png = out / f"{short}.png"
@@ -619,7 +658,8 @@ def report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3,
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m sgpo_diff.experiments.report", description=__doc__.split("\n\n")[0])
-    p.add_argument("runs_dir", metavar="RUNS_DIR")
+    p.add_argument("runs_dir", metavar="RUNS_DIR", nargs="+", help="directories holding run directories (several: "
+                   "their runs together, e.g. each in its own results folder)")
     p.add_argument("--out", required=True, metavar="DIR", help="where the PNGs and results.md go")
     p.add_argument("--final-epochs", type=int, default=3, help="epochs averaged for the final return/score")
     p.add_argument("--evaluations", nargs="+", metavar="CSV", default=[],

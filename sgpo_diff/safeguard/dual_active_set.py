@@ -13,9 +13,29 @@ import numpy as np
 
 from sgpo_diff.safeguard.base import DEPENDENT_SINE, MAX_EXPONENT, NEAR_DEPENDENT_SINE
 
+_NEAR2, _DEP2, _INF = NEAR_DEPENDENT_SINE**2, DEPENDENT_SINE**2, math.inf  # the hot loop's constants
+
 
 def _dot(u, v) -> float:
-    return sum(map(operator.mul, u, v))
+    """u . v with the products added in index order from 0.0 (the order of the numpy copies' explicit sums, on every
+    Python version: ``sum()`` compensates its additions from 3.12 on); two coordinates, the common action size,
+    written out."""
+    if len(u) == 2:
+        return (0.0 + u[0] * v[0]) + u[1] * v[1]
+    s = 0.0
+    for p in map(operator.mul, u, v):
+        s += p
+    return s
+
+
+def _sq_dist(x, y) -> float:
+    """||x - y||^2, the squared differences added in index order from 0.0 (as :func:`_dot`)."""
+    if len(x) == 2:
+        return (0.0 + (x[0] - y[0]) ** 2) + (x[1] - y[1]) ** 2
+    s = 0.0
+    for xc, yc in zip(x, y):
+        s += (xc - yc) ** 2
+    return s
 
 
 def _solve_small(M: list, c: list) -> list:
@@ -78,7 +98,7 @@ class _Slack:
 
     def base(self, x: list) -> float:
         """|a| + |x - a|, the part of the tolerance that depends on x."""
-        return self.norm_a + math.sqrt(sum((xc - ac) ** 2 for xc, ac in zip(x, self.a)))
+        return self.norm_a + math.sqrt(_sq_dist(x, self.a))
 
     def excess(self, A: list, x: list, i: int, base: float | None = None) -> float:
         """A_i x - b_i minus the tolerance (``base``: :meth:`base` of x, if already computed): > 0 iff violated."""
@@ -132,13 +152,15 @@ def _dual_active_set_solve(x, active, u, A, b, considered, slack, max_iter) -> b
     ``slack.orthogonalise``) it is recomputed by :func:`_orthogonalise`, and only a sine below DEPENDENT_SINE
     counts as dependent."""
     m = len(x)
-    zero, tol, mul = slack.zero, slack.tol, operator.mul
+    zero, tol, two = slack.zero, slack.tol, len(x) == 2
     for _ in range(max_iter):
         p, worst, base = -1, 0.0, slack.base(x)
+        x0, x1 = x if two else (0.0, 0.0)
         for i in considered:  # slack.excess(A, x, i, base), inlined (the hot loop of a rollout's corrections)
             if i in active:
                 continue
-            v = sum(map(mul, A[i], x)) - b[i]
+            Ai = A[i]  # A_i . x as _dot adds it
+            v = (((0.0 + Ai[0] * x0) + Ai[1] * x1) if two else _dot(Ai, x)) - b[i]
             if not zero[i]:
                 v -= tol * (abs(b[i]) + base)
             if v > worst:
@@ -155,25 +177,25 @@ def _dual_active_set_solve(x, active, u, A, b, considered, slack, max_iter) -> b
                     except ZeroDivisionError:  # normal equations singular to float64
                         slack.orthogonalise = True
                     else:  # m independent active normals span R^m: n_p lies in their span (exactly 0)
-                        z = [0.0] * m if len(active) >= m else [n_p[c] - sum(ri * Ni[c] for ri, Ni in zip(r, N)) for c in range(m)]
-                if slack.orthogonalise or (len(active) < m and _dot(z, z) <= NEAR_DEPENDENT_SINE**2):
+                        z = [0.0] * m if len(active) >= m else [n_p[c] - _dot(r, [Ni[c] for Ni in N]) for c in range(m)]
+                if slack.orthogonalise or (len(active) < m and _dot(z, z) <= _NEAR2):
                     r, z = _orthogonalise(N, n_p)
                     if len(active) >= m:
                         z = [0.0] * m
             else:
                 r, z = [], list(n_p)
             zz = _dot(z, z)
-            if NEAR_DEPENDENT_SINE**2 >= zz > DEPENDENT_SINE**2:
+            if _NEAR2 >= zz > _DEP2:
                 slack.orthogonalise = True  # p joins nearly dependent normals: orthogonalise from here on
-            t2 = (_dot(n_p, x) - b[p]) / zz if zz > DEPENDENT_SINE**2 else float("inf")  # full step: row p active
-            t1, drop = float("inf"), -1  # partial step: an active multiplier reaches zero
+            t2 = (_dot(n_p, x) - b[p]) / zz if zz > _DEP2 else _INF  # full step: row p active
+            t1, drop = _INF, -1  # partial step: an active multiplier reaches zero
             for q, rq in enumerate(r):
                 if rq > 1e-12 and u[q] / rq < t1:
                     t1, drop = u[q] / rq, q
-            if t1 == float("inf") and t2 == float("inf"):
+            if t1 == _INF and t2 == _INF:
                 return False  # n_p is a non-positive combination of active normals: infeasible
             t = min(t1, t2)
-            if t2 < float("inf"):
+            if t2 < _INF:
                 for c in range(m):
                     x[c] -= t * z[c]
             for q in range(len(u)):
@@ -195,7 +217,7 @@ def _scaled_instance(a_i: list, G_i: list, h_i: list, hi_i: list, lo_i: list):
         big = max(map(abs, g))
         big = big if big > 0 else 1.0
         gs = [u / big for u in g]
-        r = math.sqrt(sum(v * v for v in gs))
+        r = math.sqrt(_dot(gs, gs))
         nk = r * big
         safe = nk if nk > 0 else 1.0
         row, rk = [u / safe for u in g], hk / safe
