@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import math
 import os
 import sys
 import time
@@ -13,9 +14,16 @@ from typing import Any
 import numpy as np
 
 
+_FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
+
+
 def check_action(action: Any) -> np.ndarray:
     """A 2-D action as float64, clipped to [-1, 1]^2; ValueError (before any simulation change) if it is not
     numeric, not of shape (2,), or not finite."""
+    if type(action) is np.ndarray and action.shape == (2,) and action.dtype in _FLOATS:  # a policy's action
+        a0, a1 = action.tolist()
+        if math.isfinite(a0) and math.isfinite(a1):  # np.clip's result, without its per-call overhead
+            return np.array((min(max(a0, -1.0), 1.0), min(max(a1, -1.0), 1.0)))
     try:
         if np.iscomplexobj(np.asarray(action)):
             raise TypeError("complex")

@@ -468,3 +468,26 @@ def test_envs_bullet_stands_alone():
             "print('torch' in sys.modules, sorted(m for m in sys.modules if m.startswith('sgpo_diff')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
     assert out == "False []", out
+
+
+def test_check_action_is_np_clip_bit_for_bit_and_refuses_what_it_cannot_run():
+    """The float-array fast path of envs_bullet.common.check_action gives np.clip's float64 result exactly (signed
+    zeros, the bounds' neighbours, float32 input), and every other input the checked path's answer or error."""
+    from envs_bullet.common import check_action
+
+    rng = np.random.default_rng(0)
+    vals = [0.0, -0.0, 1.0, -1.0, 1.5, -1.5, 1e30, -1e-30, np.nextafter(1, 2), np.nextafter(-1, -2),
+            *rng.normal(size=10) * 2]
+    for dt in (np.float32, np.float64):
+        for a in vals:
+            for b in vals:
+                x = np.array([a, b], dtype=dt)
+                got = check_action(x)
+                assert got.dtype == np.float64
+                assert got.tobytes() == np.clip(x.astype(np.float64), -1.0, 1.0).tobytes()
+    assert check_action([2, -0.5]).tolist() == [1.0, -0.5] and check_action(np.array([3, 0])).tolist() == [1.0, 0.0]
+    for bad, msg in (([np.nan, 0.0], "finite"), (np.array([0.0, np.inf], np.float32), "finite"),
+                     (np.zeros(3), "shape"), (np.zeros((1, 2)), "shape"), (["a", "b"], "numeric"),
+                     (np.array([1j, 0]), "real-valued")):
+        with pytest.raises(ValueError, match=msg):
+            check_action(bad)
