@@ -42,8 +42,8 @@ runs of one seed is an error.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import csv
+import dataclasses
 import io
 import json
 import math
@@ -146,11 +146,15 @@ def _load_run(d: Path) -> tuple[Run | None, dict]:
                float(cfg["cost_limit_per_step"]) * T, rows, real, offline_rows[0] if offline_rows else {}), diff
 
 
+def _roots(runs_dirs: str | Path | Sequence[str | Path]) -> list[Path]:
+    """One RUNS_DIR or several, as a list of paths."""
+    return [Path(runs_dirs)] if isinstance(runs_dirs, (str, Path)) else [Path(r) for r in runs_dirs]
+
+
 def _run_dirs(runs_dirs: str | Path | Sequence[str | Path]) -> list[Path]:
     """The run directories (a config.yaml beside a progress.csv) below each of ``runs_dirs``, each once."""
-    roots = [Path(runs_dirs)] if isinstance(runs_dirs, (str, Path)) else [Path(r) for r in runs_dirs]
     seen, out = set(), []
-    for root in roots:
+    for root in _roots(runs_dirs):
         if not root.is_dir():
             raise FileNotFoundError(f"no run directories under {root}: it is not a directory")
         for prog in sorted(root.rglob("progress.csv")):
@@ -178,7 +182,7 @@ def load_runs(runs_dir: str | Path | Sequence[str | Path]) -> list[Run]:
             runs.append(run)
             diffs.append(diff)
     if not runs:
-        where = runs_dir if isinstance(runs_dir, (str, Path)) else ", ".join(map(str, runs_dir))
+        where = ", ".join(map(str, _roots(runs_dir)))
         raise FileNotFoundError(f"no run directories (config.yaml + progress.csv with rows) under {where}")
     for env in {r.env for r in runs}:  # settings every run of an env shares are no variant: leave them out
         idx = [i for i, r in enumerate(runs) if r.env == env]
@@ -628,8 +632,7 @@ def report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3,
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     groups = group(load_runs(runs_dir))
-    where = runs_dir if isinstance(runs_dir, (str, Path)) else ", ".join(map(str, runs_dir))
-    written, parts = {}, [f"# Results: {where}", ""]
+    written, parts = {}, [f"# Results: {', '.join(map(str, _roots(runs_dir)))}", ""]
     for env, g in groups.items():
         short = env.split("/")[-1]
         png = out / f"{short}.png"
