@@ -152,7 +152,7 @@ def _dual_active_set_solve(x, active, u, A, b, considered, slack, max_iter) -> b
     ``slack.orthogonalise``) it is recomputed by :func:`_orthogonalise`, and only a sine below DEPENDENT_SINE
     counts as dependent."""
     m = len(x)
-    zero, tol, two = slack.zero, slack.tol, len(x) == 2
+    zero, tol, two = slack.zero, slack.tol, m == 2
     for _ in range(max_iter):
         p, worst, base = -1, 0.0, slack.base(x)
         x0, x1 = x if two else (0.0, 0.0)
