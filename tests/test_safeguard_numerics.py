@@ -109,6 +109,26 @@ def test_problems_near_the_float64_maximum_scale_exactly(box):
         np.testing.assert_allclose(x, x_ref, rtol=1e-9, atol=1e-12, err_msg=path)
 
 
+@pytest.mark.parametrize("B", [1, 3])
+def test_a_float32_multiplier_beyond_float32_rounds_to_inf_and_the_action_stays_exact(B):
+    """a = (3e38, 3e38), the row x_1 + x_2 <= -3e38: a* = (-1.5e38, -1.5e38) fits float32, its multiplier
+    2 (G a - h) / |G|^2 = 9e38 does not. In float32 the multiplier is the float64 answer rounded, inf (documented
+    in docs/safeguard.md), and the action is the float64 one rounded, finite; float64 gives both finite."""
+    a, G, h = np.full((B, 2), 3e38), np.ones((B, 1, 2)), np.full((B, 1), -3e38)
+    ref = project(a, G, h)
+    np.testing.assert_allclose(ref.action, -1.5e38, rtol=1e-15)
+    np.testing.assert_allclose(ref.multipliers, 9e38, rtol=1e-15)
+    with np.errstate(over="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        f32 = project(a.astype(np.float32), G.astype(np.float32), h.astype(np.float32))
+    t32 = project(*(torch.tensor(v, dtype=torch.float32) for v in (a, G, h)))
+    for action, lam in ((f32.action, f32.multipliers), (t32.action.numpy(), t32.multipliers.numpy())):
+        assert action.dtype == np.float32 and lam.dtype == np.float32
+        np.testing.assert_array_equal(action, ref.action.astype(np.float32))
+        assert np.isposinf(lam).all()
+    np.testing.assert_array_equal(f32.num_kept, ref.num_kept)
+
+
 def test_cvxpylayers_answers_the_instances_it_cannot_solve_with_the_exact_method():
     """A far-vertex instance makes the conic solver fail (diffcp's SolverError, which used to fail the whole batch):
     the batch is solved instance by instance, and the failing one takes the exact method's answer, named in a
