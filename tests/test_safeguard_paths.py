@@ -1,15 +1,18 @@
 """The exact method's fast paths agree with its general ones: the single-instance numpy path with the batched one
 (bit for bit), the torch path's values with the numpy path's (bit for bit), its hand-written gradients with
-autograd's and finite differences, and the unrolled face solve with torch.linalg."""
+autograd's and finite differences, the unrolled face solve with torch.linalg, and a large batch in blocks on
+several threads with one call's result."""
 
 from __future__ import annotations
+
+import multiprocessing
 
 import numpy as np
 import pytest
 import torch
 from test_safeguard import KINDS, check_kkt, make_instances
 
-from sgpo_diff.safeguard import project
+from sgpo_diff.safeguard import enumeration, project
 from sgpo_diff.safeguard.enumeration import _face_solve, _project_numpy, _project_single
 
 BOXES = ("box", "none", "high", "low", "batch box")
@@ -193,3 +196,74 @@ def test_bench_compare_times_every_row_in_both_trees(tmp_path, capsys):
     assert "is not a checkout of this project" in capsys.readouterr().err
     assert main(["compare"]) == 2
     assert "compare needs --other PATH" in capsys.readouterr().err
+
+
+def _large_batch(seed: int, B: int = 6000, m: int = 2, K: int = 5):
+    """Every kind of instance in one batch: conflicting and feasible rows, zero rows, nearly parallel pairs (the
+    dual active-set method's instances), rows scaled by 1e-3..1e3 and instances by 1e-20..1e20."""
+    parts = [make_instances(seed + i, B // len(KINDS), m, K, kind) for i, kind in enumerate(KINDS)]
+    a, G, h = (np.concatenate(v) for v in zip(*parts))
+    rng = np.random.default_rng(seed)
+    near = rng.random(len(a)) < 0.02
+    G[near, 1] = G[near, 0] + rng.normal(size=(near.sum(), m)) * 1e-8
+    G = G * rng.choice([1e-3, 1.0, 1e3], size=(len(a), K, 1))
+    scale = 10.0 ** rng.integers(-20, 21, size=(len(a), 1))
+    return a * scale, G, h * scale, -scale * rng.uniform(0.5, 1.5, size=(len(a), m)), scale * np.ones(m)
+
+
+@pytest.mark.parametrize("box", [True, False])
+def test_a_large_batch_in_blocks_on_threads_is_one_calls_result_bit_for_bit(box, monkeypatch):
+    """The per-instance stages of the batched solve (the scaling, the fast path, the pair test, the enumeration)
+    run over blocks of instances, on torch.get_num_threads() threads: with 1, 2 and 3 threads, numpy and torch,
+    every output is the one a single block gives."""
+    a, G, h, lo, hi = _large_batch(7)
+    box_ = (lo, hi) if box else (None, None)
+    threads = torch.get_num_threads()
+    try:
+        with monkeypatch.context() as mp:  # the reference: one block, one chunk, one thread
+            mp.setattr(enumeration, "_BLOCK", 10**9)
+            mp.setattr(enumeration, "_CHUNK_ELEMENTS", 10**12)
+            torch.set_num_threads(1)
+            ref = project(a, G, h, *box_)
+            ref_t = project(*(torch.tensor(v, dtype=torch.float32) for v in (a, G, h)), *(
+                None if v is None else torch.tensor(v, dtype=torch.float32) for v in box_))
+        assert 0 < (ref.num_kept < 5).sum() < len(a)  # rows dropped in some instances, not all
+        monkeypatch.setattr(enumeration, "_BLOCK", 1000)  # six blocks of the scaling stages, nine of the enumeration
+        for n in (1, 2, 3):
+            torch.set_num_threads(n)
+            assert _bits(project(a, G, h, *box_)) == _bits(ref), n
+            got = project(*(torch.tensor(v, dtype=torch.float32) for v in (a, G, h)), *(
+                None if v is None else torch.tensor(v, dtype=torch.float32) for v in box_))
+            assert [t.numpy().tobytes() for t in (got.action, got.multipliers, got.box_multipliers, got.num_kept)] == [
+                t.numpy().tobytes() for t in (ref_t.action, ref_t.multipliers, ref_t.box_multipliers, ref_t.num_kept)]
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _project_in_child(queue):
+    torch.set_num_threads(2)
+    a, G, h, lo, hi = _large_batch(3)
+    queue.put(project(a, G, h, lo, hi).action.tobytes())
+
+
+@pytest.mark.skipif("fork" not in multiprocessing.get_all_start_methods(), reason="needs the fork start method")
+def test_a_forked_process_projects_a_large_batch_on_its_own_threads():
+    """The thread pool is per process: a child forked after the parent used it (a sweep's worker, a DataLoader)
+    makes its own instead of waiting on threads it does not have."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        a, G, h, lo, hi = _large_batch(3)
+        expected = project(a, G, h, lo, hi).action.tobytes()  # the parent's pool now exists
+        ctx = multiprocessing.get_context("fork")
+        queue = ctx.Queue()
+        child = ctx.Process(target=_project_in_child, args=(queue,), daemon=True)
+        child.start()
+        try:
+            got = queue.get(timeout=60)  # a child waiting on its parent's threads never answers
+            child.join(timeout=60)
+        finally:
+            child.kill()
+        assert child.exitcode == 0 and got == expected
+    finally:
+        torch.set_num_threads(threads)

@@ -13,6 +13,8 @@ import functools
 import itertools
 import math
 import operator
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from math import comb
 
@@ -176,14 +178,38 @@ def _select(a: np.ndarray, A: np.ndarray, b: np.ndarray, K: int, sets: _ActiveSe
     return best, kstar.astype(np.int64), action, nu_best
 
 
+_POOLS: dict = {}  # (process id, threads) -> ThreadPoolExecutor; a forked child makes its own
+
+
+def _pool(threads: int) -> ThreadPoolExecutor:
+    key = (os.getpid(), threads)
+    if key not in _POOLS:
+        _POOLS[key] = ThreadPoolExecutor(threads, thread_name_prefix="safeguard")
+    return _POOLS[key]
+
+
+_BLOCK = 4096  # instances per block of the per-instance stages of _solve (the scaling, the fast path, the pair test)
+_THREADED_BLOCKS = 4  # fewer blocks run on the calling thread (B = 1024 read no faster on threads)
+
+
+def _in_blocks(fn, arrays: tuple, block: int) -> tuple:
+    """``fn(*arrays)`` over blocks of at most ``block`` instances (the first axis; ``None`` entries pass through),
+    concatenated. For an ``fn`` that treats every instance on its own this is one call's result bit for bit; from
+    ``_THREADED_BLOCKS`` blocks on, they run on ``torch.get_num_threads()`` threads (numpy releases the GIL in its
+    loops)."""
+    starts = range(0, len(arrays[0]), block)
+    if len(starts) <= 1:
+        return fn(*arrays)
+    part = lambda i: fn(*(None if v is None else v[i : i + block] for v in arrays))  # noqa: E731
+    threads = min(torch.get_num_threads(), len(starts)) if len(starts) >= _THREADED_BLOCKS else 1
+    parts = list(_pool(threads).map(part, starts)) if threads > 1 else [part(i) for i in starts]
+    return tuple(None if p[0] is None else np.concatenate(p) for p in zip(*parts))
+
+
 def _select_batch(a, A, b, K, sets, tol):
-    """:func:`_select` over the batch in chunks that keep the candidate arrays in cache."""
-    B, n, _ = A.shape
-    chunk = max(1, _CHUNK_ELEMENTS // (len(sets.maxrow) * n))
-    if B <= chunk:
-        return _select(a, A, b, K, sets, tol)
-    parts = [_select(a[i : i + chunk], A[i : i + chunk], b[i : i + chunk], K, sets, tol) for i in range(0, B, chunk)]
-    return tuple(np.concatenate(p) for p in zip(*parts))
+    """:func:`_select` over the batch in chunks that keep the candidate arrays in cache (on several threads)."""
+    chunk = max(1, _CHUNK_ELEMENTS // (len(sets.maxrow) * A.shape[1]))
+    return _in_blocks(lambda a_, A_, b_: _select(a_, A_, b_, K, sets, tol), (a, A, b), chunk)
 
 
 def _split_multipliers(lam_full, K: int, m: int, has_low: bool, has_high: bool):
@@ -256,6 +282,24 @@ def _near_dependent(A: np.ndarray, K: int) -> np.ndarray:
     return out
 
 
+def _scaled_problem(a, G, h, low, high, x, tol):
+    """The scaled unit-row problem of instances whose clip x = clip(a) misses a row, and the fast path's verdict
+    on it: ``(G_hat, h_hat, |G_k|, s, a_hat, low_hat, high_hat, easy, k_easy)``."""
+    Gn, hn, norms = _unit_rows(G, h)
+    s = _instance_scale(a, hn, norms, low, high)
+    sc = lambda v: None if v is None else v / s[:, None]  # noqa: E731
+    a_s, h_s, lo_s, hi_s = sc(a), hn / s[:, None], sc(low), sc(high)
+    easy, k_easy = _fast_path(x / s[:, None], a_s, Gn, h_s, lo_s, hi_s, tol)
+    return Gn, h_s, norms, s, a_s, lo_s, hi_s, easy, k_easy
+
+
+def _enumerable(Gn, h_s, lo_s, hi_s, K: int):
+    """``(A, b, enumerable)``: the constraints A x <= b of scaled instances, and which of them the enumeration
+    solves (not those with nearly dependent normals, whose vertices its normal equations lose)."""
+    A, b = _constraints(Gn, h_s, lo_s, hi_s)
+    return A, b, ~_near_dependent(A, K)
+
+
 def _solve(a, G, h, low, high, tol, sets: _ActiveSets, need_support: bool = False):
     """Algorithm 1 for a float64 batch: ``(a*, k*, support, row multipliers, box multipliers)`` (the support, in
     the padded layout of :class:`_ActiveSets`, only with ``need_support``).
@@ -279,19 +323,14 @@ def _solve(a, G, h, low, high, tol, sets: _ActiveSets, need_support: bool = Fals
         nu[:, K + m * has_high : n] = np.maximum(low - a, 0)
     few = todo  # the instances for the plain-Python dual active-set method
     if todo.size > _SMALL_BATCH:
-        Gn, hn, norms = _unit_rows(G[todo], h[todo])
-        lo_t, hi_t = (None if v is None else v[todo] for v in (low, high))
-        s = _instance_scale(a[todo], hn, norms, lo_t, hi_t)
-        sc = lambda v: None if v is None else v / s[:, None]  # noqa: E731
-        a_s, h_s, lo_s, hi_s = sc(a[todo]), hn / s[:, None], sc(lo_t), sc(hi_t)
-        easy, k_easy = _fast_path(action[todo] / s[:, None], a_s, Gn, h_s, lo_s, hi_s, tol)
+        take = lambda i, *arrays: tuple(None if v is None else v[i] for v in arrays)  # noqa: E731
+        Gn, h_s, norms, s, a_s, lo_s, hi_s, easy, k_easy = _in_blocks(
+            lambda *v: _scaled_problem(*v, tol), take(todo, a, G, h, low, high, action), _BLOCK)
         kstar[todo] = k_easy
         hard = np.flatnonzero(~easy)
         enumerate_ = np.zeros(hard.size, dtype=bool)  # the rest: few corrections, or nearly dependent normals
         if hard.size > _SMALL_BATCH:  # many corrections: the enumeration, vectorised
-            pick = lambda v: None if v is None else v[hard]  # noqa: E731
-            A, b = _constraints(Gn[hard], h_s[hard], pick(lo_s), pick(hi_s))
-            enumerate_ = ~_near_dependent(A, K)  # their vertices are lost by the enumeration's normal equations
+            A, b, enumerate_ = _in_blocks(lambda *v: _enumerable(*v, K), take(hard, Gn, h_s, lo_s, hi_s), _BLOCK)
             if enumerate_.sum() <= _SMALL_BATCH:
                 enumerate_[:] = False
         few = todo[hard[~enumerate_]]  # the dual active-set method
