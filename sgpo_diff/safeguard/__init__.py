@@ -22,10 +22,11 @@ Two methods solve the same problem:
   feasible candidate of smallest distance (ties broken towards non-negative multipliers). The same candidates
   decide feasibility: P_k is non-empty iff some candidate using rows < k satisfies rows < k and the box, so
   k* = max over candidates of the index of their first violated row. The selection runs in vectorised numpy
-  without autograd (a large batch in blocks, on ``torch.get_num_threads()`` threads); for torch inputs its a* and multipliers are the values (the same bits as the numpy path's),
-  and the gradients with respect to ``a``, ``G``, ``h``, ``low`` and ``high`` are exact: those of the projection
-  onto the active face, written out in a custom backward on the inputs' device (no autograd graph). With numpy
-  inputs the whole path stays in numpy, and a batch of one instance (a rollout with one env) in plain Python.
+  without autograd (a large batch in blocks, on ``torch.get_num_threads()`` threads); for torch inputs its a* and
+  multipliers are the values (the same bits as the numpy path's), and the gradients with respect to ``a``,
+  ``G``, ``h``, ``low`` and ``high`` are exact: those of the projection onto the active face, written out in a
+  custom backward on the inputs' device (no autograd graph). With numpy inputs the whole path stays in numpy, and
+  a batch of one instance (a rollout with one env) in plain Python.
   A few instances (a rollout step) take the dual active-set method of Goldfarb and Idnani instead.
 * ``method="cvxpylayers"`` solves the kept problem with a DPP ``CvxpyLayer`` (built once per shape, cached).
   The prefix k* is decided *before* the layer solves, by LP feasibility checks (scipy's HiGHS), because an
