@@ -218,6 +218,7 @@ def test_a_large_batch_in_blocks_on_threads_is_one_calls_result_bit_for_bit(box,
     every output is the one a single block gives."""
     a, G, h, lo, hi = _large_batch(7)
     box_ = (lo, hi) if box else (None, None)
+    as_torch = [None if v is None else torch.tensor(v, dtype=torch.float32) for v in (a, G, h, *box_)]
     threads = torch.get_num_threads()
     try:
         with monkeypatch.context() as mp:  # the reference: one block, one chunk, one thread
@@ -225,17 +226,13 @@ def test_a_large_batch_in_blocks_on_threads_is_one_calls_result_bit_for_bit(box,
             mp.setattr(enumeration, "_CHUNK_ELEMENTS", 10**12)
             torch.set_num_threads(1)
             ref = project(a, G, h, *box_)
-            ref_t = project(*(torch.tensor(v, dtype=torch.float32) for v in (a, G, h)), *(
-                None if v is None else torch.tensor(v, dtype=torch.float32) for v in box_))
+            ref_t = project(*as_torch)
         assert 0 < (ref.num_kept < 5).sum() < len(a)  # rows dropped in some instances, not all
         monkeypatch.setattr(enumeration, "_BLOCK", 1000)  # six blocks of the scaling stages, nine of the enumeration
         for n in (1, 2, 3):
             torch.set_num_threads(n)
             assert _bits(project(a, G, h, *box_)) == _bits(ref), n
-            got = project(*(torch.tensor(v, dtype=torch.float32) for v in (a, G, h)), *(
-                None if v is None else torch.tensor(v, dtype=torch.float32) for v in box_))
-            assert [t.numpy().tobytes() for t in (got.action, got.multipliers, got.box_multipliers, got.num_kept)] == [
-                t.numpy().tobytes() for t in (ref_t.action, ref_t.multipliers, ref_t.box_multipliers, ref_t.num_kept)]
+            assert _bits(project(*as_torch)) == _bits(ref_t), n
     finally:
         torch.set_num_threads(threads)
 

@@ -321,9 +321,9 @@ def _solve(a, G, h, low, high, tol, sets: _ActiveSets, need_support: bool = Fals
         nu[:, K : K + m] = np.maximum(a - high, 0)  # stationarity of the clip: x - a = -nu n
     if low is not None:
         nu[:, K + m * has_high : n] = np.maximum(low - a, 0)
+    take = lambda i, *arrays: tuple(None if v is None else v[i] for v in arrays)  # noqa: E731
     few = todo  # the instances for the plain-Python dual active-set method
     if todo.size > _SMALL_BATCH:
-        take = lambda i, *arrays: tuple(None if v is None else v[i] for v in arrays)  # noqa: E731
         Gn, h_s, norms, s, a_s, lo_s, hi_s, easy, k_easy = _in_blocks(
             lambda *v: _scaled_problem(*v, tol), take(todo, a, G, h, low, high, action), _BLOCK)
         kstar[todo] = k_easy
@@ -347,8 +347,7 @@ def _solve(a, G, h, low, high, tol, sets: _ActiveSets, need_support: bool = Fals
             scale = np.concatenate([np.where(norms[hard] > 0, norms[hard], 1.0), np.ones((hard.size, n - K))], axis=1)
             nu[idx] = nu_h[:, :n] * sh / scale
     if few.size:  # few corrections (a rollout over envs); the dual active-set method covers the shortcuts' cases
-        pick = lambda v: None if v is None else v[few]  # noqa: E731
-        action[few], kstar[few], sup, nu[few] = _solve_few(a[few], G[few], h[few], pick(low), pick(high), tol)
+        action[few], kstar[few], sup, nu[few] = _solve_few(*take(few, a, G, h, low, high), tol)
         if need_support:
             support[few] = sup
     if has_low or has_high:  # the box holds exactly (a*'s bound coordinates equal the bound)
