@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
+import numpy as np
 import torch
 
 from sgpo_diff.algos.cpo import CPO
@@ -73,6 +74,26 @@ def guide_loss(
     return -gaussian_log_prob(mu, log_std, target).mean()
 
 
+def predicted_breach(net: LookaheadNet, obs: torch.Tensor, act_exec: torch.Tensor, c_step: torch.Tensor,
+                     d_step: float) -> np.ndarray:
+    """Per horizon i, the share of steps whose executed action is predicted to breach the step-wise limit:
+    ``g_i(s)^T a_exec + b_i(s) + c_step(s) > d_step`` (eq. 7, with the networks the rollout used)."""
+    with torch.no_grad():
+        g, b = net(obs)
+        pred = torch.einsum("bkm,bm->bk", g, act_exec.to(g.dtype)) + b + c_step.to(g.dtype)[:, None]
+    return (pred > d_step).double().mean(dim=0).numpy()
+
+
+def adapt_margin(margin: np.ndarray, breach: np.ndarray, lr: float, target: float, upper: float) -> np.ndarray:
+    """The adaptive margin (beyond the paper): projected dual ascent on the breach rate, as a Lagrange multiplier
+    adapts to a cost, ``mu_i <- clip(mu_i + lr (breach_i - target), 0, upper)``.
+
+    A row whose executed action is predicted to breach d_step asked for more than the action box could give (or
+    was dropped): the margin then grows, so row i binds earlier, farther from the hazard, where an action inside
+    the box can still obey it; it shrinks again while breaches are rarer than ``target``."""
+    return np.clip(margin + lr * (np.asarray(breach, np.float64) - target), 0.0, upper)
+
+
 def resolve_d_step(cfg: TrainConfig) -> float:
     """``cfg.d_step``, or -sigma * Phi^-1(1 - eps) (eq. 6) when ``cfg.d_step_sigma > 0``."""
     if cfg.d_step_sigma > 0:
@@ -97,8 +118,10 @@ class SGPO(NoExtras):
                                             cfg.sg_fallback, cfg.sg_feasibility, cfg.sg_executed,
                                             cfg.safeguard_method)
         self.corrector = self.safeguard
+        self.adaptive = cfg.sg_margin_lr > 0
+        margin_columns = (*(f"sg_breach_{i}" for i in self.net.horizons), *(f"sg_margin_{i}" for i in self.net.horizons))
         self.columns = (*CPO.columns, *STAT_COLUMNS, "guide_loss", *(f"lookahead_l1_{i}" for i in self.net.horizons),
-                        *CV_SOURCE_COLUMNS)
+                        *CV_SOURCE_COLUMNS, *(margin_columns if self.adaptive else ()))
 
     def update(self, batch: Batch) -> dict[str, float]:
         if batch.sg is None:
@@ -125,6 +148,13 @@ class SGPO(NoExtras):
             stats["guide_loss"] = float(guide())
         eta = self.cfg.eta
         stats.update(self.cpo.update(batch, extra_objective=(lambda: -eta * guide()) if eta > 0 else None))
+        if self.adaptive:  # before fit_models: the breaches of the networks this rollout used
+            breach = predicted_breach(self.net, batch.obs, batch.act_exec, batch.c_step, guard.d_step)
+            cfg = self.cfg
+            guard.margin[:] = adapt_margin(guard.margin, breach, cfg.sg_margin_lr, cfg.sg_margin_target,
+                                           cfg.sg_margin_max)
+            for i, q, mu in zip(guard.horizons, breach, guard.margin):
+                stats[f"sg_breach_{i}"], stats[f"sg_margin_{i}"] = float(q), float(mu)
         return stats
 
     def fit_models(self, buf: RolloutBuffer) -> dict[str, float]:
@@ -145,8 +175,11 @@ class SGPO(NoExtras):
         return {f"lookahead_l1_{i}": float(v) for i, v in zip(self.net.horizons, fit["l1_after"])}
 
     def state_dict(self) -> dict:
-        return {"lookahead": self.net.state_dict(), "lookahead_activation": self.net.activation,
-                "lookahead_opt": self.opt.state_dict(), "cpo": self.cpo.state_dict()}
+        state = {"lookahead": self.net.state_dict(), "lookahead_activation": self.net.activation,
+                 "lookahead_opt": self.opt.state_dict(), "cpo": self.cpo.state_dict()}
+        if self.adaptive:
+            state["sg_margin"] = torch.as_tensor(self.safeguard.margin.copy())
+        return state
 
     def load_state_dict(self, state: dict) -> None:
         if "lookahead" not in state:
@@ -159,3 +192,12 @@ class SGPO(NoExtras):
         self.net.load_state_dict(state["lookahead"])
         self.opt.load_state_dict(state["lookahead_opt"])
         self.cpo.load_state_dict(state["cpo"])
+        margin = state.get("sg_margin")
+        if self.adaptive != (margin is not None):
+            raise ValueError("its adaptive safeguard margin does not match the run's config.yaml (sg_margin_lr "
+                             f"{self.cfg.sg_margin_lr}); if the checkpoint belongs to this run, restore that key")
+        if margin is not None:
+            margin = np.asarray(margin, np.float64)
+            if margin.shape != self.safeguard.margin.shape or not (np.isfinite(margin).all() and (margin >= 0).all()):
+                raise ValueError(f"its safeguard margin {margin.tolist()} is not one number >= 0 per horizon")
+            self.safeguard.margin[:] = margin

@@ -139,11 +139,15 @@ class LookaheadSafeguard:
     ``model`` is a :class:`~sgpo_diff.lookahead.LookaheadModel`; ``d_step`` the step-wise limit of eq. 6;
     ``low``/``high`` the action box; ``method`` project()'s solver (exact or cvxpylayers). The options are fixed at
     construction; :meth:`replace` gives a safeguard with some of them changed (another model, feasibility).
+
+    ``margin`` (beyond the paper): mu_i >= 0 per horizon, which tightens row i to ``g_i^T a* + b_i + c_step <=
+    d_step - mu_i``; zero (the default) is eq. 8. It is read at every call, so the adaptive margin of SGPO
+    (``sgpo_diff.algos.sgpo.adapt_margin``) updates it in place between epochs, as the optimiser updates the model.
     """
 
     def __init__(self, model: LookaheadModel, d_step: float, low: np.ndarray, high: np.ndarray,
                  fallback: str = "none", feasibility: str = "rows", executed: str = "clip",
-                 method: str = "exact") -> None:
+                 method: str = "exact", margin=None) -> None:
         if fallback not in FALLBACKS:
             raise ValueError(f"unknown fallback {fallback!r}; choose one of {FALLBACKS}")
         if feasibility not in FEASIBILITY:
@@ -153,11 +157,16 @@ class LookaheadSafeguard:
         self.model, self.d_step, self.fallback, self.feasibility = model, float(d_step), fallback, feasibility
         self.executed, self.method = executed, method
         self.low, self.high = np.asarray(low, np.float64), np.asarray(high, np.float64)
+        K = len(model.horizons)
+        self.margin = np.zeros(K) if margin is None else np.asarray(margin, np.float64)
+        if self.margin.shape != (K,) or not (np.isfinite(self.margin).all() and (self.margin >= 0).all()):
+            raise ValueError(f"margin must be {K} finite numbers >= 0 (one per horizon), got {margin!r}")
 
     def replace(self, **changes) -> LookaheadSafeguard:
         """A new safeguard with the given constructor arguments changed (e.g. ``model=``, ``feasibility=``)."""
         kw = dict(model=self.model, d_step=self.d_step, low=self.low, high=self.high, fallback=self.fallback,
-                  feasibility=self.feasibility, executed=self.executed, method=self.method)
+                  feasibility=self.feasibility, executed=self.executed, method=self.method,
+                  margin=self.margin)
         return LookaheadSafeguard(**(kw | changes))
 
     @property
@@ -169,7 +178,8 @@ class LookaheadSafeguard:
         with torch.no_grad():
             g, b = self.model(obs)
         c = torch.as_tensor(np.asarray(c_step), dtype=g.dtype)
-        return safeguard_rows(g, b, c, self.d_step)
+        G, h = safeguard_rows(g, b, c, self.d_step)
+        return (G, h - torch.as_tensor(self.margin, dtype=h.dtype)) if self.margin.any() else (G, h)
 
     def _box(self):
         return (self.low, self.high) if self.feasibility == "box" else (None, None)
@@ -179,6 +189,8 @@ class LookaheadSafeguard:
         g, b = self.model.forward_numpy(obs.numpy())  # numpy: no torch overhead per rollout step
         c_step = np.array(c_step, np.float64)
         G, h = safeguard_rows(g.astype(np.float64), b, c_step, self.d_step)
+        if self.margin.any():
+            h = h - self.margin
         a = np.array(action, np.float64)
         res = project(a, G, h, *self._box(), method=self.method)
         a_star = res.action
