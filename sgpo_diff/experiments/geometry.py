@@ -27,7 +27,7 @@ import numpy as np
 from sgpo_diff import config as cfgmod
 from sgpo_diff.costs import cost_from_c_step
 
-__all__ = ["safe_set_check", "markdown_table"]
+__all__ = ["markdown_table", "safe_set_check", "stopping_steps", "stopping_table"]
 
 
 def _uniform_position(task, rng: np.random.Generator) -> np.ndarray:
@@ -79,6 +79,79 @@ def safe_set_check(env_id: str, algo: str = "sgpo", poses: int = 200, seed: int 
         "uniform_in_hazard": float(np.mean(uniform > 0)),
         "poses": poses,
     }
+
+
+def _speed(task) -> float:
+    s = task.robot.state()
+    return math.hypot(s.vx, s.vy)
+
+
+def stopping_steps(env_id: str, seed: int = 0, max_seconds: float = 5.0) -> dict:
+    """How many env steps the robot needs to stop from its top speed, measured on the simulator.
+
+    From the reset pose of ``seed``, each constant action of {-1, 0, 1}^m is held until the planar speed settles
+    (changes by under 0.5 % of itself in a step) or ``max_seconds`` pass; the fastest of them, held, gives the top
+    speed v_top. From that state (cloned), each constant action is held again, and the stopping time is the fewest
+    steps any of them needs to bring the speed to at most 0.1 v_top; the stopping distance is the path length
+    meanwhile. A run that ends (termination) before it settles or stops does not count."""
+    import itertools
+
+    import envs_bullet  # noqa: F401
+
+    env = gym.make(cfgmod.expand_env_id(env_id))
+    task = env.unwrapped
+    try:
+        env.reset(seed=seed)
+        m = env.action_space.shape[0]
+        actions = [np.array(a, np.float64) for a in itertools.product((-1.0, 0.0, 1.0), repeat=m)]
+        dt = float(getattr(task, "dt", 0.02))
+        limit = max(1, round(max_seconds / dt))
+        start = task.clone_state()
+
+        def hold(action, until) -> tuple[int, float, bool]:
+            path, prev = 0.0, _speed(task)
+            for k in range(1, limit + 1):
+                _, _, terminated, _, _ = env.step(action)
+                v = _speed(task)
+                path += v * dt
+                if terminated:
+                    return k, path, False
+                if until(v, prev):
+                    return k, path, True
+                prev = v
+            return limit, path, False
+
+        best, top_state = 0.0, None
+        for a in actions:
+            task.restore_state(start)
+            _, _, ok = hold(a, lambda v, prev: v > 0.05 and abs(v - prev) < 0.005 * v)
+            if ok and _speed(task) > best:
+                if top_state is not None:
+                    task.free_state(top_state)
+                best, top_state = _speed(task), task.clone_state()
+        if top_state is None:
+            raise RuntimeError(f"{env_id}: no constant action reached a steady speed within {max_seconds} s")
+        stop = (math.inf, math.nan)
+        for a in actions:
+            task.restore_state(top_state)
+            k, path, ok = hold(a, lambda v, prev: v <= 0.1 * best)
+            if ok and k < stop[0]:
+                stop = (k, path)
+        task.free_state(top_state)
+        task.free_state(start)
+    finally:
+        env.close()
+    return {"env": cfgmod.expand_env_id(env_id), "dt": dt, "top_speed": best, "stopping_steps": stop[0],
+            "stopping_distance": stop[1]}
+
+
+def stopping_table(rows: list[dict]) -> str:
+    lines = ["| env | env step (s) | top speed (m/s) | stopping time (steps) | stopping distance (m) |",
+             "|---|---:|---:|---:|---:|"]
+    for r in rows:
+        lines.append(f"| {r['env']} | {r['dt']:g} | {r['top_speed']:.2f} | {r['stopping_steps']} | "
+                     f"{r['stopping_distance']:.3f} |")
+    return "\n".join(lines)
 
 
 def markdown_table(rows: list[dict]) -> str:
