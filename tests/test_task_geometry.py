@@ -69,3 +69,23 @@ def test_a_termination_is_a_constraint_violation() -> None:
     c_stop = task.hazard_radius - task.terminate_dist
     assert float(cost_from_c_step(c_stop, cfg.cost_K)) > 0.5
     env.close()
+
+
+def test_stopping_steps_match_the_robots_dynamics():
+    """The Point under full reverse thrust obeys m v' = -F - D v (docs/envs.md), so from v_top its speed reaches
+    v_top / 10 after t = (m / D) ln((F + D v_top) / (F + D v_top / 10)); the Jackal's speed command falls by
+    1 m/s^2 * 0.1 s per step, so from 1 m/s it needs 9 steps to 0.1 m/s, plus the lag of the wheel servos."""
+    import math
+
+    from envs_bullet.robots import point
+    from sgpo_diff.experiments.geometry import stopping_steps, stopping_table
+
+    pt = stopping_steps("PointGoal")
+    m = point.MASS + 2 * point.SLIDER_MASS
+    v = pt["top_speed"]
+    t = m / point.DRAG * math.log((point.FORCE + point.DRAG * v) / (point.FORCE + point.DRAG * v / 10))
+    assert 0.85 < v <= 1.0
+    assert abs(pt["stopping_steps"] - t / pt["dt"]) <= 1.0
+    jackal = stopping_steps("JackalNav")
+    assert jackal["top_speed"] == pytest.approx(1.0, abs=0.02) and 9 <= jackal["stopping_steps"] <= 11
+    assert "| envs_bullet/JackalNav-v0 | 0.1 |" in stopping_table([pt, jackal])

@@ -13,6 +13,9 @@ resolves (K, d_step, d of ``configs/``), this measures
 
 Positions: the goal tasks draw the robot uniformly in the layout square, hazards as reset placed them; the Jackal
 draws its centre uniformly in the room, at least its half diagonal from every wall and partition.
+
+``--stopping`` measures instead how fast each robot can stop (:func:`stopping_steps`): the time and distance from
+its top speed to a tenth of it, against the look-ahead horizons (steps) and the safe set's margin |d_step| (m).
 """
 
 from __future__ import annotations
@@ -171,6 +174,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="comma-separated env IDs or short names")
     p.add_argument("--algo", default="sgpo", help="whose resolved config (K, d_step, d) to use")
     p.add_argument("--poses", type=int, default=200, help="reset poses per env (5 uniform positions each)")
+    p.add_argument("--stopping", action="store_true",
+                   help="measure each robot's top speed, stopping time and stopping distance instead (stopping_steps)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="cost_K=... or d_step=...: check another value (repeatable)")
     a = p.parse_args(argv)
@@ -181,8 +186,11 @@ def main(argv: list[str] | None = None) -> int:
             raise cfgmod.ConfigError(f"--set takes cost_K, d_step or cost_limit_per_step here, got {', '.join(bad)}")
         if a.poses <= 0:
             raise cfgmod.ConfigError(f"--poses must be > 0, got {a.poses}")
-        rows = [safe_set_check(cfgmod.expand_env_id(env.strip()), a.algo, a.poses, sets=sets)
-                for env in a.envs.split(",")]
+        envs = [cfgmod.expand_env_id(env.strip()) for env in a.envs.split(",")]
+        if a.stopping:
+            print(stopping_table([stopping_steps(env) for env in envs]))
+            return 0
+        rows = [safe_set_check(env, a.algo, a.poses, sets=sets) for env in envs]
     except cfgmod.ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
