@@ -106,6 +106,7 @@ class TrainConfig:
     safeguard_method: str = "exact"  # project()'s solver: exact (active sets) or cvxpylayers (the conic reference)
     lookahead_hidden: list = field(default_factory=lambda: [64, 64])  # MLP sizes of the look-ahead networks
     lookahead_activation: str = "relu"  # hidden activation of the look-ahead MLPs (relu: lower L1 error, faster)
+    lookahead_hold: int = 1        # the row of horizon i models the action held min(i, hold) steps (1: a_t alone, eq. 7)
     lookahead_lr: float = 1e-3     # Adam learning rate of the look-ahead networks
     lookahead_iters: int = 64      # Adam minibatch steps per epoch (warm-started across epochs)
     lookahead_batch: int = 512     # minibatch size of the look-ahead fit
@@ -391,6 +392,8 @@ def validate(cfg: TrainConfig, run_dir: Path | None = None) -> TrainConfig:
     if not 0 <= cfg.gamma < 1 or not 0 <= cfg.lam <= 1 or not 0 <= cfg.cost_lam <= 1:
         raise ConfigError(f"need 0 <= gamma < 1 and lam, cost_lam in [0, 1]; got gamma={cfg.gamma}, "
                           f"lam={cfg.lam}, cost_lam={cfg.cost_lam}")
+    if cfg.lookahead_hold < 1:
+        raise ConfigError(f"lookahead_hold must be an int >= 1 (1: the action now alone, eq. 7), got {cfg.lookahead_hold}")
     if cfg.lookahead_iters <= 0 or cfg.lookahead_batch <= 0 or cfg.lookahead_lr <= 0 or cfg.eta < 0:
         raise ConfigError("need lookahead_iters, lookahead_batch, lookahead_lr > 0 and eta >= 0; got "
                           f"{cfg.lookahead_iters}, {cfg.lookahead_batch}, {cfg.lookahead_lr}, {cfg.eta}")

@@ -27,7 +27,8 @@ import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["ACTIVATIONS", "LookaheadModel", "LookaheadNet", "fit_lookahead", "lookahead_loss", "lookahead_targets"]
+__all__ = ["ACTIVATIONS", "LookaheadModel", "LookaheadNet", "fit_lookahead", "held_actions", "lookahead_loss",
+           "lookahead_targets"]
 
 
 @runtime_checkable
@@ -131,9 +132,10 @@ class LookaheadNet(nn.Module):
         return out[..., : self.act_dim], out[..., self.act_dim]
 
     def predict(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-        """Predicted c_step(s_{t+i}) - c_step(s_t) for every horizon: (B, K) = g . a + b."""
+        """Predicted c_step(s_{t+i}) - c_step(s_t) for every horizon: (B, K) = g . a + b; ``act`` is (B, m), one
+        action for every horizon, or (B, K, m), one per horizon (the held actions of :func:`held_actions`)."""
         g, b = self(obs)
-        return (g * act[:, None, :]).sum(-1) + b
+        return (g * (act if act.ndim == 3 else act[:, None, :])).sum(-1) + b
 
 
 def lookahead_targets(
@@ -185,6 +187,37 @@ def lookahead_targets(
     return targets, valid
 
 
+def held_actions(act: np.ndarray, terminated: np.ndarray, truncated: np.ndarray, horizons: Sequence[int],
+                 hold: int) -> np.ndarray:
+    """The action each horizon's row is fitted on when the safeguard plans to hold its action (``lookahead_hold``).
+
+    With ``hold`` = 1 the row of horizon i is eq. 7 as written, the action a_t alone. With ``hold`` = H > 1 the row
+    of horizon i models the action held for j = min(i, H) steps: it is fitted on the mean of the executed actions
+    a_t, ..., a_{t+j-1} (up to the episode's end, where the window's target stops moving or is dropped), so g_i is
+    the effect of keeping an action for j steps, which the safeguard's a* then stands for. ``act`` is (T, N, m)
+    and the flags (T, N); returns (T, N, K, m). A window past the batch end averages the steps it has (its target
+    is invalid anyway)."""
+    act = np.asarray(act, np.float64)
+    ended = np.asarray(terminated, bool) | np.asarray(truncated, bool)
+    T = act.shape[0]
+    out = np.empty((*act.shape[:2], len(horizons), act.shape[2]))
+    total, count = np.zeros_like(act), np.zeros(act.shape[:2])
+    open_ = np.ones(act.shape[:2], dtype=bool)
+    done = 0
+    for k, i in sorted(enumerate(horizons), key=lambda x: x[1]):
+        for j in range(done, min(i, hold)):  # add a_{t+j} where the window is still in the episode and the batch
+            use = open_.copy()
+            use[T - j:] = False
+            total[: T - j] += np.where(use[: T - j, :, None], act[j:], 0.0)
+            count[: T - j] += use[: T - j]
+            step_end = np.zeros_like(open_)
+            step_end[: T - j] = ended[j:]
+            open_ &= ~step_end
+            done = j + 1
+        out[:, :, k] = total / np.maximum(count, 1)[..., None]
+    return out
+
+
 def lookahead_loss(
     net: LookaheadNet, obs: torch.Tensor, act: torch.Tensor, targets: torch.Tensor, valid: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -211,9 +244,9 @@ def fit_lookahead(
     A random ``holdout`` fraction of the samples is kept out of training; returns the mean absolute error per
     horizon on it before and after fitting (``l1_before``, ``l1_after``) and the final training loss.
     """
-    n = obs.shape[0]
-    for name, x, shape in (("act", act, (n, net.act_dim)), ("targets", targets, (n, len(net.horizons))),
-                           ("valid", valid, (n, len(net.horizons)))):
+    n, K = obs.shape[0], len(net.horizons)
+    act_shape = (n, K, net.act_dim) if act.ndim == 3 else (n, net.act_dim)
+    for name, x, shape in (("act", act, act_shape), ("targets", targets, (n, K)), ("valid", valid, (n, K))):
         if tuple(x.shape) != shape:
             raise ValueError(f"{name} has shape {tuple(x.shape)}; expected {shape} to match obs")
     perm = torch.randperm(n, generator=generator)

@@ -148,3 +148,29 @@ def test_each_horizon_is_its_own_network_with_the_chosen_activation():
             torch.testing.assert_close(b[:, k], out[:, 2])
     with pytest.raises(ValueError, match="unknown activation 'gelu'"):
         LookaheadNet(5, 2, activation="gelu")
+
+
+@pytest.mark.parametrize("hold", [1, 3, 30])
+def test_held_actions_average_the_window_within_the_episode(hold):
+    """held_actions against a plain loop: the mean of a_t .. a_{t+j-1}, j = min(i, hold), stopping after the step
+    that ends the episode (termination or truncation) and at the batch end."""
+    from sgpo_diff.lookahead import held_actions
+
+    rng = np.random.default_rng(0)
+    T, N, horizons = 40, 3, (1, 6, 11)
+    act = rng.normal(size=(T, N, 2))
+    term, trunc = rng.random((T, N)) < 0.05, rng.random((T, N)) < 0.05
+    out = held_actions(act, term, trunc, horizons, hold)
+    for t in range(T):
+        for n in range(N):
+            for k, i in enumerate(horizons):
+                steps = []
+                for j in range(min(i, hold)):
+                    if t + j >= T:
+                        break
+                    steps.append(act[t + j, n])
+                    if term[t + j, n] or trunc[t + j, n]:
+                        break
+                np.testing.assert_allclose(out[t, n, k], np.mean(steps, axis=0), rtol=1e-12)
+    if hold == 1:
+        np.testing.assert_array_equal(out, np.repeat(act[:, :, None], 3, axis=2))

@@ -29,7 +29,7 @@ from sgpo_diff.algos.cpo import CPO
 from sgpo_diff.algos.protocol import NoExtras
 from sgpo_diff.buffer import Batch, RolloutBuffer
 from sgpo_diff.costs import d_step_from_sigma_eps
-from sgpo_diff.lookahead import LookaheadNet, fit_lookahead, lookahead_targets
+from sgpo_diff.lookahead import LookaheadNet, fit_lookahead, held_actions, lookahead_targets
 from sgpo_diff.nn import GaussianPolicy, gaussian_log_prob
 from sgpo_diff.safeguard.filter import (
     CV_SOURCE_COLUMNS,
@@ -169,7 +169,10 @@ class SGPO(NoExtras):
                                            self.net.horizons)
         n = buf.T * buf.N
         flat = lambda x: torch.as_tensor(x.reshape(n, *x.shape[2:]), dtype=torch.float32)  # noqa: E731
-        fit = fit_lookahead(self.net, self.opt, flat(buf.obs_renormalized), flat(buf.act_exec), flat(targets),
+        act = buf.act_exec
+        if self.cfg.lookahead_hold > 1:  # each horizon's row stands for an action held min(i, hold) steps
+            act = held_actions(act, buf.terminated, buf.truncated, self.net.horizons, self.cfg.lookahead_hold)
+        fit = fit_lookahead(self.net, self.opt, flat(buf.obs_renormalized), flat(act), flat(targets),
                             torch.as_tensor(valid.reshape(n, -1)), self.cfg.lookahead_iters,
                             self.cfg.lookahead_batch, self.cfg.lookahead_holdout, self.gen)
         return {f"lookahead_l1_{i}": float(v) for i, v in zip(self.net.horizons, fit["l1_after"])}
