@@ -27,7 +27,8 @@ CHOICES = {"algo": ALGO_NAMES, "vector": ("sync", "async"), "jc_estimator": ("ra
            "cpo_dual": ("casadi", "closed_form"), "guide_grad": ("detach", "through"),
            "lookahead_activation": ("relu", "tanh"), "sg_fallback": ("none", "descend"),
            "sg_feasibility": ("rows", "box"), "guide_target": ("executed", "projection"),
-           "sg_executed": ("clip", "nearest_in_box"), "safeguard_method": ("exact", "cvxpylayers")}
+           "sg_executed": ("clip", "nearest_in_box"),
+           "lookahead_g_fit": ("all", "uncorrected"), "safeguard_method": ("exact", "cvxpylayers")}
 
 
 def one_line(e: BaseException, limit: int = 300) -> str:
@@ -106,6 +107,7 @@ class TrainConfig:
     safeguard_method: str = "exact"  # project()'s solver: exact (active sets) or cvxpylayers (the conic reference)
     lookahead_hidden: list = field(default_factory=lambda: [64, 64])  # MLP sizes of the look-ahead networks
     lookahead_activation: str = "relu"  # hidden activation of the look-ahead MLPs (relu: lower L1 error, faster)
+    lookahead_g_fit: str = "all"   # which steps g_i learns from: all (eq. 12) or uncorrected (those the safeguard left alone; b_i: all)
     lookahead_hold: int = 1        # the row of horizon i models the action held min(i, hold) steps (1: a_t alone, eq. 7)
     lookahead_lr: float = 1e-3     # Adam learning rate of the look-ahead networks
     lookahead_iters: int = 64      # Adam minibatch steps per epoch (warm-started across epochs)

@@ -131,10 +131,13 @@ class LookaheadNet(nn.Module):
         out = out.transpose(1, 0, 2)
         return out[..., : self.act_dim], out[..., self.act_dim]
 
-    def predict(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+    def predict(self, obs: torch.Tensor, act: torch.Tensor, fixed_g: torch.Tensor | None = None) -> torch.Tensor:
         """Predicted c_step(s_{t+i}) - c_step(s_t) for every horizon: (B, K) = g . a + b; ``act`` is (B, m), one
-        action for every horizon, or (B, K, m), one per horizon (the held actions of :func:`held_actions`)."""
+        action for every horizon, or (B, K, m), one per horizon (the held actions of :func:`held_actions`).
+        ``fixed_g`` (B,) bool: on those samples g enters without a gradient (only b learns from them)."""
         g, b = self(obs)
+        if fixed_g is not None:
+            g = torch.where(fixed_g[:, None, None], g.detach(), g)
         return (g * (act if act.ndim == 3 else act[:, None, :])).sum(-1) + b
 
 
@@ -219,10 +222,12 @@ def held_actions(act: np.ndarray, terminated: np.ndarray, truncated: np.ndarray,
 
 
 def lookahead_loss(
-    net: LookaheadNet, obs: torch.Tensor, act: torch.Tensor, targets: torch.Tensor, valid: torch.Tensor
+    net: LookaheadNet, obs: torch.Tensor, act: torch.Tensor, targets: torch.Tensor, valid: torch.Tensor,
+    fixed_g: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The L1 loss of eq. 12 (summed over horizons) and the mean absolute error per horizon (K,)."""
-    err = (net.predict(obs, act) - targets).abs() * valid
+    """The L1 loss of eq. 12 (summed over horizons) and the mean absolute error per horizon (K,); ``fixed_g``: see
+    :meth:`LookaheadNet.predict`."""
+    err = (net.predict(obs, act, fixed_g) - targets).abs() * valid
     per_horizon = err.sum(0) / valid.sum(0).clamp(min=1)
     return per_horizon.sum(), per_horizon
 
@@ -238,17 +243,23 @@ def fit_lookahead(
     batch_size: int = 1024,
     holdout: float = 0.1,
     generator: torch.Generator | None = None,
+    fixed_g: torch.Tensor | None = None,
 ) -> dict[str, np.ndarray]:
     """Fit the networks on one epoch's data by minibatch Adam steps on eq. 12.
 
     A random ``holdout`` fraction of the samples is kept out of training; returns the mean absolute error per
     horizon on it before and after fitting (``l1_before``, ``l1_after``) and the final training loss.
+    ``fixed_g`` (n,) bool: samples whose action sensitivity g is not learned from, only their b (the steps the
+    safeguard corrected, with ``lookahead_g_fit: uncorrected``).
     """
     n, K = obs.shape[0], len(net.horizons)
     act_shape = (n, K, net.act_dim) if act.ndim == 3 else (n, net.act_dim)
     for name, x, shape in (("act", act, act_shape), ("targets", targets, (n, K)), ("valid", valid, (n, K))):
         if tuple(x.shape) != shape:
             raise ValueError(f"{name} has shape {tuple(x.shape)}; expected {shape} to match obs")
+    if fixed_g is not None and tuple(fixed_g.shape) != (n,):
+        raise ValueError(f"fixed_g has shape {tuple(fixed_g.shape)}; expected ({n},) to match obs")
+    sub = (lambda idx: None) if fixed_g is None else (lambda idx: fixed_g[idx])  # noqa: E731
     perm = torch.randperm(n, generator=generator)
     n_hold = int(round(holdout * n)) if n > 1 else 0
     hold, train = perm[:n_hold], perm[n_hold:]
@@ -258,7 +269,7 @@ def fit_lookahead(
     loss = torch.zeros(())
     for _ in range(iters):
         idx = train[torch.randint(len(train), (min(batch_size, len(train)),), generator=generator)]
-        loss, _ = lookahead_loss(net, obs[idx], act[idx], targets[idx], valid[idx])
+        loss, _ = lookahead_loss(net, obs[idx], act[idx], targets[idx], valid[idx], sub(idx))
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()

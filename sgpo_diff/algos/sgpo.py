@@ -172,9 +172,11 @@ class SGPO(NoExtras):
         act = buf.act_exec
         if self.cfg.lookahead_hold > 1:  # each horizon's row stands for an action held min(i, hold) steps
             act = held_actions(act, buf.terminated, buf.truncated, self.net.horizons, self.cfg.lookahead_hold)
+        # uncorrected: g learns only from the steps the safeguard left alone (see lookahead_g_fit in the docs)
+        fixed_g = torch.as_tensor(buf.sg.moved.reshape(n)) if self.cfg.lookahead_g_fit == "uncorrected" else None
         fit = fit_lookahead(self.net, self.opt, flat(buf.obs_renormalized), flat(act), flat(targets),
                             torch.as_tensor(valid.reshape(n, -1)), self.cfg.lookahead_iters,
-                            self.cfg.lookahead_batch, self.cfg.lookahead_holdout, self.gen)
+                            self.cfg.lookahead_batch, self.cfg.lookahead_holdout, self.gen, fixed_g)
         return {f"lookahead_l1_{i}": float(v) for i, v in zip(self.net.horizons, fit["l1_after"])}
 
     def state_dict(self) -> dict:
