@@ -25,7 +25,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-__all__ = ["OracleLookahead"]
+__all__ = ["OracleLookahead", "sensitivity_agreement"]
 
 
 class OracleLookahead:
@@ -91,3 +91,48 @@ class OracleLookahead:
         """The same in torch (float64): (1, K, m), (1, K)."""
         g, b = self.forward_numpy(np.asarray(obs))
         return torch.from_numpy(g), torch.from_numpy(b)
+
+
+def sensitivity_agreement(agent, env: gym.Env, steps: int, near: float = -0.06, seed: int = 0) -> dict:
+    """How well a trained SGPO agent's look-ahead networks know the effect of the action, where it matters.
+
+    Runs ``agent`` (policy and safeguard, as in training) for ``steps`` env steps from ``env.reset(seed=seed)``;
+    at every state with c_step(s) > ``near`` (close to a hazard) it compares the learned g_i(s) with the oracle's
+    (finite differences on the simulator, the policy's mean after the first action) per horizon i: the mean cosine
+    of the two vectors, the share of states where it is positive (the learned gradient points to the same side),
+    and the median ratio of their lengths. A cosine near 0 means the safeguard's correction, a* - a, which is
+    along -g, is as likely to raise the future cost as to lower it. Returns ``{"states": n, "cos": (K,), "agree":
+    (K,), "norm_ratio": (K,)}`` and where the safeguard moved the action at those states (``moved``: share)."""
+    from sgpo_diff.safeguard import LookaheadSafeguard
+
+    guard = agent.safeguard
+    if not isinstance(guard, LookaheadSafeguard):
+        raise ValueError(f"a {agent.cfg.algo} agent has no look-ahead safeguard to check")
+
+    def mean_action(obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return agent.policy(agent.normalizer.normalize(np.asarray(obs)[None]))[0].numpy()[0]
+
+    oracle = OracleLookahead(env, mean_action, guard.horizons)
+    obs, info = env.reset(seed=seed)
+    learned, measured, moved = [], [], []
+    for _ in range(steps):
+        _, record = agent.act_record(obs, info)
+        if info["c_step"] > near:
+            g, _ = guard.model.forward_numpy(agent.normalizer.normalize(np.asarray(obs)[None]).numpy())
+            oracle.observe(obs, info)
+            learned.append(np.asarray(g[0], np.float64))
+            measured.append(oracle.rows()[0])
+            moved.append(bool(record.moved[0]))
+        obs, _, terminated, truncated, info = env.step(record.executed[0])
+        if terminated or truncated:
+            obs, info = env.reset()
+    K = len(guard.horizons)
+    if not learned:
+        nan = np.full(K, np.nan)
+        return {"states": 0, "cos": nan, "agree": nan, "norm_ratio": nan, "moved": float("nan")}
+    gl, go = np.stack(learned), np.stack(measured)  # (n, K, m)
+    nl, no = np.linalg.norm(gl, axis=-1), np.linalg.norm(go, axis=-1)
+    cos = (gl * go).sum(-1) / np.maximum(nl * no, 1e-300)
+    return {"states": len(learned), "cos": cos.mean(0), "agree": (cos > 0).mean(0),
+            "norm_ratio": np.median(nl / np.maximum(no, 1e-300), axis=0), "moved": float(np.mean(moved))}

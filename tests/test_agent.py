@@ -178,3 +178,36 @@ def test_env_short_names_work_in_train_as_in_sweep():
     assert cfgmod.resolve("ppo", "PointGoal").env == "envs_bullet/PointGoal-v0"
     assert cfgmod.resolve("ppo", "JackalNav-v0").env == "envs_bullet/JackalNav-v0"
     assert cfgmod.resolve("ppo", "line_env:LineWorld-v0").env == "line_env:LineWorld-v0"
+
+
+def test_sensitivity_agreement_compares_learned_and_measured_gradients(runs, monkeypatch):
+    """The cosine, sign agreement and length ratio of the learned g_i against the oracle's, at the states close to
+    a hazard: a hand-computed case with constant gradients (learned (1, 0) and (0, 2) per horizon, measured (1, 1)
+    and (0, -1)) and, with near = +inf, no state at all; an agent without a look-ahead safeguard is refused."""
+    from sgpo_diff import oracle as oraclemod
+
+    agent = sgpo_diff.load_agent(runs["sgpo"])
+    K = len(agent.safeguard.horizons)
+    learned = np.tile(np.array([[1.0, 0.0], [0.0, 2.0]]), (K // 2 + 1, 1))[:K]
+    measured = np.tile(np.array([[1.0, 1.0], [0.0, -1.0]]), (K // 2 + 1, 1))[:K]
+
+    class Constant:
+        horizons = agent.safeguard.horizons
+
+        def forward_numpy(self, obs):
+            return np.repeat(learned[None], len(obs), 0), np.full((len(obs), K), -100.0)  # b: never binding
+
+    agent.algo.safeguard = agent.algo.corrector = agent.safeguard.replace(model=Constant())
+    monkeypatch.setattr(oraclemod.OracleLookahead, "rows", lambda self: (measured, np.zeros(K)))
+    env = gym.make("envs_bullet/PointGoal-v0", max_episode_steps=40)
+    out = oraclemod.sensitivity_agreement(agent, env, steps=30, near=-np.inf)
+    assert out["states"] == 30 and out["moved"] == 0.0
+    expect_cos = np.where(np.arange(K) % 2 == 0, 1 / np.sqrt(2), -1.0)
+    np.testing.assert_allclose(out["cos"], expect_cos, rtol=1e-12)
+    np.testing.assert_array_equal(out["agree"], np.arange(K) % 2 == 0)
+    np.testing.assert_allclose(out["norm_ratio"], np.where(np.arange(K) % 2 == 0, 1 / np.sqrt(2), 2.0), rtol=1e-12)
+    none = oraclemod.sensitivity_agreement(agent, env, steps=5, near=np.inf)
+    assert none["states"] == 0 and np.isnan(none["cos"]).all()
+    with pytest.raises(ValueError, match="no look-ahead safeguard"):
+        oraclemod.sensitivity_agreement(sgpo_diff.load_agent(runs["ppo"]), env, steps=5)
+    env.close()
