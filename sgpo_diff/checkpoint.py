@@ -157,6 +157,16 @@ def load_with_fallback(last: Path, warn=print) -> tuple[dict, Path]:
     raise CheckpointError(f"{first}; no intact epoch_NNNN.pt beside it to fall back to") from None
 
 
+def newest_epoch(ckpt_dir: Path) -> int | None:
+    """The epoch of the checkpoint a resume would take from ``ckpt_dir``: ``last.pt`` if it loads, else the newest
+    ``epoch_NNNN.pt`` that loads (None if none does)."""
+    for f in [Path(ckpt_dir) / "last.pt", *epoch_files(Path(ckpt_dir))]:
+        epoch = checkpoint_epoch(f)
+        if epoch is not None:
+            return epoch
+    return None
+
+
 def checkpoint_epoch(path: Path) -> int | None:
     """The epoch a checkpoint holds (None if it is missing or unusable); reads lazily (mmap)."""
     try:

@@ -27,6 +27,8 @@ except ImportError:  # not POSIX: no locking
     fcntl = None
 
 LOCK_NAME = ".lock"
+MARKER_NAME = ".sgpo-run"  # written first into every run directory: a folder without it is not a run
+MARKER_TEXT = "sgpo-diff run directory (this file marks it; see docs/training.md, Reliability)\n"
 
 
 class RunDirBusy(Exception):
@@ -80,6 +82,35 @@ def check_contained(run_dir: str | Path) -> None:
             elif not (stat.S_ISREG(mode) or stat.S_ISDIR(mode)):
                 raise RunDirError(f"{p} is not a regular file or a directory (a FIFO, a socket or a device): remove "
                                   f"it, or use another run directory")
+
+
+def is_run(run_dir: str | Path) -> bool:
+    """Whether ``run_dir`` carries the run marker (:data:`MARKER_NAME`, a regular file, never a symlink)."""
+    try:
+        return stat.S_ISREG(os.lstat(Path(run_dir) / MARKER_NAME).st_mode)
+    except OSError:
+        return False
+
+
+def mark_run(run_dir: str | Path) -> None:
+    """Create ``run_dir`` if needed and write its run marker (kept if it is there)."""
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if not is_run(run_dir):
+        atomic_write_text(run_dir / MARKER_NAME, MARKER_TEXT)
+
+
+def has_checkpoint(run_dir: str | Path) -> bool:
+    """Whether ``run_dir/checkpoints`` holds ``last.pt`` or an ``epoch_NNNN.pt`` (whether it loads is another
+    question: see ``sgpo_diff.checkpoint.load_with_fallback``)."""
+    d = Path(run_dir) / "checkpoints"
+    return (d / "last.pt").exists() or any(d.glob("epoch_[0-9]*.pt"))
+
+
+def not_a_run_error(run_dir: str | Path) -> str:
+    """The one-line refusal of a non-empty folder without the run marker (it is never cleared)."""
+    return (f"{run_dir} exists and is not empty, and it is not an sgpo-diff run directory (no {MARKER_NAME} marker): "
+            f"nothing in it is changed or deleted; choose another run name or --logdir/--out, or move it away")
 
 
 class RunDirLock:

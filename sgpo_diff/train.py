@@ -33,12 +33,17 @@ from sgpo_diff.costs import cost_limit, jc_episode_estimate, jc_rate_estimate
 from sgpo_diff.nn import GaussianPolicy, ObsNormalizer, ValueNet, fit_critic
 from sgpo_diff.rollout import Collector, make_vector_env
 from sgpo_diff.rundir import (
+    MARKER_NAME,
     RunDirBusy,
     RunDirError,
     RunDirLock,
     atomic_write_csv,
     check_contained,
+    has_checkpoint,
     holder,
+    is_run,
+    mark_run,
+    not_a_run_error,
     read_progress,
 )
 
@@ -251,10 +256,37 @@ def _terminations(buf: RolloutBuffer, terminal_cost: str) -> tuple[np.ndarray | 
     return buf.cost[buf.terminated], buf.steps_left[buf.terminated]
 
 
+def check_new_run_dir(run_dir: Path) -> bool:
+    """Before a new run is started in ``run_dir``: ConfigError (nothing written) if it is a non-empty folder
+    without the run marker (not a run: never cleared), a run with a checkpoint (continue it with --resume) or
+    one another process writes. Returns whether it is a marked run that stopped before its first checkpoint,
+    which then starts again: its own tb/ events are removed, everything else of it is overwritten or kept."""
+    run_dir = Path(run_dir)
+    if not run_dir.exists() or not any(run_dir.iterdir()):
+        return False
+    if has_checkpoint(run_dir) or holder(run_dir) is not None:
+        raise ConfigError(f"run directory {run_dir} already exists and is not empty; choose another "
+                          f"--set run_name=... or continue it with --resume {shlex.quote(str(run_dir))}")
+    if not is_run(run_dir):
+        raise ConfigError(not_a_run_error(run_dir))
+    check_contained(run_dir)
+    if (run_dir / "tb").is_dir() and not (run_dir / "tb").is_symlink():
+        shutil.rmtree(run_dir / "tb", ignore_errors=True)  # the stopped attempt's events
+    return True
+
+
 def train(cfg: TrainConfig, run_dir: Path, resume: bool = False) -> dict:
-    """Train ``cfg`` in ``run_dir`` (created; must be new unless ``resume``); returns a summary dict. The run
-    directory is locked for the whole call (sgpo_diff.rundir): a second writer gets RunDirBusy at once."""
+    """Train ``cfg`` in ``run_dir`` (created; must be new, or a marked run without a checkpoint, unless
+    ``resume``); returns a summary dict. The run directory gets its marker first and is locked for the whole call
+    (sgpo_diff.rundir): a second writer gets RunDirBusy at once."""
+    run_dir = Path(run_dir)
+    if not resume:
+        check_new_run_dir(run_dir)
+    elif not is_run(run_dir) and not ((run_dir / "config.yaml").exists() and has_checkpoint(run_dir)):
+        raise ConfigError(f"cannot resume {run_dir}: it is not an sgpo-diff run directory (no {MARKER_NAME} marker, "
+                          f"and no config.yaml with a checkpoint)")
     check_contained(run_dir)  # nothing below is written through a symlink out of the run directory
+    mark_run(run_dir)  # first (a run directory written before the marker existed gets it on resume)
     lock = RunDirLock(run_dir).acquire()
     try:
         return _train(cfg, run_dir, resume)
@@ -386,13 +418,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def _resolve_from_args(a: argparse.Namespace) -> tuple[TrainConfig, Path, bool]:
     if a.resume:
         run_dir = Path(a.resume)
-        if (run_dir / "config.yaml").exists() and not (run_dir / "checkpoints" / "last.pt").exists():
+        if (run_dir / "config.yaml").exists() and not has_checkpoint(run_dir):
             raise ConfigError(f"--resume {run_dir}: it has no checkpoint yet (it stopped before its first epoch "
                               f"ended); start it again with the command that made it (the same --logdir and "
                               f"run_name): a run without a checkpoint restarts")
-        if not (run_dir / "config.yaml").exists() or not (run_dir / "checkpoints" / "last.pt").exists():
-            raise ConfigError(f"--resume {run_dir}: no config.yaml and checkpoints/last.pt there; "
-                              f"give a run directory written by python -m sgpo_diff.train")
+        if not (run_dir / "config.yaml").exists() or not has_checkpoint(run_dir):
+            raise ConfigError(f"--resume {run_dir}: no config.yaml and checkpoint (checkpoints/last.pt or "
+                              f"epoch_NNNN.pt) there; give a run directory written by python -m sgpo_diff.train")
         others = [n for n in ("algo", "env", "seed", "num_envs", "config", "logdir") if getattr(a, n) is not None]
         if others or a.set:
             raise ConfigError("--resume continues the saved config.yaml of the run; only --total-steps may be "
@@ -407,14 +439,9 @@ def _resolve_from_args(a: argparse.Namespace) -> tuple[TrainConfig, Path, bool]:
     cfg = cfgmod.resolve(a.algo, a.env, a.config, flags, cfgmod.parse_set(a.set))
     name = cfg.run_name or f"{cfg.algo}_{cfg.env.split('/')[-1]}_s{cfg.seed}_{time.strftime('%Y%m%d-%H%M%S')}"
     run_dir = Path(cfg.logdir) / name
-    if run_dir.exists() and any(run_dir.iterdir()):
-        if (run_dir / "checkpoints" / "last.pt").exists() or holder(run_dir) is not None:
-            raise ConfigError(f"run directory {run_dir} already exists and is not empty; choose another "
-                              f"--set run_name=... or continue it with --resume {shlex.quote(str(run_dir))}")
-        check_contained(run_dir)
+    if check_new_run_dir(run_dir):
         print(f"{run_dir} has no checkpoint (it stopped before its first epoch ended): starting it again",
               file=sys.stderr)
-        shutil.rmtree(run_dir / "tb", ignore_errors=True)  # the stopped attempt's events
     if cfg.tensorboard:
         try:
             import tensorboard  # noqa: F401

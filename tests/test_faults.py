@@ -123,11 +123,13 @@ def test_a_full_disk_during_a_checkpoint_says_so_and_keeps_the_previous_one(runs
 
 
 def test_a_run_killed_before_its_first_checkpoint_restarts(tmp_path, capsys):
-    """What a SIGKILL in the first seconds leaves (the lock file and config.yaml): --resume says to start it
-    again, and the same command does."""
+    """What a SIGKILL in the first seconds leaves (the run marker, the lock file and config.yaml): --resume says to
+    start it again, and the same command does."""
+    from sgpo_diff.rundir import mark_run
+
     args = ["--logdir", str(tmp_path), "--set", "run_name=r", *TINY]
     run = tmp_path / "r"
-    run.mkdir()
+    mark_run(run)
     (run / ".lock").write_text("12345")
     (run / "config.yaml").write_text("algo: ppo\n")
     assert trainmod.main(["--resume", str(run)]) == 2

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import pytest
 
+from sgpo_diff import config as cfgmod
+from sgpo_diff import rundir
 from sgpo_diff.experiments import sweep
 
 TINY = ["--set", "steps_per_epoch=200", "--set", "num_envs=2", "--set", "tensorboard=false",
@@ -94,11 +96,93 @@ def test_a_run_that_died_before_its_first_checkpoint_is_started_again(tmp_path):
                              {"steps_per_epoch": 200, "num_envs": 2, "tensorboard": False,
                               "env_kwargs": {"max_episode_steps": 50}})[0]
     d = Path(spec.run_dir)
-    d.mkdir(parents=True)
-    (d / "config.yaml").write_text("algo: ppo\n")  # what a crash in the first epoch leaves
+    rundir.mark_run(d)  # the marker is written first, so a crash in the first epoch leaves it
+    (d / "config.yaml").write_text("algo: ppo\n")
+    (d / "notes.txt").write_text("mine")
     assert sweep.run_status(spec) == "new"
     assert sweep.run_one(spec)["was"] == "new"
     assert sweep.run_status(spec) == "done" and len(rows(d)) == 1
+    assert (d / "notes.txt").read_text() == "mine"  # restarting overwrites the run's own files, deletes nothing else
+
+
+def test_a_folder_without_the_run_marker_is_never_cleared_by_train_or_the_sweep(tmp_path, capsys):
+    """A non-empty folder that is not a run (no marker), named as a run: refused with one line before anything is
+    written, and every file in it kept, whether train or the sweep is pointed at it."""
+    from sgpo_diff import train as trainmod
+
+    thesis = tmp_path / "thesis"
+    (thesis / "tb").mkdir(parents=True)
+    (thesis / "tb" / "data.txt").write_text("x")
+    (thesis / "progress.csv").write_text("my,data\n")
+    before = sorted((p.relative_to(thesis), p.read_bytes() if p.is_file() else b"") for p in thesis.rglob("*"))
+    assert trainmod.main(["--logdir", str(tmp_path), "--set", "run_name=thesis", "--algo", "ppo", "--set",
+                          "tensorboard=false", "--total-steps", "200"]) == 2
+    err = capsys.readouterr().err
+    assert "not an sgpo-diff run directory" in err and err.count("\n") == 1
+    with pytest.raises(cfgmod.ConfigError, match="not an sgpo-diff run directory"):
+        trainmod.train(cfgmod.resolve("ppo"), thesis)  # the Python API refuses it too
+    spec = sweep.build_specs(tmp_path / "out", [sweep.Variant("ppo", "ppo")], ["PointGoal"], [0], 200, {})[0]
+    d = Path(spec.run_dir)
+    d.mkdir(parents=True)
+    (d / "draft.txt").write_text("keep me")
+    with pytest.raises(RuntimeError, match="not an sgpo-diff run directory"):
+        sweep.run_one(spec)
+    assert (d / "draft.txt").read_text() == "keep me" and not (d / rundir.MARKER_NAME).exists()
+    after = sorted((p.relative_to(thesis), p.read_bytes() if p.is_file() else b"") for p in thesis.rglob("*"))
+    assert after == before
+
+
+def test_a_run_whose_last_pt_is_gone_resumes_from_its_newest_epoch_checkpoint(tmp_path, capsys):
+    """checkpoint_every=1, then last.pt deleted: the sweep resumes from the newest epoch_NNNN.pt (not a retrain,
+    nothing deleted), and --resume takes it too."""
+    from sgpo_diff import train as trainmod
+
+    args = ["--algos", "ppo", "--envs", "PointGoal", "--out", str(tmp_path), *TINY, "--set", "checkpoint_every=1"]
+    assert sweep.main([*args, "--total-steps", "400"]) == 0
+    d = tmp_path / "PointGoal" / "ppo" / "s0"
+    (d / "checkpoints" / "last.pt").unlink()
+    (d / "notes.txt").write_text("mine")
+    spec = sweep.specs_from_args(sweep.parse_args([*args, "--total-steps", "600"]))[0]
+    assert sweep.run_status(spec) == "partial" and sweep.checkpoint_steps(spec) == 400
+    assert sweep.main([*args, "--total-steps", "600"]) == 0
+    assert [r["epoch"] for r in rows(d)] == ["1", "2", "3"] and (d / "notes.txt").read_text() == "mine"
+    (d / "checkpoints" / "last.pt").unlink()
+    assert trainmod.main(["--resume", str(d), "--total-steps", "800"]) == 0
+    assert "epoch_0003.pt" in capsys.readouterr().err  # the fallback is named
+    assert [r["epoch"] for r in rows(d)] == ["1", "2", "3", "4"]
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--envs", "line_env:LineWorld-v0,"], "--envs has an empty entry"),
+    (["--envs", ",PointGoal"], "--envs has an empty entry"),
+    (["--algos", "ppo,,cpo"], "--algos has an empty entry"),
+    (["--seeds", ","], "--seeds has an empty entry"),
+    (["--seeds", "0,,1"], "--seeds has an empty entry"),
+    (["--seeds", "99999999999999999999"], "--seeds N needs 0 < N <= 10000"),
+    (["--seeds=-1,2"], "--seeds must be >= 0"),
+    (["--total-steps", "0"], "--total-steps must be > 0"),
+])
+def test_sweep_lists_and_budgets_are_checked_before_anything_is_written(tmp_path, capsys, args, message):
+    base = {"--algos": "ppo", "--envs": "PointGoal", "--seeds": "1"}
+    for arg in args:
+        if "=" in arg:
+            flag, value = arg.split("=", 1)
+            base[flag] = value
+    for flag, value in zip(args[::2], args[1::2]):
+        if "=" not in flag:
+            base[flag] = value
+    argv = [f"{k}={v}" for k, v in base.items()] + ["--out", str(tmp_path / "o")]
+    assert sweep.main(argv) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "o").exists() and not Path("logs").exists()
+
+
+def test_duplicate_sweep_entries_are_one_run():
+    a = sweep.parse_args(["--algos", "ppo,ppo", "--envs", "PointGoal,envs_bullet/PointGoal-v0,PointGoal",
+                          "--seeds", "0,0,1", "--out", "o"])
+    specs = sweep.specs_from_args(a)
+    assert sorted(Path(s.run_dir).name for s in specs) == ["s0", "s1"]
+    assert sweep._parse_seeds("10,", 5) == [10]  # a trailing comma makes a one-seed list
 
 
 def test_ray_backend_writes_the_same_run_directories(tmp_path):

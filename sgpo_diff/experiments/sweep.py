@@ -25,7 +25,6 @@ import ctypes
 import json
 import os
 import shlex
-import shutil
 import signal
 import subprocess
 import sys
@@ -120,8 +119,9 @@ def build_specs(out: Path, variants: list[Variant], envs: list[str], seeds: list
 
 
 def checkpoint_steps(spec: RunSpec) -> int:
-    """Env steps held by the run's last checkpoint (0 if there is none, or it is unusable)."""
-    epoch = ckptmod.checkpoint_epoch(Path(spec.run_dir) / "checkpoints" / "last.pt")
+    """Env steps held by the checkpoint a resume takes (last.pt, else the newest epoch_NNNN.pt that loads; 0 if
+    there is none)."""
+    epoch = ckptmod.newest_epoch(Path(spec.run_dir) / "checkpoints")
     return 0 if epoch is None else epoch * _spec_config(spec).steps_per_epoch
 
 
@@ -135,7 +135,7 @@ def run_status(spec: RunSpec) -> str:
     """``done`` (the checkpoint holds the last epoch and every real-env evaluation is logged), ``partial`` (a
     checkpoint to resume from) or ``new``. Done is read from the checkpoint, not progress.csv: a kill between an
     epoch's progress row and its checkpoint leaves a run that still needs that epoch."""
-    if not (Path(spec.run_dir) / "checkpoints" / "last.pt").exists():
+    if not rundir.has_checkpoint(spec.run_dir):  # a damaged one: the resume names it
         return "new"
     if checkpoint_steps(spec) >= target_steps(spec) and not _missing_evals(spec):
         return "done"
@@ -262,8 +262,10 @@ def run_one(spec: RunSpec, nice: int = 0) -> dict:
     if pid is not None:  # never delete or train into a directory that a live process writes
         raise RuntimeError(f"{d} is being written by another live process{f' (pid {pid})' if pid else ''}; "
                            "left alone")
-    if status == "new" and d.exists():
-        shutil.rmtree(d)  # a run that died before its first checkpoint: start it again
+    if status == "new" and d.exists() and any(d.iterdir()) and not rundir.is_run(d):
+        raise RuntimeError(rundir.not_a_run_error(d))  # never cleared: it is not a run of ours
+    if status == "new":
+        rundir.mark_run(d)  # train then starts it (again, if it stopped before its first checkpoint)
     target = target_steps(spec)
     resume = status == "partial"
     stops = sorted(set(_eval_points(spec, target) + [target]))
@@ -397,24 +399,46 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return build_parser().parse_args(argv)
 
 
+MAX_SEEDS = 10_000  # --seeds N: more runs than any sweep here could train
+
+
+def _parse_list(flag: str, s: str) -> list[str]:
+    """A comma-separated list with no empty entry (a trailing comma is an error, not a default), in order,
+    duplicates merged."""
+    items = [x.strip() for x in s.split(",")]
+    if not items or any(not x for x in items):
+        raise ConfigError(f"{flag} has an empty entry in {s!r}: give a comma-separated list without empty items")
+    return list(dict.fromkeys(items))
+
+
 def _parse_seeds(s: str | None, default: int) -> list[int]:
+    """``N`` (seeds 0..N-1) or a comma-separated list (``10,`` is the one seed 10)."""
     if s is None:
         return list(range(default))
+    items = [x.strip() for x in s.split(",")]
+    if "," in s and (not any(items) or any(not x for x in items[:-1])):
+        raise ConfigError(f"--seeds has an empty entry in {s!r}: give N or a list such as 0,1,2 (or 10, for seed 10 "
+                          f"alone)")
     try:
         if "," in s:
-            return [int(x) for x in s.split(",") if x.strip()]
-        n = int(s)
+            seeds = list(dict.fromkeys(int(x) for x in items if x))
+        else:
+            n = int(s)
     except ValueError:
         raise ConfigError(f"--seeds takes N or a comma-separated list of ints, got {s!r}") from None
-    if n <= 0:
-        raise ConfigError(f"--seeds N needs N > 0, got {n}")
+    if "," in s:
+        if any(x < 0 for x in seeds):
+            raise ConfigError(f"--seeds must be >= 0, got {s!r}")
+        return seeds
+    if not 0 < n <= MAX_SEEDS:
+        raise ConfigError(f"--seeds N needs 0 < N <= {MAX_SEEDS}, got {n}")
     return list(range(n))
 
 
 def specs_from_args(a: argparse.Namespace) -> list[RunSpec]:
     preset = PRESETS.get(a.preset, {})
     if a.algos:
-        algos = [x.strip() for x in a.algos.split(",") if x.strip()]
+        algos = _parse_list("--algos", a.algos)
         own = {v.label: v for v in preset.get("variants", [])}  # a preset's variants are chosen by their labels
         for x in algos:
             if x not in cfgmod.ALGO_NAMES and x not in own:
@@ -425,14 +449,16 @@ def specs_from_args(a: argparse.Namespace) -> list[RunSpec]:
         variants = preset["variants"]
     else:
         raise ConfigError("give --algos a,b,... or --preset " + "|".join(PRESETS))
-    envs = [x.strip() for x in a.envs.split(",")] if a.envs else preset.get("envs")
+    envs = _parse_list("--envs", a.envs) if a.envs is not None else preset.get("envs")
     if not envs:
         raise ConfigError("give --envs PointGoal,CarGoal,... (or a --preset)")
     if a.jobs <= 0:
         raise ConfigError(f"--jobs must be > 0, got {a.jobs}")
     if a.real_eval_every <= 0 or a.real_eval_episodes <= 0:
         raise ConfigError("--real-eval-every and --real-eval-episodes must be > 0")
-    total = a.total_steps or preset.get("total_steps", 300_000)
+    total = a.total_steps if a.total_steps is not None else preset.get("total_steps", 300_000)
+    if total <= 0:
+        raise ConfigError(f"--total-steps must be > 0, got {total}")
     sets = cfgmod.parse_set(a.set)
     for k in ("algo", "env", "seed", "total_steps", "logdir", "run_name"):
         if k in sets:
@@ -440,6 +466,10 @@ def specs_from_args(a: argparse.Namespace) -> list[RunSpec]:
                               f"--total-steps/--out instead")
     specs = build_specs(Path(a.out), variants, envs, _parse_seeds(a.seeds, preset.get("seeds", 5)), total, sets,
                         a.real_eval_every, a.real_eval_episodes)
+    unique = {}
+    for s in specs:  # an env named twice (PointGoal and envs_bullet/PointGoal-v0) is one run directory
+        unique.setdefault(s.run_dir, s)
+    specs = list(unique.values())
     for s in specs:
         _check_spec_matches(s)
     return specs
