@@ -92,6 +92,7 @@ def load(path: Path, mmap: bool = False) -> dict:
     if not zipfile.is_zipfile(path):  # torch.save writes zip archives; anything else is not one of ours
         raise CheckpointError(f"checkpoint {path} is damaged (not a torch zip archive: "
                               f"{'empty' if path.stat().st_size == 0 else 'truncated or another format'})")
+    _check_crcs(path)
     try:
         state = torch.load(path, weights_only=True, map_location="cpu", mmap=mmap)
     except pickle.UnpicklingError as e:
@@ -117,6 +118,18 @@ def load(path: Path, mmap: bool = False) -> dict:
         if key not in state:
             raise CheckpointError(f"checkpoint {path} is damaged (no {key!r} entry)")
     return state
+
+
+def _check_crcs(path: Path) -> None:
+    """CheckpointError if a member of the zip archive fails its CRC-32 (a flipped byte in the weights: torch.load
+    itself does not check), or the archive cannot be read through."""
+    try:
+        with zipfile.ZipFile(path) as z:
+            bad = z.testzip()
+    except Exception as e:  # noqa: BLE001 (zipfile raises several types on a damaged archive)
+        raise CheckpointError(f"checkpoint {path} is damaged ({one_line(e, 160)})") from None
+    if bad is not None:
+        raise CheckpointError(f"checkpoint {path} is damaged (its member {bad} fails its CRC check)")
 
 
 def check_matches(state: dict, cfg: TrainConfig, path: Path) -> None:

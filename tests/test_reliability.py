@@ -207,14 +207,32 @@ def test_evaluate_errors_are_one_line(tmp_path, capsys):
 # ---------------------------------------------------------------- damaged checkpoints
 
 
-@pytest.mark.parametrize("damage", ["truncated", "empty", "garbage"])
+def flip_a_weight_byte(path: Path) -> None:
+    """Flip one bit in the middle of the largest tensor of a torch zip archive (its CRC no longer matches)."""
+    import struct
+    import zipfile
+
+    with zipfile.ZipFile(path) as z:
+        info = max((i for i in z.infolist() if "/data/" in i.filename), key=lambda i: i.file_size)
+    data = bytearray(path.read_bytes())
+    name_len, extra_len = struct.unpack("<HH", data[info.header_offset + 26: info.header_offset + 30])
+    data[info.header_offset + 30 + name_len + extra_len + info.compress_size // 2] ^= 0x10
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("damage", ["truncated", "empty", "garbage", "flipped"])
 def test_a_damaged_last_pt_falls_back_to_the_newest_intact_epoch_file(tmp_path, capsys, damage):
     run = tmp_path / "run"
     tiny(run, total=600, checkpoint_every=1)
     full = rows(run)
     last = run / "checkpoints" / "last.pt"
     data = last.read_bytes()
-    last.write_bytes({"truncated": data[: len(data) // 2], "empty": b"", "garbage": os.urandom(4096)}[damage])
+    if damage == "flipped":  # loads with changed weights unless the CRCs are checked
+        flip_a_weight_byte(last)
+        assert ckptmod.main(["check", str(last)]) == 2
+        assert "fails its CRC check" in capsys.readouterr().err
+    else:
+        last.write_bytes({"truncated": data[: len(data) // 2], "empty": b"", "garbage": os.urandom(4096)}[damage])
     (run / "checkpoints" / "epoch_0003.pt").write_bytes(b"")  # the newest epoch file is damaged too
     capsys.readouterr()
     assert resume(run, 600) == 0
