@@ -43,8 +43,9 @@ MAX_TEXT_BYTES = 256 * 2**20  # progress.csv of a very long run is a few MB; con
 
 
 def read_regular(path: str | Path, max_bytes: int = MAX_TEXT_BYTES) -> str:
-    """The text of ``path`` if it is a regular file of at most ``max_bytes`` (UTF-8); RunDirError naming it
-    otherwise (a FIFO, a device, a directory; larger; not UTF-8). FileNotFoundError if it does not exist."""
+    """The text of ``path`` if it is a regular file of at most ``max_bytes`` (UTF-8; a leading byte-order mark, as
+    spreadsheet programs save CSV files, is dropped); RunDirError naming it otherwise (a FIFO, a device, a
+    directory; larger; not UTF-8). FileNotFoundError if it does not exist."""
     path = Path(path)
     fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))  # opening a FIFO this way does not block
     with os.fdopen(fd, "rb") as f:
@@ -58,7 +59,7 @@ def read_regular(path: str | Path, max_bytes: int = MAX_TEXT_BYTES) -> str:
     if len(data) > max_bytes:
         raise RunDirError(f"{path} is larger than the {max_bytes:,} bytes a file of this kind may have")
     try:
-        return data.decode("utf-8")
+        return data.decode("utf-8").removeprefix("\ufeff")
     except UnicodeDecodeError as e:
         raise RunDirError(f"{path} is not UTF-8 text ({e.reason} at byte {e.start})") from None
 

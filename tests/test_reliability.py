@@ -167,6 +167,23 @@ def test_a_progress_row_cut_mid_write_is_repaired_to_the_checkpoint(tmp_path):
     assert rows(run) == full
 
 
+def test_a_progress_csv_saved_with_a_byte_order_mark_resumes_and_reports(tmp_path):
+    """A progress.csv saved by a spreadsheet (UTF-8 with a BOM, CRLF line ends) resumes with one total_steps
+    column and its rows, and the report reads it."""
+    from sgpo_diff.experiments import report
+
+    run = tmp_path / "runs" / "run"
+    tiny(run, total=400)
+    text = (run / "progress.csv").read_text()
+    (run / "progress.csv").write_bytes(b"\xef\xbb\xbf" + text.replace("\n", "\r\n").encode())
+    assert resume(run, 600) == 0
+    header = (run / "progress.csv").read_text().splitlines()[0].split(",")
+    assert header.count("total_steps") == 1 and header[0] == "total_steps"
+    assert [r["epoch"] for r in rows(run)] == ["1", "2", "3"]
+    (run / "progress.csv").write_bytes(b"\xef\xbb\xbf" + (run / "progress.csv").read_bytes())
+    assert [r.env for r in report.load_runs(tmp_path / "runs")] == ["envs_bullet/PointGoal-v0"]
+
+
 # ---------------------------------------------------------------- errors before anything is written
 
 
