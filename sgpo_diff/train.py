@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import math
 import shlex
 import shutil
@@ -45,6 +46,7 @@ from sgpo_diff.rundir import (
     mark_run,
     not_a_run_error,
     read_progress,
+    read_regular,
 )
 
 COLUMNS = ["total_steps", "epoch", "ep_return", "ep_cv", "score", "cost_per_step", "jc", "jc_limit", "kl",
@@ -153,13 +155,13 @@ class Logger:
         self.path, self.columns = run_dir / "progress.csv", columns
         if resume_epoch is not None and self.path.exists():  # keep the complete rows up to the checkpoint's epoch
             rows, dropped = read_progress(self.path, resume_epoch)
-            with self.path.open(newline="") as f:  # a run of an earlier layout keeps its columns, new ones appended
-                header = next(csv.reader(f), [])
+            # a run of an earlier layout keeps its columns, new ones appended (read_regular drops a BOM)
+            header = next(csv.reader(io.StringIO(read_regular(self.path))), [])
             self.columns = header + [c for c in columns if c not in header]
             if dropped:
                 print(f"progress.csv: {dropped} row(s) after epoch {resume_epoch} (the checkpoint's) or cut "
                       "mid-write dropped; those epochs are trained again", file=sys.stderr)
-            self._write_rows(rows)
+            self._write_rows(rows)  # always: the file is rewritten in the writer's own form
         elif not self.path.exists() or resume_epoch is None:
             self._write_rows([])
         self.tb = None
