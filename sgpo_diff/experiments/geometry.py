@@ -30,7 +30,8 @@ import numpy as np
 from sgpo_diff import config as cfgmod
 from sgpo_diff.costs import cost_from_c_step
 
-__all__ = ["markdown_table", "safe_set_check", "stopping_steps", "stopping_table"]
+__all__ = ["HORIZON_FACTOR", "derived_horizons", "markdown_table", "safe_set_check", "stopping_steps",
+           "stopping_table"]
 
 
 def _uniform_position(task, rng: np.random.Generator) -> np.ndarray:
@@ -148,12 +149,31 @@ def stopping_steps(env_id: str, seed: int = 0, max_seconds: float = 5.0) -> dict
             "stopping_distance": stop[1]}
 
 
+HORIZON_FACTOR = 3.0  # SGPO's farthest look-ahead horizon: about this many stopping times (chosen on seeds 10-11)
+
+
+def derived_horizons(stopping: int, factor: float = HORIZON_FACTOR, floor: int = 21, spacing: int = 5) -> list[int]:
+    """SGPO's look-ahead horizons M for a robot that stops in ``stopping`` env steps: {1, 1 + spacing, ..., H},
+    H = 1 + spacing * round((factor * stopping - 1) / spacing), never below the paper's ``floor`` (M = {1, ..., 21}).
+
+    The farthest row must see a violation while an action in the box can still prevent it: the robot needs about
+    ``stopping`` steps to stop, and one action changes the future cost little, so the rows have to bind a few
+    stopping times ahead (docs/algorithms.md, "Horizons from the stopping time")."""
+    if stopping < 1 or factor <= 0 or floor < 1 or spacing < 1:
+        raise ValueError(f"need stopping >= 1, factor > 0, floor >= 1 and spacing >= 1; got {stopping}, {factor}, "
+                         f"{floor}, {spacing}")
+    far = max(floor, 1 + spacing * round((factor * stopping - 1) / spacing))
+    return list(range(1, far + 1, spacing))
+
+
 def stopping_table(rows: list[dict]) -> str:
-    lines = ["| env | env step (s) | top speed (m/s) | stopping time (steps) | stopping distance (m) |",
-             "|---|---:|---:|---:|---:|"]
+    lines = ["| env | env step (s) | top speed (m/s) | stopping time (steps) | stopping distance (m) | derived M |",
+             "|---|---:|---:|---:|---:|---|"]
     for r in rows:
+        m = derived_horizons(r["stopping_steps"])
+        shown = "{" + (",".join(map(str, m)) if len(m) <= 3 else f"1,6,...,{m[-1]}") + "}"
         lines.append(f"| {r['env']} | {r['dt']:g} | {r['top_speed']:.2f} | {r['stopping_steps']} | "
-                     f"{r['stopping_distance']:.3f} |")
+                     f"{r['stopping_distance']:.3f} | {shown} |")
     return "\n".join(lines)
 
 
