@@ -115,6 +115,22 @@ class EpisodeStats:
     env_index: list[int] = field(default_factory=list)
 
 
+class EnvOutputError(ValueError):
+    """An env step returned a non-finite reward, ``info["c_step"]`` or ``info["cost"]``."""
+
+
+def check_env_output(reward, c_step, cost) -> None:
+    """EnvOutputError naming the first env whose step returned a non-finite reward, c_step or cost (a NaN there
+    would train silently into NaN statistics, or into a NaN policy that gets checkpointed)."""
+    for name, x in (("reward", reward), ('info["c_step"]', c_step), ('info["cost"]', cost)):
+        x = np.asarray(x, np.float64)
+        if not np.isfinite(x).all():
+            i = int(np.flatnonzero(~np.isfinite(x).reshape(-1))[0])
+            raise EnvOutputError(f"env {i} returned a non-finite {name} ({x.reshape(-1)[i]}) from step(); "
+                                 f"nothing of this epoch is saved: fix the env (the checkpoint holds the last "
+                                 f"finished epoch)")
+
+
 class Collector:
     """Steps ``envs`` with ``policy`` and fills a RolloutBuffer; keeps each env's running episode statistics."""
 
@@ -163,8 +179,9 @@ class Collector:
             a_exec = np.asarray(record.executed, dtype=np.float32)
             next_obs, rew, term, trunc, info = self.envs.step(a_exec)
             next_c_step = np.asarray(info["c_step"], np.float64)
-            cost = cost_from_c_step(next_c_step, self.cost_sharpness)   # c_t = c(s_{t+1}), eq. 3
             cv = np.asarray(info["cost"], np.float64)
+            check_env_output(rew, next_c_step, cv)
+            cost = cost_from_c_step(next_c_step, self.cost_sharpness)   # c_t = c(s_{t+1}), eq. 3
 
             buf.obs[t], buf.act[t], buf.act_exec[t], buf.sg[t] = obs_n.numpy(), a_np, a_exec, record
             buf.rew[t], buf.cost[t], buf.cv[t] = rew, cost, cv

@@ -32,7 +32,7 @@ from sgpo_diff.buffer import RolloutBuffer, make_batch
 from sgpo_diff.config import ConfigError, TrainConfig, one_line
 from sgpo_diff.costs import cost_limit, jc_episode_estimate, jc_rate_estimate
 from sgpo_diff.nn import GaussianPolicy, ObsNormalizer, ValueNet, fit_critic
-from sgpo_diff.rollout import Collector, make_vector_env
+from sgpo_diff.rollout import Collector, EnvOutputError, make_vector_env
 from sgpo_diff.rundir import (
     MARKER_NAME,
     RunDirBusy,
@@ -485,7 +485,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         summary = train(cfg, run_dir, resume)
-    except (RunDirBusy, RunDirError, ckptmod.CheckpointError) as e:
+    except (RunDirBusy, RunDirError, ckptmod.CheckpointError, EnvOutputError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print_summary(cfg, summary)

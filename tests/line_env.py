@@ -52,3 +52,34 @@ def make_line_world() -> gym.Env:
 
 if "LineWorld-v0" not in gym.registry:
     gym.register(id="LineWorld-v0", entry_point="line_env:make_line_world", max_episode_steps=60)
+
+
+class FaultyLineEnv(LineEnv):
+    """LineWorld whose step ``bad_step`` (counted over the env's life) returns NaN in ``field`` (reward, the
+    violation that becomes cost, or c_step), for the tests of non-finite env outputs."""
+
+    def __init__(self, field: str = "reward", bad_step: int = 250):
+        super().__init__()
+        self.field, self.bad_step, self.steps = field, bad_step, 0
+
+    def step(self, action):
+        obs, reward, term, trunc, info = super().step(action)
+        self.steps += 1
+        if self.steps == self.bad_step:
+            if self.field == "reward":
+                reward = float("nan")
+            else:
+                info = dict(info, violation=float("nan")) if self.field == "cost" else dict(info, c_step=float("nan"))
+        return obs, reward, term, trunc, info
+
+
+def make_faulty_line_world(field: str = "reward", bad_step: int = 250) -> gym.Env:
+    from sgpo_diff.wrappers import CostFromInfo
+
+    env = CostFromInfo(FaultyLineEnv(field, bad_step), key="violation",
+                       c_step=lambda obs, info, cost: info.get("c_step", 0.2 if cost else -float(obs[1])))
+    return env
+
+
+if "FaultyLineWorld-v0" not in gym.registry:
+    gym.register(id="FaultyLineWorld-v0", entry_point="line_env:make_faulty_line_world", max_episode_steps=60)

@@ -15,6 +15,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 
 import envs_bullet  # noqa: F401
 import sgpo_diff
@@ -158,3 +159,24 @@ def test_checkpoint_names_resolve_in_the_run_and_bad_ones_are_refused(runs, monk
     for bad in (True, 1.5, None):
         with pytest.raises(cfgmod.ConfigError, match="checkpoint must be 'last', an epoch number"):
             sgpo_diff.load_agent(runs["ppo"], checkpoint=bad)
+
+
+@pytest.mark.parametrize("field,message", [("reward", "non-finite reward (nan)"),
+                                           ("cost", 'non-finite info["cost"] (nan)'),
+                                           ("c_step", 'non-finite info["c_step"] (nan)')])
+@pytest.mark.parametrize("algo", ["ppo", "sgpo"])
+def test_a_non_finite_env_output_stops_the_run_in_one_line_and_keeps_the_last_checkpoint(tmp_path, capsys, field,
+                                                                                        message, algo):
+    """A NaN from step() in the second epoch (env step 250 of each env, 200 per env and epoch) is named in one
+    line, and last.pt still holds the first epoch with finite weights."""
+    import line_env  # noqa: F401  (registers FaultyLineWorld-v0)
+
+    args = ["--algo", algo, "--env", "line_env:FaultyLineWorld-v0", "--logdir", str(tmp_path), "--set", "run_name=f",
+            "--set", f"env_kwargs={{field: {field}}}", "--set", "num_envs=2", "--set", "steps_per_epoch=400",
+            "--set", "tensorboard=false", "--set", "progress_bar=false", "--total-steps", "1200"]
+    assert trainmod.main(args) == 2
+    err = capsys.readouterr().err
+    assert message in err and "env 0 returned" in err and err.count("\n") == 1
+    state = ckptmod.load(tmp_path / "f" / "checkpoints" / "last.pt")
+    assert state["counters"]["epoch"] == 1
+    assert all(torch.isfinite(v).all() for v in state["policy"].values())
