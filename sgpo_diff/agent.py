@@ -143,7 +143,7 @@ def load_agent(run_dir: str | Path, checkpoint: str | int | Path = "last", warn=
         norm.load_state_dict(state["normalizer"])
         algo = ALGOS[cfg.algo](policy, cfg, torch.Generator().manual_seed(cfg.seed), space)
         algo.load_state_dict(state["algo"])
-    except (KeyError, RuntimeError, ValueError) as e:
+    except (KeyError, RuntimeError, ValueError, TypeError, AttributeError, IndexError) as e:
         raise ConfigError(f"checkpoint {used} does not fit the run's config.yaml: {e}") from None
     policy.eval()
     return TrainedAgent(cfg, policy, norm, algo, np.asarray(space.low, np.float64), np.asarray(space.high, np.float64),

@@ -117,6 +117,15 @@ def load(path: Path, mmap: bool = False) -> dict:
     for key in ("policy", "normalizer", "algo", "counters"):
         if key not in state:
             raise CheckpointError(f"checkpoint {path} is damaged (no {key!r} entry)")
+        if not isinstance(state[key], dict):
+            raise CheckpointError(f"checkpoint {path} is damaged (its {key!r} entry is a {type(state[key]).__name__}, "
+                                  f"not a mapping)")
+    for key in ("epoch", "total_steps"):
+        v = state["counters"].get(key)
+        if isinstance(v, torch.Tensor) and v.numel() == 1:
+            v = v.item()
+        if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+            raise CheckpointError(f"checkpoint {path} is damaged (its counters have no valid {key!r}: {v!r})")
     return state
 
 
@@ -141,6 +150,11 @@ def check_matches(state: dict, cfg: TrainConfig, path: Path) -> None:
             raise CheckpointError(
                 f"checkpoint {path} was written by a {key}={meta[key]!r} run, but the run's config.yaml says "
                 f"{key}={getattr(cfg, key)!r}; the checkpoint does not belong to this run directory")
+    envs = state.get("collector", {}).get("c_step") if isinstance(state.get("collector"), dict) else None
+    if envs is not None and len(envs) != cfg.num_envs:
+        raise CheckpointError(f"checkpoint {path} holds the state of {len(envs)} envs, but the run's config.yaml says "
+                              f"num_envs: {cfg.num_envs}; a run resumes with the envs it started with: set num_envs: "
+                              f"{len(envs)} in that config.yaml")
     if cfg.algo in ("sgpo", "sl") and "lookahead" not in state["algo"]:
         raise CheckpointError(f"checkpoint {path} holds no look-ahead networks, so it was not written by an SGPO "
                               f"or SL run, but the run's config.yaml says algo={cfg.algo!r}")

@@ -115,7 +115,7 @@ def load_checkpoint(ckpt: Path, agent: Agent, collector: Collector, cfg: TrainCo
     try:
         for name in ("policy", "vf", "vcf", "normalizer", "vf_opt", "vcf_opt", "algo"):
             getattr(agent, name).load_state_dict(state[name])
-    except (KeyError, RuntimeError, ValueError) as e:
+    except (KeyError, RuntimeError, ValueError, TypeError, AttributeError, IndexError) as e:
         raise ckptmod.CheckpointError(f"checkpoint {used} does not fit the run's config.yaml: {e}") from None
     agent.gen.set_state(state["rng"]["gen"])
     torch.set_rng_state(state["rng"]["torch"])

@@ -375,3 +375,36 @@ def test_printed_commands_are_shell_quoted(tmp_path, capsys):
                           "--set", "progress_bar=false", "--set", "env_kwargs={max_episode_steps: 50}"]) == 0
     out = capsys.readouterr().out
     assert f"python -m sgpo_diff.evaluate '{logdir / 'r'}' --episodes 10" in out
+
+
+@pytest.mark.parametrize("edit,message", [
+    ("no_total_steps", "counters have no valid 'total_steps'"),
+    ("normalizer_list", "its 'normalizer' entry is a list, not a mapping"),
+    ("num_envs", "holds the state of 2 envs, but the run's config.yaml says num_envs: 4"),
+])
+def test_checkpoint_and_config_mismatches_are_one_line_on_resume_and_evaluate(tmp_path, capsys, edit, message):
+    """A checkpoint whose counters lack total_steps or whose normaliser is a list is damaged (named, with the
+    epoch files' fallback); num_envs edited in config.yaml after the start is refused with what to restore."""
+    import yaml
+
+    run = tmp_path / "run"
+    tiny(run, total=200)
+    last = run / "checkpoints" / "last.pt"
+    if edit == "num_envs":
+        data = yaml.safe_load((run / "config.yaml").read_text())
+        data["num_envs"] = 4
+        (run / "config.yaml").write_text(yaml.safe_dump(data))
+    else:
+        state = ckptmod.load(last)
+        if edit == "no_total_steps":
+            del state["counters"]["total_steps"]
+        else:
+            state["normalizer"] = [1.0, 2.0]
+        ckptmod.save(last, state)
+    capsys.readouterr()
+    assert resume(run, 400) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1 and "Traceback" not in err
+    if edit != "num_envs":
+        assert evaluate.main([str(run), "--episodes", "1"]) == 2
+        assert message in capsys.readouterr().err
