@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -248,6 +249,38 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def output_problem(path: Path) -> str | None:
+    """Why ``path`` cannot take an output file (None if it can): a directory, a parent that is missing or not a
+    directory, or a place that refuses a file (read-only, /sys). Tried by opening it for appending; a file the
+    try created is removed again, so nothing is left behind."""
+    if path.is_dir():
+        return "is a directory; give a file name"
+    parent = path.parent
+    if not parent.exists():
+        return f"cannot be written: its directory {parent} does not exist"
+    if not parent.is_dir():
+        return f"cannot be written: {parent} is not a directory"
+    existed = path.exists()
+    try:
+        with path.open("ab"):
+            pass
+    except OSError as e:
+        return f"cannot be written ({e.strerror or e})"
+    if not existed:
+        path.unlink(missing_ok=True)
+    return None
+
+
+def _finite_or_none(obj):
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite_or_none(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite_or_none(v) for v in obj]
+    return obj
+
+
 def main(argv: list[str] | None = None) -> int:
     p = build_parser()
     a = p.parse_args(argv)
@@ -261,8 +294,9 @@ def main(argv: list[str] | None = None) -> int:
     if a.record_episodes != "1" and not a.video:
         p.error("--record-episodes needs --video")
     for flag, out in (("--video", a.video), ("--csv", a.csv)):  # outputs are checked before any episode runs
-        if out and Path(out).is_dir():
-            p.error(f"{flag} {out} is a directory; give a file name")
+        problem = out and output_problem(Path(out))
+        if problem:
+            p.error(f"{flag} {out} {problem}")
     if a.video and Path(a.video).suffix.lower() not in (".mp4", ".gif"):
         p.error(f"--video {a.video}: the file must end in .mp4 or .gif")
     for run_dir in a.run_dirs:
@@ -274,8 +308,8 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         if a.csv:
             append_csv(Path(a.csv), res)
-        if a.json:
-            print(json.dumps(res, indent=2))
+        if a.json:  # strict JSON: a value that is not a finite number (no finished episode) is null
+            print(json.dumps(_finite_or_none(res), indent=2, allow_nan=False))
         else:
             _print(res, a.deterministic)
     return 0

@@ -6,6 +6,7 @@ gave tracebacks (or left a directory behind), outputs checked only after the epi
 from __future__ import annotations
 
 import copy
+import os
 import pickle
 import subprocess
 import sys
@@ -150,6 +151,32 @@ def test_evaluate_checks_its_outputs_before_any_episode(tmp_path, capsys):
     with pytest.raises(SystemExit):
         evalmod.main([str(tmp_path / "no-such-run"), "--video", str(tmp_path / "v.avi")])
     assert "must end in .mp4 or .gif" in capsys.readouterr().err
+    (tmp_path / "afile").write_text("x")
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    cases = [("--csv", tmp_path / "afile" / "out.csv", "is not a directory"),
+             ("--video", tmp_path / "afile" / "v.gif", "is not a directory"),
+             ("--csv", tmp_path / "missing" / "out.csv", "does not exist"),
+             ("--csv", Path("/sys/kernel/out.csv"), "cannot be written")]
+    if os.geteuid() != 0:  # root writes into a read-only directory anyway
+        cases.append(("--csv", ro / "out.csv", "cannot be written"))
+    for flag, out, message in cases:
+        with pytest.raises(SystemExit) as e:
+            evalmod.main([str(tmp_path / "no-such-run"), flag, str(out)])
+        assert e.value.code == 2 and message in capsys.readouterr().err, (flag, out)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "ro"]  # the probes left nothing behind
+
+
+def test_evaluate_json_is_strict_json(runs, capsys):
+    """A result with no finished episode statistic (NaN) prints as null, never as the non-JSON NaN."""
+    import json
+
+    assert evalmod._finite_or_none({"a": float("nan"), "b": [1.0, float("inf")], "c": "x"}) == \
+        {"a": None, "b": [1.0, None], "c": "x"}
+    assert evalmod.main([str(runs["sgpo"]), "--episodes", "1", "--json"]) == 0
+    out = capsys.readouterr().out
+    json.loads(out, parse_constant=lambda c: pytest.fail(f"non-JSON constant {c}"))
 
 
 def test_checkpoint_names_resolve_in_the_run_and_bad_ones_are_refused(runs, monkeypatch, tmp_path):
