@@ -488,6 +488,10 @@ def main(argv: list[str] | None = None) -> int:
     except (RunDirBusy, RunDirError, ckptmod.CheckpointError, EnvOutputError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # a read-only or full disk: the run directory cannot take its files
+        print(f"error: cannot write the run directory {run_dir}: {e.strerror or e}"
+              f"{f' ({e.filename})' if e.filename else ''}; free space or choose a writable --logdir", file=sys.stderr)
+        return 2
     print_summary(cfg, summary)
     return 130 if summary["aborted"] else 0
 

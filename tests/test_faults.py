@@ -207,3 +207,39 @@ def test_a_non_finite_env_output_stops_the_run_in_one_line_and_keeps_the_last_ch
     state = ckptmod.load(tmp_path / "f" / "checkpoints" / "last.pt")
     assert state["counters"]["epoch"] == 1
     assert all(torch.isfinite(v).all() for v in state["policy"].values())
+
+
+def test_a_disk_that_refuses_writes_is_one_line_for_train_resume_and_report(runs, tmp_path, capsys, monkeypatch):
+    """An OSError from the file system (a read-only or full disk, simulated by making every file write fail with
+    EROFS/ENOSPC) is one line naming the place, for a new run, a resume and the report's --out."""
+    import builtins
+    import errno
+
+    from sgpo_diff.experiments import report
+
+    real_open, real_write_text = builtins.open, Path.write_text
+
+    def refuse(code):
+        def fake_open(file, mode="r", *args, **kwargs):
+            if any(c in mode for c in "wax+") and str(tmp_path) in str(file):
+                raise OSError(code, os.strerror(code), str(file))
+            return real_open(file, mode, *args, **kwargs)
+        return fake_open
+
+    for code in (errno.EROFS, errno.ENOSPC):
+        monkeypatch.setattr(builtins, "open", refuse(code))
+        def fake_write_text(self, *a, _code=code, **k):
+            if str(tmp_path) in str(self):
+                raise OSError(_code, os.strerror(_code), str(self))
+            return real_write_text(self, *a, **k)
+
+        monkeypatch.setattr(Path, "write_text", fake_write_text)
+        assert trainmod.main(["--algo", "ppo", "--logdir", str(tmp_path), "--set", f"run_name=n{code}", *TINY]) == 2
+        err = capsys.readouterr().err
+        assert f"cannot write the run directory {tmp_path}" in err and os.strerror(code) in err
+        assert err.count("\n") == 1
+        assert report.main([str(runs["root"]), "--out", str(tmp_path / "rep")]) == 2
+        err = capsys.readouterr().err
+        assert "cannot write the report" in err and err.count("\n") == 1
+        monkeypatch.setattr(builtins, "open", real_open)
+        monkeypatch.setattr(Path, "write_text", real_write_text)

@@ -682,13 +682,19 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if a.figure5 and a.evaluations:
             raise ValueError("--figure5 takes no --evaluations; write those with a report of their own")
-        missing = [e for e in a.evaluations if not Path(e).is_file()]
-        if missing:
-            raise FileNotFoundError(f"evaluation CSV {missing[0]} does not exist")
+        for e in a.evaluations:
+            if not Path(e).exists():
+                raise FileNotFoundError(f"evaluation CSV {e} does not exist")
+            if not Path(e).is_file():
+                raise ValueError(f"evaluation CSV {e} is not a regular file (a directory or a device)")
         written = (figure5_report(a.runs_dir, a.out, a.final_epochs, a.smooth) if a.figure5 else
                    report(a.runs_dir, a.out, a.final_epochs, a.evaluations, a.smooth))
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # a read-only or full disk under --out
+        print(f"error: cannot write the report into {a.out}: {e.strerror or e}"
+              f"{f' ({e.filename})' if e.filename else ''}", file=sys.stderr)
         return 2
     print(Path(written["results.md"]).read_text())
     print("wrote " + ", ".join(written.values()))
