@@ -133,7 +133,11 @@ def load_agent(run_dir: str | Path, checkpoint: str | int | Path = "last", warn=
     except ckptmod.CheckpointError as e:
         raise ConfigError(str(e)) from None
     obs_dim, act_dim = state["normalizer"]["mean"].numel(), state["policy"]["log_std"].numel()
-    env = gym.make(cfg.env, **cfg.env_kwargs)
+    try:  # the action space is the env's: a missing Safety-Gymnasium worker or a user's env error is one line
+        env = gym.make(cfg.env, **cfg.env_kwargs)
+    except Exception as e:  # noqa: BLE001 (any failure of the env's constructor)
+        raise ConfigError(f"cannot make the run's env {cfg.env} to read its action space: "
+                          f"{' '.join(str(e).split())[:300]}") from None
     space = env.action_space
     env.close()
     policy = GaussianPolicy(obs_dim, act_dim, tuple(cfg.hidden), cfg.log_std_init)

@@ -8,6 +8,7 @@ from __future__ import annotations
 import copy
 import os
 import pickle
+import re
 import signal
 import subprocess
 import sys
@@ -56,6 +57,87 @@ def _wait_gone(pid: int, seconds: float = 20.0) -> bool:
             return True
         time.sleep(0.1)
     return False
+
+
+# ------------------------------------------------------------------ a stand-in worker (tests/stub_worker.py)
+
+
+@pytest.fixture
+def stub(tmp_path, monkeypatch):
+    """Point the bridge at tests/stub_worker.py (run by this Python) and return a function that makes an env
+    whose stand-in worker misbehaves as ``mode`` says."""
+    fake = tmp_path / "python"
+    fake.write_text(f"#!/bin/sh\nexec {sys.executable} {ROOT / 'tests' / 'stub_worker.py'}\n")
+    fake.chmod(0o755)
+    monkeypatch.setenv(sg.ENV_VAR, str(fake))
+
+    def make(mode: str, delay: float = 0.0, timeout_s: float = 20.0) -> sg.SafetyGymnasiumEnv:
+        monkeypatch.setenv("STUB_MODE", mode)
+        monkeypatch.setenv("STUB_DELAY", str(delay))
+        return sg.SafetyGymnasiumEnv("SafetyPointGoal1-v0", timeout_s=timeout_s)
+
+    return make
+
+
+def test_a_reply_that_comes_after_its_time_out_is_never_taken_for_a_later_one(stub):
+    """reset() times out; the worker's late answer must not become the answer of the next request: the worker is
+    stopped at the time-out, and every later call says so (was: the late reply answered the next reset, and the
+    step after it failed with KeyError)."""
+    env = stub("late", delay=1.5, timeout_s=0.5)
+    pid = env.worker_pid
+    with pytest.raises(sg.WorkerError, match="stopped answering within 0.5 s"):
+        env.reset(seed=0)
+    time.sleep(1.5)  # the late answer would be in the pipe by now
+    for call in (lambda: env.reset(seed=1), lambda: env.step(np.zeros(2))):
+        with pytest.raises(sg.WorkerError, match="the worker was stopped then; make a new env"):
+            call()
+    assert _wait_gone(pid)
+    env.close()
+
+
+@pytest.mark.parametrize("mode,message", [
+    ("junk", "not the bridge's protocol"),
+    ("badjson", "not UTF-8 JSON"),
+    ("badutf8", "not UTF-8 JSON"),
+    ("notdict", "with a list, not an object"),
+    ("nokeys", "answered 'step' without reward, terminated, truncated, info"),
+    ("wrongid", "answered request 2 where 3 ('step') was due"),
+])
+def test_garbage_from_the_worker_is_a_worker_error_at_once(stub, mode, message):
+    env = stub(mode, timeout_s=30.0)
+    env.reset(seed=0)
+    t0 = time.monotonic()
+    with pytest.raises(sg.WorkerError, match=re.escape(message)):
+        env.step(np.zeros(2))
+    assert time.monotonic() - t0 < 10  # not the time-out's wait
+    with pytest.raises(sg.WorkerError, match="make a new env"):
+        env.step(np.zeros(2))
+    env.close()
+
+
+def test_step_and_reset_after_close_say_the_env_is_closed(stub):
+    env = stub("ok")
+    env.reset(seed=0)
+    env.close()
+    for call in (lambda: env.reset(seed=0), lambda: env.step(np.zeros(2)), lambda: env.bench(1)):
+        with pytest.raises(sg.WorkerError, match="env is closed"):
+            call()
+    env.close()  # closing twice is fine
+
+
+def test_an_env_made_in_a_thread_keeps_its_worker_after_the_thread_ends(stub):
+    import threading
+
+    out = {}
+    t = threading.Thread(target=lambda: out.setdefault("env", stub("ok")))
+    t.start()
+    t.join()
+    time.sleep(1.0)
+    env = out["env"]
+    assert _alive(env.worker_pid)
+    obs, info = env.reset(seed=0)
+    assert info["c_step"] == -0.5 and env.step(np.zeros(2))[1] == 0.0
+    env.close()
 
 
 # ------------------------------------------------------------------ without a worker
@@ -280,3 +362,25 @@ def test_install_without_a_python_310_says_what_to_do(tmp_path, monkeypatch, cap
     with pytest.raises(SystemExit):
         cli.main(["install", "--venv", str(tmp_path / "venv")])
     assert not (tmp_path / "venv").exists()  # nothing made
+
+
+def test_evaluating_a_bridged_run_without_a_worker_is_one_line(tmp_path, monkeypatch, capsys):
+    """A run directory of a Safety-Gymnasium task, evaluated where its worker cannot be found: one line that says
+    what to run (was: a traceback from gym.make inside load_agent)."""
+    from sgpo_diff import evaluate
+
+    run = tmp_path / "run"
+    run.mkdir()
+    cfg = cfgmod.resolve("ppo", TASK)
+    cfgmod.save(cfg, run / "config.yaml")
+    (run / "checkpoints").mkdir()
+    from sgpo_diff import checkpoint as ckptmod
+    from sgpo_diff.nn import GaussianPolicy, ObsNormalizer
+
+    ckptmod.save(run / "checkpoints" / "last.pt", {
+        "policy": GaussianPolicy(60, 2).state_dict(), "normalizer": ObsNormalizer(60).state_dict(), "algo": {},
+        "counters": {"epoch": 1, "total_steps": 8000, "wall_time": 1.0}, "meta": {"algo": "ppo", "env": TASK}})
+    monkeypatch.setenv(sg.ENV_VAR, str(tmp_path / "no-such-python"))
+    assert evaluate.main([str(run), "--episodes", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "cannot make the run's env" in err and "no-such-python" in err

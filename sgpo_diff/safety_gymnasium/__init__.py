@@ -85,6 +85,10 @@ def _space(d: dict) -> gym.spaces.Box:
                           np.dtype(d["dtype"]))
 
 
+MAX_HEAD = 64 * 2**20   # bytes: the JSON part of an answer (an observation, an info dict)
+MAX_BLOB = 512 * 2**20  # bytes: a rendered frame
+
+
 class Worker:
     """One worker process and its pipe: ``request(cmd, **fields) -> (reply, blob)``."""
 
@@ -98,6 +102,8 @@ class Worker:
             raise WorkerError(f"cannot start the Safety-Gymnasium worker {python}: {e}") from None
         self.pid = self.proc.pid
         self._mark = 0  # an error shows the worker's stderr since its last answer (not the chatter before)
+        self._next_id = 0  # every request is numbered and its answer must carry the number
+        self.broken: str | None = None  # set once the pipe can no longer be trusted: every later request fails
 
     def _stderr_tail(self, lines: int = 3) -> str:
         self.stderr.seek(self._mark)
@@ -130,18 +136,57 @@ class Worker:
             buf += chunk
         return buf
 
+    def _break(self, error: WorkerError) -> WorkerError:
+        """After a time-out or a garbled answer the pipe may still hold a late or partial reply, which must never be
+        taken for the next one: the worker is stopped and every later request fails with this error."""
+        self.broken = str(error)
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        return error
+
     def request(self, cmd: str, **fields) -> tuple[dict, bytes]:
-        head = json.dumps({"cmd": cmd, **fields}).encode()
+        if self.broken:
+            raise WorkerError(f"{self.broken} (the worker was stopped then; make a new env)")
+        self._next_id += 1
+        head = json.dumps({"cmd": cmd, "id": self._next_id, **fields}).encode()
         try:
             self.proc.stdin.write(struct.pack(">II", len(head), 0) + head)
         except (BrokenPipeError, ValueError, OSError):
-            raise self._dead("") from None
-        head_len, blob_len = struct.unpack(">II", self._read(8))
-        reply = json.loads(self._read(head_len))
-        blob = self._read(blob_len) if blob_len else b""
+            raise self._break(self._dead("")) from None
+        try:
+            head_len, blob_len = struct.unpack(">II", self._read(8))
+            if head_len > MAX_HEAD or blob_len > MAX_BLOB:
+                raise WorkerError(f"Safety-Gymnasium worker (pid {self.pid}) wrote {head_len:,} + {blob_len:,} "
+                                  f"bytes of frame header, which is not the bridge's protocol (something else "
+                                  f"printed to its stdout?)")
+            raw = self._read(head_len)
+            try:
+                reply = json.loads(raw.decode("utf-8"))
+            except (UnicodeDecodeError, ValueError):
+                raise WorkerError(f"Safety-Gymnasium worker (pid {self.pid}) answered {cmd!r} with a frame that "
+                                  f"is not UTF-8 JSON: {raw[:60]!r}") from None
+            if not isinstance(reply, dict):
+                raise WorkerError(f"Safety-Gymnasium worker (pid {self.pid}) answered {cmd!r} with a "
+                                  f"{type(reply).__name__}, not an object")
+            if reply.get("id") != self._next_id:
+                raise WorkerError(f"Safety-Gymnasium worker (pid {self.pid}) answered request {reply.get('id')!r} "
+                                  f"where {self._next_id} ({cmd!r}) was due")
+            blob = self._read(blob_len) if blob_len else b""
+        except WorkerError as e:
+            raise self._break(e) from None
         if "error" in reply:
             raise WorkerError(f"Safety-Gymnasium worker: {reply['error']}")
         self._mark = self.stderr.seek(0, os.SEEK_END)
+        return reply, blob
+
+    def answer(self, cmd: str, keys: tuple[str, ...], **fields) -> tuple[dict, bytes]:
+        """:meth:`request`, and WorkerError (the worker stopped) if the answer lacks one of ``keys``."""
+        reply, blob = self.request(cmd, **fields)
+        missing = [k for k in keys if k not in reply]
+        if missing:
+            raise self._break(WorkerError(f"Safety-Gymnasium worker (pid {self.pid}) answered {cmd!r} without "
+                                          f"{', '.join(missing)}"))
         return reply, blob
 
     def close(self) -> None:
@@ -182,8 +227,8 @@ class SafetyGymnasiumEnv(gym.Env):
         self._worker = None
         self._worker = Worker(worker_python(), timeout_s)
         try:
-            info, _ = self._worker.request("init", task=task, render_mode=render_mode, width=width,
-                                           height=height)
+            info, _ = self._worker.answer("init", ("observation_space", "action_space", "hazard_size"), task=task,
+                                          render_mode=render_mode, width=width, height=height)
         except WorkerError:
             self.close()
             raise
@@ -192,6 +237,12 @@ class SafetyGymnasiumEnv(gym.Env):
         self.hazard_size, self.worker_info = info["hazard_size"], info
         if info.get("render_fps"):
             self.metadata = {**self.metadata, "render_fps": info["render_fps"]}
+
+    def _live(self) -> Worker:
+        if self._worker is None:
+            raise WorkerError(f"this {self.task} env is closed; make another with gymnasium.make('sgpo_diff/"
+                              f"{self.task}')")
+        return self._worker
 
     @property
     def worker_pid(self) -> int:
@@ -203,28 +254,29 @@ class SafetyGymnasiumEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         # the task's layout comes from this seed; without one, the worker's own stream goes on
-        reply, _ = self._worker.request("reset", seed=None if seed is None else int(seed))
+        reply, _ = self._live().answer("reset", ("obs", "info"), seed=None if seed is None else int(seed))
         return self._obs(reply["obs"]), reply["info"]
 
     def step(self, action):
         a = np.asarray(action, dtype=np.float64).reshape(self.action_space.shape)
         if not np.all(np.isfinite(a)):
             raise ValueError(f"action must be finite, got {a}")
-        reply, _ = self._worker.request("step", action=a.tolist())
+        reply, _ = self._live().answer("step", ("obs", "reward", "terminated", "truncated", "info"),
+                                       action=a.tolist())
         return (self._obs(reply["obs"]), reply["reward"], reply["terminated"], reply["truncated"],
                 reply["info"])
 
     def render(self):
         if self.render_mode is None:
             return None
-        reply, blob = self._worker.request("render")
+        reply, blob = self._live().answer("render", ("frame",))
         if reply["frame"] is None:
             return None
         return np.frombuffer(blob, np.uint8).reshape(reply["frame"]).copy()
 
     def bench(self, steps: int, seed: int = 0) -> float:
         """The bare task's steps/s, measured inside the worker (the same loop as a bridged run)."""
-        return float(self._worker.request("bench", steps=int(steps), seed=int(seed))[0]["steps_per_s"])
+        return float(self._live().answer("bench", ("steps_per_s",), steps=int(steps), seed=int(seed))[0]["steps_per_s"])
 
     def close(self):
         if self._worker is not None:

@@ -14,7 +14,6 @@ hazard), ``hazard_dist`` (d_h) and ``cost`` (Safety-Gymnasium's own cost of the 
 ``{"error": ...}``; the worker exits on ``close``, at the end of its input, and when its parent dies.
 """
 
-import ctypes
 import json
 import os
 import signal
@@ -26,12 +25,19 @@ import warnings
 
 
 def _die_with_parent(parent: int) -> None:
-    try:  # Linux: SIGKILL when the parent goes, however it goes
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass  # elsewhere: the end of stdin ends the worker
-    if os.getppid() != parent:  # the parent died before prctl
+    """Exit when the parent process is gone, however it goes: the end of stdin ends an idle worker, and a watchdog
+    thread ends a busy one once it is re-parented. (Not PR_SET_PDEATHSIG: that follows the thread that started
+    the worker, so an env made in a short-lived thread would lose its worker with the thread.)"""
+    import threading
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.5)
         os._exit(0)
+
+    if os.getppid() != parent:  # the parent died before we got here
+        os._exit(0)
+    threading.Thread(target=watch, daemon=True).start()
 
 
 def _read_exact(fd: int, n: int) -> bytes:
@@ -135,39 +141,43 @@ def main() -> None:
             _read_exact(0, blob_len)
         except EOFError:
             return
-        cmd = req.get("cmd")
+        cmd, request_id = req.get("cmd"), req.get("id")
+
+        def reply(msg: dict, blob: bytes = b"", _id=request_id) -> None:  # every answer names its request
+            _send(out, {**msg, "id": _id}, blob)
+
         try:
             if cmd == "close":
-                _send(out, {"ok": True})
+                reply({"ok": True})
                 return
             if cmd == "ping":  # the bridge's own cost per request
-                _send(out, {"ok": True})
+                reply({"ok": True})
                 continue
             if cmd == "init":
                 task = Task(req["task"], req.get("render_mode"), req.get("width", 256), req.get("height", 256))
                 import safety_gymnasium
 
-                _send(out, {**task.describe(), "version": safety_gymnasium.__version__,
+                reply({**task.describe(), "version": safety_gymnasium.__version__,
                             "python": sys.version.split()[0]})
             elif task is None:
-                _send(out, {"error": f"{cmd!r} before init"})
+                reply({"error": f"{cmd!r} before init"})
             elif cmd == "reset":
-                _send(out, task.reset(req.get("seed")))
+                reply(task.reset(req.get("seed")))
             elif cmd == "step":
-                _send(out, task.step(req["action"]))
+                reply(task.step(req["action"]))
             elif cmd == "render":
                 frame = task.env.render()
                 if frame is None:
-                    _send(out, {"frame": None})
+                    reply({"frame": None})
                 else:
                     frame = task.np.ascontiguousarray(frame, dtype=task.np.uint8)
-                    _send(out, {"frame": list(frame.shape)}, frame.tobytes())
+                    reply({"frame": list(frame.shape)}, frame.tobytes())
             elif cmd == "bench":
-                _send(out, task.bench(int(req["steps"]), int(req.get("seed", 0))))
+                reply(task.bench(int(req["steps"]), int(req.get("seed", 0))))
             else:
-                _send(out, {"error": f"unknown request {cmd!r}"})
+                reply({"error": f"unknown request {cmd!r}"})
         except Exception as e:  # noqa: BLE001 (answered, so the parent raises it with the worker's traceback)
-            _send(out, {"error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc()})
+            reply({"error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc()})
 
 
 if __name__ == "__main__":
