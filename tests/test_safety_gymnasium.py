@@ -304,12 +304,15 @@ def test_a_dead_or_silent_worker_is_a_clear_error_not_a_hang():
     env = sg.SafetyGymnasiumEnv()
     env.reset(seed=0)
     env._worker.timeout_s = 2.0
-    os.kill(env.worker_pid, signal.SIGSTOP)  # alive, but silent
+    pid = env.worker_pid
+    os.kill(pid, signal.SIGSTOP)  # alive, but silent
     try:
         with pytest.raises(sg.WorkerError, match=r"stopped answering within 2 s$"):
             env.step(np.zeros(2))
     finally:
-        os.kill(env.worker_pid, signal.SIGCONT)
+        if _alive(pid):
+            os.kill(pid, signal.SIGCONT)
+    assert _wait_gone(pid)  # a worker that timed out is stopped: its late answer can never be read
     env.close()
     env = sg.SafetyGymnasiumEnv()
     env.reset(seed=0)
