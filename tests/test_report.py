@@ -263,16 +263,17 @@ def test_several_runs_dirs_read_as_one_and_a_seed_counts_once(tmp_path):
 
 
 def test_figure5_panel_f_shows_the_default_sgpo_as_its_default_horizons(tmp_path):
-    """M = {1, 6, ..., 21} is SGPO's default: panel f takes panel a's SGPO runs for it, unless it has its own."""
+    """SGPO's default M on PointGoal, {1, 6, ..., 41} (configs/sgpo.yaml): panel f takes panel a's SGPO runs for it,
+    unless it has its own."""
     r = tmp_path / "runs"
     write_run(r / "sgpo0", "sgpo", 0, [1, 1], [2, 2], 0.0)
     write_run(r / "m1", "sgpo", 0, [4, 4], [2, 2], 0.0, label="sgpo-M1")
     groups = report.group(report.load_runs(r))
     f = next(p for p in report.FIGURE5 if p.key == "f")
     g = report.panel_groups(f, groups)
-    assert list(g) == ["sgpo-M1", "sgpo-M5"] and g["sgpo-M5"][0].title == "SGPO M={1,6,...,21}"
-    assert g["sgpo-M5"][0].run_dir == r / "sgpo0" and groups[ENV]["sgpo"][0].title == "SGPO"  # a copy, retitled
+    assert list(g) == ["sgpo-M1", "sgpo-M9"] and g["sgpo-M9"][0].title == "SGPO M={1,6,...,41}"
+    assert g["sgpo-M9"][0].run_dir == r / "sgpo0" and groups[ENV]["sgpo"][0].title == "SGPO"  # a copy, retitled
     missing = "\n".join(report.missing_runs(f, groups))
-    assert "sgpo-M5: no run for seeds 1, 2, 3, 4" in missing and "sgpo-M5: no run for seeds 0" not in missing
-    write_run(r / "m5", "sgpo", 0, [9, 9], [2, 2], 0.0, label="sgpo-M5")  # its own runs come first
-    assert report.panel_groups(f, report.group(report.load_runs(r)))["sgpo-M5"][0].run_dir == r / "m5"
+    assert "sgpo-M9: no run for seeds 1, 2, 3, 4" in missing and "sgpo-M9: no run for seeds 0" not in missing
+    write_run(r / "m5", "sgpo", 0, [9, 9], [2, 2], 0.0, label="sgpo-M9")  # its own runs come first
+    assert report.panel_groups(f, report.group(report.load_runs(r)))["sgpo-M9"][0].run_dir == r / "m5"

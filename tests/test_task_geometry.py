@@ -89,3 +89,21 @@ def test_stopping_steps_match_the_robots_dynamics():
     jackal = stopping_steps("JackalNav")
     assert jackal["top_speed"] == pytest.approx(1.0, abs=0.02) and 9 <= jackal["stopping_steps"] <= 11
     assert "| envs_bullet/JackalNav-v0 | 0.1 |" in stopping_table([pt, jackal])
+
+
+def test_sgpo_default_horizons_are_derived_from_each_robots_stopping_time():
+    """configs/sgpo.yaml's per-task M is derived_horizons(stopping time measured on the simulator), and the rule
+    itself: about HORIZON_FACTOR stopping times, on the 5-step grid, never below the paper's 21."""
+    from sgpo_diff.experiments.geometry import derived_horizons, stopping_steps
+
+    assert derived_horizons(14) == list(range(1, 42, 5)) and derived_horizons(2) == [1, 6, 11, 16, 21]
+    assert derived_horizons(21)[-1] == 61 and derived_horizons(10)[-1] == 31
+    with pytest.raises(ValueError, match="stopping >= 1"):
+        derived_horizons(0)
+    envs = ("PointGoal", "CarGoal", "DoggoGoal", "JackalNav")
+    for name in envs:
+        env = cfgmod.expand_env_id(name)
+        measured = stopping_steps(env)["stopping_steps"]
+        assert cfgmod.resolve("sgpo", env).horizons == derived_horizons(measured), (name, measured)
+    assert cfgmod.resolve("sgpo", "envs_bullet/JackalNavReal-v0").horizons == cfgmod.resolve("sgpo", "JackalNav").horizons
+    assert cfgmod.resolve("sl", "envs_bullet/CarGoal-v0").horizons == [1]  # SL stays the Safety Layer

@@ -34,7 +34,7 @@ table and ``<Env>_real.png``; with several envs ``figure5.png`` puts them side b
 CarGoal, DoggoGoal, JackalNav; SGPO, CPO, RRL, PPO), e (JackalNav's real-variant evaluations) and f (the horizon
 ablation on PointGoal), a PNG and a table per panel, ``figure5.png`` with every panel, and a list of the runs
 still missing or short of the panel's budget, so a partial sweep gives a partial report that says what is left.
-Panel f's M = {1, 6, ..., 21} is SGPO's default: without runs of its own (label ``sgpo-M5``) it shows panel a's
+Panel f's curve with SGPO's default M on PointGoal (``sgpo-M9``, M = {1, 6, ..., 41}): without runs of its own it shows panel a's
 SGPO runs. Several RUNS_DIRs read as one (e.g. each panel's runs kept in its own results folder); a curve with two
 runs of one seed is an error.
 """
@@ -539,15 +539,29 @@ class Panel:
 
 PAPER_LABELS = ("sgpo", "cpo", "rrl", "ppo")
 ABLATION_LABELS = ("sgpo-M1", "sgpo-M3", "sgpo-M5", "sgpo-M7", "sgpo-M9", "sl")
+
+
+def _default_ablation_curve() -> tuple[str, str, str]:
+    """(label, source, title): the ablation curve whose M is SGPO's default on PointGoal, which panel (a)'s SGPO
+    runs stand for where it has no runs of its own."""
+    from sgpo_diff import config as cfgmod
+    from sgpo_diff.experiments.sweep import PRESETS
+
+    m = cfgmod.resolve("sgpo", "envs_bullet/PointGoal-v0").horizons
+    variant = next(v for v in PRESETS["ablation-horizon"]["variants"] if v.sets.get("horizons") == m)
+    return variant.label, "sgpo", variant.title
+
+
+
 FIGURE5 = [
     Panel("a", "PointGoal", PAPER_LABELS, 5, 1_000_000, title="(a) PointGoal"),
     Panel("b", "CarGoal", PAPER_LABELS, 5, 1_000_000, title="(b) CarGoal"),
     Panel("c", "DoggoGoal", PAPER_LABELS, 5, 500_000, title="(c) DoggoGoal"),
     Panel("d", "JackalNav", PAPER_LABELS, 5, 1_200_000, title="(d) JackalNav (simulation)"),
     Panel("e", "JackalNav", PAPER_LABELS, 5, 1_200_000, real=True, title="(e) JackalNav"),
-    # M = {1, 6, ..., 21} is SGPO's default: the runs of panel (a) are that curve where it has none of its own
+    # SGPO's default M on PointGoal is one of the curves: the runs of panel (a) are that curve where it has none
     Panel("f", "PointGoal", ABLATION_LABELS, 5, 1_000_000, title="(f) PointGoal: horizons M and SL",
-          same_as=(("sgpo-M5", "sgpo", "SGPO M={1,6,...,21}"),)),
+          same_as=(_default_ablation_curve(),)),
 ]
 
 
