@@ -188,7 +188,7 @@ def markdown_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m sgpo_diff.experiments.geometry", description=__doc__.split("\n\n")[0])
     p.add_argument("--envs", default="PointGoal,CarGoal,DoggoGoal,JackalNav,JackalNavReal",
                    help="comma-separated env IDs or short names")
@@ -198,7 +198,11 @@ def main(argv: list[str] | None = None) -> int:
                    help="measure each robot's top speed, stopping time and stopping distance instead (stopping_steps)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="cost_K=... or d_step=...: check another value (repeatable)")
-    a = p.parse_args(argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
     try:
         sets = cfgmod.parse_set(a.set)
         bad = set(sets) - {"cost_K", "d_step", "cost_limit_per_step"}
