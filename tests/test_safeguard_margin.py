@@ -91,10 +91,10 @@ def test_training_adapts_saves_and_resumes_the_margin(tmp_path):
     assert main([x for k, v in sets.items() for x in ("--set", f"{k}={v}")]) == 0
     run = tmp_path / "m"
     rows = read_progress(run)
-    H = (1, 6, 11, 16, 21)
+    H = tuple(cfgmod.resolve("sgpo").horizons)  # the default env's M
     breach = np.stack([rows[f"sg_breach_{i}"] for i in H], axis=1)
     margin = np.stack([rows[f"sg_margin_{i}"] for i in H], axis=1)
-    expect = np.zeros(5)
+    expect = np.zeros(len(H))
     for q in breach:
         expect = adapt_margin(expect, q, 0.5, 0.0, 5.0)
     np.testing.assert_allclose(margin[-1], expect, rtol=1e-12, atol=1e-15)
@@ -116,3 +116,22 @@ def test_training_adapts_saves_and_resumes_the_margin(tmp_path):
     with pytest.raises(ValueError, match="adaptive safeguard margin does not match"):
         plain.load_state_dict(state["algo"])
     assert "sg_margin_1" not in plain.columns and "sg_margin" not in plain.state_dict()
+
+
+def test_safeguard_options_and_inputs_are_checked_at_construction():
+    net = _net()
+    low, high = -np.ones(2), np.ones(2)
+    for kwargs, message in (({"method": "bogus"}, "unknown method 'bogus'"), ({"d_step": float("nan")}, "d_step must"),
+                            ({"low": np.ones(2), "high": -np.ones(2)}, "low <= high")):
+        args = {"model": net, "d_step": -0.1, "low": low, "high": high, **kwargs}
+        with pytest.raises(ValueError, match=message):
+            LookaheadSafeguard(**args)
+        with pytest.raises(ValueError, match=message):
+            LookaheadSafeguard(net, -0.1, low, high).replace(**kwargs)
+    for name in ("G", "h", "low", "high"):  # complex values are refused, not cut to their real part
+        args = {"a": np.zeros((1, 2)), "G": np.ones((1, 1, 2)), "h": np.ones((1, 1)), "low": low, "high": high}
+        args[name] = args[name] * (1 + 1j)
+        with pytest.raises(TypeError, match=f"{name} is complex"):
+            project(args["a"], args["G"], args["h"], args["low"], args["high"])
+        with pytest.raises(TypeError, match=f"{name} is complex"):
+            project(torch.zeros(1, 2), *(torch.as_tensor(args[k]) for k in ("G", "h", "low", "high")))

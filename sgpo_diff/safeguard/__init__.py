@@ -126,6 +126,7 @@ def project(
     if method == "cvxpylayers":
         res = _project_torch(torch.from_numpy(np.ascontiguousarray(a)), G, h, low, high, method, tol, solver_args)
         return ProjectionResult(*(v.numpy() for v in (res.action, res.multipliers, res.box_multipliers, res.num_kept)))
+    _refuse_complex(G=G, h=h, low=low, high=high)
     conv = lambda v: None if v is None else np.asarray(v, dtype=a.dtype)  # noqa: E731
     G, h, low, high = map(conv, (G, h, low, high))
     if _is_single(a, G, h, low, high):  # one instance (a rollout with one env): plain Python throughout
@@ -136,6 +137,13 @@ def project(
     return _project_numpy(a, G, h, low, high, tol)
 
 
+def _refuse_complex(**arrays) -> None:
+    """TypeError for a complex G, h, low or high (a cast to float would drop the imaginary part silently)."""
+    for name, v in arrays.items():
+        if v is not None and (v.is_complex() if isinstance(v, torch.Tensor) else np.iscomplexobj(v)):
+            raise TypeError(f"project() takes real inputs; {name} is complex")
+
+
 def _project_torch(a, G, h, low, high, method, tol, solver_args) -> ProjectionResult:
     if not a.is_floating_point() and not a.is_complex():
         a = a.to(torch.float64)
@@ -144,6 +152,7 @@ def _project_torch(a, G, h, low, high, method, tol, solver_args) -> ProjectionRe
     for name, v in (("G", G), ("h", h), ("low", low), ("high", high)):
         if isinstance(v, torch.Tensor) and v.is_floating_point() and v.dtype not in (torch.float32, torch.float64):
             raise _dtype_error(f"{v.dtype} (argument {name})")
+    _refuse_complex(G=G, h=h, low=low, high=high)
     conv = lambda v: None if v is None else torch.as_tensor(v, dtype=a.dtype, device=a.device)  # noqa: E731
     G, h, low, high = map(conv, (G, h, low, high))
     _validate(*(None if v is None else v.detach().cpu().numpy() for v in (a, G, h, low, high)))

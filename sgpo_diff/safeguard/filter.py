@@ -154,9 +154,15 @@ class LookaheadSafeguard:
             raise ValueError(f"unknown feasibility {feasibility!r}; choose one of {FEASIBILITY}")
         if executed not in EXECUTED:
             raise ValueError(f"unknown executed action {executed!r}; choose one of {EXECUTED}")
+        if method not in ("exact", "cvxpylayers"):
+            raise ValueError(f"unknown method {method!r}; choose 'exact' or 'cvxpylayers'")
+        if not math.isfinite(float(d_step)):
+            raise ValueError(f"d_step must be a finite number, got {d_step!r}")
         self.model, self.d_step, self.fallback, self.feasibility = model, float(d_step), fallback, feasibility
         self.executed, self.method = executed, method
         self.low, self.high = np.asarray(low, np.float64), np.asarray(high, np.float64)
+        if self.low.shape != self.high.shape or not (self.low <= self.high).all():
+            raise ValueError(f"the action box needs low <= high of one shape, got low={self.low}, high={self.high}")
         K = len(model.horizons)
         self.margin = np.zeros(K) if margin is None else np.asarray(margin, np.float64)
         if self.margin.shape != (K,) or not (np.isfinite(self.margin).all() and (self.margin >= 0).all()):
