@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from sgpo_diff import config as cfgmod
 from sgpo_diff.algos.sgpo import guide_loss
 from sgpo_diff.lookahead import LookaheadNet, fit_lookahead, lookahead_targets
 from sgpo_diff.nn import GaussianPolicy
@@ -378,7 +379,7 @@ def test_two_epoch_cli_runs_resume_and_evaluate(tmp_path, algo, extra):
     assert main(["--resume", str(run), "--total-steps", "1200"]) == 0
     rows = read_progress(run)
     assert list(rows["epoch"]) == [1, 2]
-    horizons = [1] if algo == "sl" else [1, 6, 11, 16, 21]
+    horizons = cfgmod.resolve(algo).horizons  # the default env's M (SL: {1})
     for col in ["sg_intervention", "sg_correction", "sg_kept_rows", "guide_loss"] + [f"lookahead_l1_{i}" for i in horizons]:
         assert np.isfinite(rows[col]).all(), col
     assert (rows["sg_kept_rows"] <= len(horizons)).all()
