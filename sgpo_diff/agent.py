@@ -61,6 +61,8 @@ class TrainedAgent:
         the correction and its :class:`~sgpo_diff.safeguard.SafeguardRecord` (executed actions, a*, k*, ...), batch
         shaped even for one observation. ``corrector`` replaces the run's correction step (e.g. its safeguard on
         another look-ahead model: ``agent.safeguard.replace(model=...)``)."""
+        if np.iscomplexobj(obs):
+            raise TypeError("obs must be real, got a complex array")
         x = np.asarray(obs, dtype=np.float64)
         x = x[None] if x.ndim == 1 else x
         if x.ndim != 2 or x.shape[1] != self.obs_dim:

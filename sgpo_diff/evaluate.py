@@ -109,6 +109,7 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
         from sgpo_diff.safeguard.filter import FEASIBILITY
 
         if feasibility is not None and feasibility not in FEASIBILITY:
+            env.close()
             raise ConfigError(f"unknown feasibility {feasibility!r}; choose one of {', '.join(FEASIBILITY)}")
         changes = {"feasibility": feasibility} if feasibility is not None else {}
         if lookahead == "oracle":
@@ -118,7 +119,11 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
                 with torch.no_grad():
                     return policy(norm.normalize(np.asarray(raw_obs)[None]))[0][0].numpy()
 
-            changes["model"] = oracle = OracleLookahead(env, mean_action, cfg.horizons)  # rows measured on the env
+            try:  # rows measured on the env, which must clone and restore its state
+                changes["model"] = oracle = OracleLookahead(env, mean_action, cfg.horizons)
+            except ValueError as e:
+                env.close()
+                raise ConfigError(f"--lookahead oracle: {e}") from None
         guard = guard.replace(**changes)
     gen = torch.Generator().manual_seed(seed)
     rets, cvs, scores, frames, step_cv, step_next_c = [], [], [], [], [], []

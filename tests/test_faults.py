@@ -243,3 +243,41 @@ def test_a_disk_that_refuses_writes_is_one_line_for_train_resume_and_report(runs
         assert "cannot write the report" in err and err.count("\n") == 1
         monkeypatch.setattr(builtins, "open", real_open)
         monkeypatch.setattr(Path, "write_text", real_write_text)
+
+
+def test_the_oracle_look_ahead_on_an_env_without_clone_is_one_line(tmp_path, capsys):
+    """--lookahead oracle on a user's env that cannot clone and restore its state: one line, exit 2."""
+    import line_env  # noqa: F401  (registers LineWorld-v0)
+
+    args = ["--algo", "sgpo", "--env", "line_env:LineWorld-v0", "--logdir", str(tmp_path), "--set", "run_name=l",
+            "--set", "num_envs=2", "--set", "steps_per_epoch=200", "--set", "horizons=[1,6]", "--set",
+            "tensorboard=false", "--set", "progress_bar=false", "--total-steps", "200"]
+    assert trainmod.main(args) == 0
+    capsys.readouterr()
+    assert evalmod.main([str(tmp_path / "l"), "--episodes", "1", "--lookahead", "oracle"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--lookahead oracle: the oracle look-ahead needs an env that can clone" in err
+
+
+def test_low_severity_inputs_are_refused_or_kept_readable(runs, tmp_path, capsys):
+    """Complex observations for act, a SafeguardWrapper without a normaliser on an env of another observation
+    size, a newline in a runs folder's name (the report's heading stays one line), and `check --tasks ,`."""
+    import shutil
+
+    from sgpo_diff.experiments import report
+    from sgpo_diff.safety_gymnasium.__main__ import main as sg_main
+
+    agent = sgpo_diff.load_agent(runs["sgpo"])
+    obs, info = gym.make("envs_bullet/PointGoal-v0").reset(seed=0)
+    with pytest.raises(TypeError, match="obs must be real"):
+        agent.act(obs.astype(np.complex128), info)
+    with pytest.raises(ValueError, match=r"the safeguard takes observations \(24,\)"):
+        SafeguardWrapper(gym.make("line_env:LineWorld-v0"), agent.safeguard)
+    odd = tmp_path / "my\nruns"
+    shutil.copytree(runs["sgpo"], odd / "sgpo")
+    assert report.main([str(odd), "--out", str(tmp_path / "rep")]) == 0
+    heading = (tmp_path / "rep" / "results.md").read_text().splitlines()[0]
+    assert heading.startswith("# Results: ") and heading.endswith("my\\nruns")
+    capsys.readouterr()
+    assert sg_main(["check", "--tasks", ","]) == 2
+    assert "--tasks has an empty entry" in capsys.readouterr().err

@@ -118,6 +118,8 @@ def test_garbage_from_the_worker_is_a_worker_error_at_once(stub, mode, message):
 def test_step_and_reset_after_close_say_the_env_is_closed(stub):
     env = stub("ok")
     env.reset(seed=0)
+    with pytest.raises(TypeError, match="action must be real"):  # not cut to its real part
+        env.step(np.array([0.5 + 1j, 0.0]))
     env.close()
     for call in (lambda: env.reset(seed=0), lambda: env.step(np.zeros(2)), lambda: env.bench(1)):
         with pytest.raises(sg.WorkerError, match="env is closed"):

@@ -113,6 +113,12 @@ def _variant_keys(label: str) -> set[str]:
     return {k for p in PRESETS.values() for v in p["variants"] if v.label == label for k in v.sets}
 
 
+def _printable(text: str) -> str:
+    """``text`` with control characters (a newline in a folder name) written as escapes, so a heading stays one
+    line."""
+    return "".join(c if c.isprintable() else c.encode("unicode_escape").decode() for c in text)
+
+
 def _suffix(diff: dict) -> str:
     return ", ".join(f"{k}={v}" for k, v in sorted(diff.items()))
 
@@ -646,7 +652,8 @@ def report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3,
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     groups = group(load_runs(runs_dir))
-    written, parts = {}, [f"# Results: {', '.join(map(str, _roots(runs_dir)))}", ""]
+    roots = ", ".join(_printable(str(r)) for r in _roots(runs_dir))
+    written, parts = {}, [f"# Results: {roots}", ""]
     for env, g in groups.items():
         short = env.split("/")[-1]
         png = out / f"{short}.png"

@@ -258,6 +258,8 @@ class SafetyGymnasiumEnv(gym.Env):
         return self._obs(reply["obs"]), reply["info"]
 
     def step(self, action):
+        if np.iscomplexobj(action):
+            raise TypeError("action must be real, got a complex array")
         a = np.asarray(action, dtype=np.float64).reshape(self.action_space.shape)
         if not np.all(np.isfinite(a)):
             raise ValueError(f"action must be finite, got {a}")

@@ -92,7 +92,10 @@ def main(argv: list[str] | None = None) -> int:
                 os.environ[sg.ENV_VAR] = str(worker)
             check([sg.TASKS[0]])
         else:
-            check([t.strip() for t in a.tasks.split(",") if t.strip()])
+            tasks = [t.strip() for t in a.tasks.split(",")]
+            if not all(tasks):
+                raise sg.WorkerError(f"--tasks has an empty entry in {a.tasks!r}: give comma-separated task IDs")
+            check(tasks)
     except (sg.WorkerError, subprocess.CalledProcessError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
