@@ -389,3 +389,21 @@ def test_evaluating_a_bridged_run_without_a_worker_is_one_line(tmp_path, monkeyp
     assert evaluate.main([str(run), "--episodes", "1"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "cannot make the run's env" in err and "no-such-python" in err
+
+
+@needs_worker
+def test_a_real_worker_made_in_a_thread_outlives_the_thread():
+    """The worker follows its parent process, not the thread that made it (was: PR_SET_PDEATHSIG killed it when
+    that thread ended)."""
+    import threading
+
+    out = {}
+    t = threading.Thread(target=lambda: out.setdefault("env", sg.SafetyGymnasiumEnv()))
+    t.start()
+    t.join()
+    time.sleep(1.0)
+    env = out["env"]
+    assert _alive(env.worker_pid)
+    env.reset(seed=0)
+    assert np.isfinite(env.step(np.zeros(env.action_space.shape))[1])
+    env.close()
