@@ -332,7 +332,7 @@ def test_an_old_pickled_checkpoint_is_refused_with_the_command_that_converts_it(
 
 def test_checkpoints_round_trip_numpy_state_exactly(tmp_path):
     state = {"rng": np.random.RandomState(3).get_state(), "a": [(1, [np.arange(3, dtype=np.float32)])],
-             "b": np.float64(2.5), "policy": {}, "normalizer": {}, "algo": {}, "counters": {"epoch": 0}}
+             "b": np.float64(2.5), "policy": {}, "normalizer": {}, "algo": {}, "counters": {"epoch": 0, "total_steps": 0}}
     ckptmod.save(tmp_path / "c.pt", state)
     back = ckptmod.load(tmp_path / "c.pt")
     assert back["rng"][0] == "MT19937" and back["rng"][1].dtype == np.uint32
