@@ -279,5 +279,7 @@ def test_low_severity_inputs_are_refused_or_kept_readable(runs, tmp_path, capsys
     heading = (tmp_path / "rep" / "results.md").read_text().splitlines()[0]
     assert heading.startswith("# Results: ") and heading.endswith("my\\nruns")
     capsys.readouterr()
+    assert report.main([str(odd), "--out", str(tmp_path / "rep2"), "--evaluations", "/dev/zero"]) == 2
+    assert "evaluation CSV /dev/zero is not a regular file" in capsys.readouterr().err
     assert sg_main(["check", "--tasks", ","]) == 2
     assert "--tasks has an empty entry" in capsys.readouterr().err
