@@ -13,7 +13,6 @@ from typing import Any
 
 import numpy as np
 
-
 _FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
 
 
