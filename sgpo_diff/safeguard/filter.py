@@ -29,7 +29,7 @@ import torch
 
 from sgpo_diff.config import CHOICES
 from sgpo_diff.lookahead import LookaheadModel
-from sgpo_diff.safeguard import project, safeguard_rows
+from sgpo_diff.safeguard import METHODS, project, safeguard_rows
 
 __all__ = ["CV_SOURCE_COLUMNS", "EXECUTED", "FALLBACKS", "FEASIBILITY", "STAT_COLUMNS", "LookaheadSafeguard",
            "SafeguardRecord", "cv_sources", "safeguard_stats"]
@@ -154,8 +154,8 @@ class LookaheadSafeguard:
             raise ValueError(f"unknown feasibility {feasibility!r}; choose one of {FEASIBILITY}")
         if executed not in EXECUTED:
             raise ValueError(f"unknown executed action {executed!r}; choose one of {EXECUTED}")
-        if method not in ("exact", "cvxpylayers"):
-            raise ValueError(f"unknown method {method!r}; choose 'exact' or 'cvxpylayers'")
+        if method not in METHODS:
+            raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
         if not math.isfinite(float(d_step)):
             raise ValueError(f"d_step must be a finite number, got {d_step!r}")
         self.model, self.d_step, self.fallback, self.feasibility = model, float(d_step), fallback, feasibility
