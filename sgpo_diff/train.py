@@ -264,8 +264,8 @@ def check_new_run_dir(run_dir: Path) -> bool:
     one another process writes. Returns whether it is a marked run that stopped before its first checkpoint,
     which then starts again: its own tb/ events are removed, everything else of it is overwritten or kept."""
     run_dir = Path(run_dir)
-    if not run_dir.exists() or not any(run_dir.iterdir()):
-        return False
+    if not run_dir.exists() or not any(p.name != MARKER_NAME for p in run_dir.iterdir()):
+        return False  # new, or marked and still empty (the sweep marks a run directory before it starts it)
     if has_checkpoint(run_dir) or holder(run_dir) is not None:
         raise ConfigError(f"run directory {run_dir} already exists and is not empty; choose another "
                           f"--set run_name=... or continue it with --resume {shlex.quote(str(run_dir))}")

@@ -32,11 +32,12 @@ class SafeguardWrapper(gym.Wrapper):
             raise TypeError(f"safeguard must be a LookaheadSafeguard (e.g. load_agent(run).safeguard), got "
                             f"{type(safeguard).__name__}")
         obs_dim = getattr(getattr(normalizer, "mean", None), "numel", lambda: None)()
+        who = "the safeguard's normaliser"
         if obs_dim is None:  # no normaliser: the look-ahead networks' own input size
-            obs_dim = getattr(getattr(safeguard, "model", None), "obs_dim", None)
+            obs_dim, who = getattr(getattr(safeguard, "model", None), "obs_dim", None), "the safeguard"
         space = env.observation_space
         if obs_dim is not None and getattr(space, "shape", None) != (obs_dim,):
-            raise ValueError(f"the safeguard takes observations ({obs_dim},), the env gives "
+            raise ValueError(f"{who} takes observations ({obs_dim},), the env gives "
                              f"{getattr(space, 'shape', None)}: use the agent of a run trained on this env")
         low = getattr(safeguard, "low", None)
         if low is not None and getattr(env.action_space, "shape", None) != np.shape(low):

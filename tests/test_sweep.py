@@ -140,6 +140,7 @@ def test_a_run_whose_last_pt_is_gone_resumes_from_its_newest_epoch_checkpoint(tm
     args = ["--algos", "ppo", "--envs", "PointGoal", "--out", str(tmp_path), *TINY, "--set", "checkpoint_every=1"]
     assert sweep.main([*args, "--total-steps", "400"]) == 0
     d = tmp_path / "PointGoal" / "ppo" / "s0"
+    assert "starting it again" not in (tmp_path / "logs" / "PointGoal_ppo_s0.log").read_text()  # a fresh start
     (d / "checkpoints" / "last.pt").unlink()
     (d / "notes.txt").write_text("mine")
     spec = sweep.specs_from_args(sweep.parse_args([*args, "--total-steps", "600"]))[0]
