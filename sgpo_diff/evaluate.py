@@ -113,14 +113,10 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
             raise ConfigError(f"unknown feasibility {feasibility!r}; choose one of {', '.join(FEASIBILITY)}")
         changes = {"feasibility": feasibility} if feasibility is not None else {}
         if lookahead == "oracle":
-            from sgpo_diff.oracle import OracleLookahead
-
-            def mean_action(raw_obs: np.ndarray) -> np.ndarray:
-                with torch.no_grad():
-                    return policy(norm.normalize(np.asarray(raw_obs)[None]))[0][0].numpy()
+            from sgpo_diff.oracle import OracleLookahead, policy_mean
 
             try:  # rows measured on the env, which must clone and restore its state
-                changes["model"] = oracle = OracleLookahead(env, mean_action, cfg.horizons)
+                changes["model"] = oracle = OracleLookahead(env, policy_mean(policy, norm), cfg.horizons)
             except ValueError as e:
                 env.close()
                 raise ConfigError(f"--lookahead oracle: {e}") from None

@@ -205,17 +205,14 @@ def held_actions(act: np.ndarray, terminated: np.ndarray, truncated: np.ndarray,
     T = act.shape[0]
     out = np.empty((*act.shape[:2], len(horizons), act.shape[2]))
     total, count = np.zeros_like(act), np.zeros(act.shape[:2])
-    open_ = np.ones(act.shape[:2], dtype=bool)
+    open_ = np.ones(act.shape[:2], dtype=bool)  # no episode end yet within the window
     done = 0
     for k, i in sorted(enumerate(horizons), key=lambda x: x[1]):
         for j in range(done, min(i, hold)):  # add a_{t+j} where the window is still in the episode and the batch
-            use = open_.copy()
-            use[T - j:] = False
-            total[: T - j] += np.where(use[: T - j, :, None], act[j:], 0.0)
-            count[: T - j] += use[: T - j]
-            step_end = np.zeros_like(open_)
-            step_end[: T - j] = ended[j:]
-            open_ &= ~step_end
+            inside = open_[: T - j]
+            total[: T - j] += np.where(inside[..., None], act[j:], 0.0)
+            count[: T - j] += inside
+            inside &= ~ended[j:]  # a view: the windows that end at t + j take no later action
             done = j + 1
         out[:, :, k] = total / np.maximum(count, 1)[..., None]
     return out

@@ -25,7 +25,17 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-__all__ = ["OracleLookahead", "sensitivity_agreement"]
+__all__ = ["OracleLookahead", "policy_mean", "sensitivity_agreement"]
+
+
+def policy_mean(policy, normalizer) -> Callable[[np.ndarray], np.ndarray]:
+    """The oracle's policy after the first action: the mean action mu(s) of ``policy`` for one raw observation,
+    normalised by ``normalizer``."""
+    def mean_action(raw_obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return policy(normalizer.normalize(np.asarray(raw_obs)[None]))[0][0].numpy()
+
+    return mean_action
 
 
 class OracleLookahead:
@@ -109,11 +119,7 @@ def sensitivity_agreement(agent, env: gym.Env, steps: int, near: float = -0.06, 
     if not isinstance(guard, LookaheadSafeguard):
         raise ValueError(f"a {agent.cfg.algo} agent has no look-ahead safeguard to check")
 
-    def mean_action(obs: np.ndarray) -> np.ndarray:
-        with torch.no_grad():
-            return agent.policy(agent.normalizer.normalize(np.asarray(obs)[None]))[0].numpy()[0]
-
-    oracle = OracleLookahead(env, mean_action, guard.horizons)
+    oracle = OracleLookahead(env, policy_mean(agent.policy, agent.normalizer), guard.horizons)
     obs, info = env.reset(seed=seed)
     learned, measured, moved = [], [], []
     for _ in range(steps):

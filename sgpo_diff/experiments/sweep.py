@@ -415,24 +415,27 @@ def _parse_seeds(s: str | None, default: int) -> list[int]:
     """``N`` (seeds 0..N-1) or a comma-separated list (``10,`` is the one seed 10)."""
     if s is None:
         return list(range(default))
+    if "," not in s:
+        try:
+            n = int(s)
+        except ValueError:
+            raise ConfigError(f"--seeds takes N or a comma-separated list of ints, got {s!r}") from None
+        if not 0 < n <= MAX_SEEDS:
+            raise ConfigError(f"--seeds N needs 0 < N <= {MAX_SEEDS}, got {n}")
+        return list(range(n))
     items = [x.strip() for x in s.split(",")]
-    if "," in s and (not any(items) or any(not x for x in items[:-1])):
+    if items[-1] == "":  # a trailing comma: "10," is the one seed 10
+        items.pop()
+    if not items or not all(items):
         raise ConfigError(f"--seeds has an empty entry in {s!r}: give N or a list such as 0,1,2 (or 10, for seed 10 "
                           f"alone)")
     try:
-        if "," in s:
-            seeds = list(dict.fromkeys(int(x) for x in items if x))
-        else:
-            n = int(s)
+        seeds = list(dict.fromkeys(int(x) for x in items))
     except ValueError:
         raise ConfigError(f"--seeds takes N or a comma-separated list of ints, got {s!r}") from None
-    if "," in s:
-        if any(x < 0 for x in seeds):
-            raise ConfigError(f"--seeds must be >= 0, got {s!r}")
-        return seeds
-    if not 0 < n <= MAX_SEEDS:
-        raise ConfigError(f"--seeds N needs 0 < N <= {MAX_SEEDS}, got {n}")
-    return list(range(n))
+    if any(x < 0 for x in seeds):
+        raise ConfigError(f"--seeds must be >= 0, got {s!r}")
+    return seeds
 
 
 def specs_from_args(a: argparse.Namespace) -> list[RunSpec]:
