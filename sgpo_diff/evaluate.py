@@ -122,7 +122,7 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
                 raise ConfigError(f"--lookahead oracle: {e}") from None
         guard = guard.replace(**changes)
     gen = torch.Generator().manual_seed(seed)
-    rets, cvs, scores, frames, step_cv, step_next_c = [], [], [], [], [], []
+    rets, cvs, scores, frames, step_cv, step_next_c, step_c = [], [], [], [], [], [], []
     lengths, ends_in_termination, executed, policy_mean, proposed, records = [], [], [], [], [], []
     n_record = episodes if record_episodes is None else min(record_episodes, episodes)
     bar = None
@@ -145,6 +145,7 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
             if guard is not None:
                 proposed.append(a)
                 records.append(record)
+                step_c.append(info["c_step"])  # c_step(s_t): where a CV step starts (cv_sources)
             obs, r, term, trunc, info = env.step(act)
             ret, cv, done, length = ret + r, cv + info["cost"], term or trunc, length + 1
             step_cv.append(info["cost"])
@@ -169,7 +170,7 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
         record = SafeguardRecord.stack(records)  # (steps, 1, ...)
         stats = safeguard_stats(np.stack(proposed), record, guard.low, guard.high)
         sources = cv_sources(record, np.array(step_cv)[:, None], np.array(step_next_c)[:, None], len(guard.horizons),
-                             guard.low, guard.high)
+                             guard.low, guard.high, np.array(step_c)[:, None])
     out = {"run_dir": str(run_dir), "total_steps": agent.total_steps, "env": env_id or cfg.env, "episodes": episodes,
            "deterministic": deterministic, "corrected": safeguard and agent.algo.corrector is not None,
            "safeguard": guard is not None, "lookahead": lookahead if guard is not None else None,
@@ -188,7 +189,7 @@ CSV_COLUMNS = ["run_dir", "env", "episodes", "deterministic", "safeguard", "look
                "return_std", "cv_mean", "cv_std", "score_mean", "score_std", "length_mean", "terminated",
                "action_mean", "policy_action_mean", "sg_intervention", "sg_clipped",
                "sg_correction", "sg_outside_box", "sg_kept_rows", "cv_steps", "cv_all_kept", "cv_some_dropped",
-               "cv_all_dropped", "cv_clipped", "cv_pred_cost", "cv_real_cost"]
+               "cv_all_dropped", "cv_clipped", "cv_pred_cost", "cv_real_cost", "cv_entries", "cv_entry_clipped"]
 
 
 def append_csv(path: Path, row: dict) -> None:
@@ -223,6 +224,10 @@ def _print(res: dict, deterministic: bool) -> None:
               f"{res['cv_some_dropped']:.0%}, all dropped {res['cv_all_dropped']:.0%}, a* clipped "
               f"{res['cv_clipped']:.0%}; predicted c_step(s') {res['cv_pred_cost']:+.3f}, realised "
               f"{res['cv_real_cost']:+.3f}")
+        if math.isfinite(res.get("cv_entries", math.nan)):
+            clip = res["cv_entry_clipped"]
+            print(f"  {res['cv_entries']:.0%} of the CV steps enter a hazard (the rest start inside one); a* clipped "
+                  f"at {'-' if not math.isfinite(clip) else f'{clip:.0%}'} of the entries")
     if "video" in res:
         print(res["video"])
 

@@ -125,10 +125,11 @@ def test_cv_sources_table_weights_epochs_by_their_cv_steps(runs, tmp_path):
     """Shares over all CV steps: epoch 1 has 30 CV steps, 20 % with every row kept; epoch 2 has 10, 100 %."""
     cols = {"cv_steps": [30, 10], "cv_all_kept": [0.2, 1.0], "cv_some_dropped": [0.3, 0.0],
             "cv_all_dropped": [0.5, 0.0], "cv_clipped": [0.4, 0.0], "cv_pred_cost": [-0.1, -0.2],
-            "cv_real_cost": [0.05, 0.01]}
+            "cv_real_cost": [0.05, 0.01], "cv_entries": [0.1, 0.5], "cv_entry_clipped": [1.0, 0.0]}
     write_run(runs / "f", "sgpo", 1, [1, 1], [1, 1], 0.02, wall=5, extra=cols)
     md = report.cv_sources_table(ENV, report.group(report.load_runs(runs))[ENV])
-    assert "| SGPO | 40 | 40.0% | 22.5% | 37.5% | 30.0% | -0.125 | +0.040 |" in md
+    # entries: 3 of epoch 1's CV steps (all clipped) and 5 of epoch 2's (none): 8 of 40, 3 of 8 clipped
+    assert "| SGPO | 40 | 40.0% | 22.5% | 37.5% | 30.0% | -0.125 | +0.040 | 20.0% | 37.5% |" in md
     table = report.markdown_table(ENV, report.group(report.load_runs(runs))[ENV])
     # wall time per env step: CPO (10 + 20) / 2 / 5000; SGPO 5 / 2000 -> 0.83
     assert "| 15 | 1.00 | 2 |" in table and "| 5 | 0.83 | 1 |" in table

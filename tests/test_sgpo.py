@@ -179,10 +179,17 @@ def test_cv_sources_split_the_cv_steps():
     next_c = np.array([[0.01, 0.02], [0.03, 0.04], [-0.5, -0.5]])
     box = (-np.ones(2), np.ones(2))
     out = cv_sources(record, cv, next_c, 5, *box)
-    assert out == pytest.approx({"cv_steps": 4, "cv_all_kept": 0.5, "cv_some_dropped": 0.25, "cv_all_dropped": 0.25,
-                                 "cv_clipped": 0.25, "cv_pred_cost": 0.025, "cv_real_cost": 0.025})
-    flat = cv_sources(record.reshape(6), cv.reshape(6), next_c.reshape(6), 5, *box)  # a batch's flat layout
-    assert flat == out
+    base = {"cv_steps": 4, "cv_all_kept": 0.5, "cv_some_dropped": 0.25, "cv_all_dropped": 0.25, "cv_clipped": 0.25,
+            "cv_pred_cost": 0.025, "cv_real_cost": 0.025}
+    assert out == pytest.approx(base | {"cv_entries": math.nan, "cv_entry_clipped": math.nan}, nan_ok=True)
+    # where the CV steps start: outside (c_step(s_t) <= 0, an entry) at (0, 0), (0, 1) and (1, 1); (1, 0) inside
+    c_now = np.array([[-0.1, -0.02], [0.02, 0.0], [0.5, 0.5]])
+    split = cv_sources(record, cv, next_c, 5, *box, c_step=c_now)
+    assert split == pytest.approx(base | {"cv_entries": 0.75, "cv_entry_clipped": 1 / 3})  # (0, 1) was clipped
+    flat = cv_sources(record.reshape(6), cv.reshape(6), next_c.reshape(6), 5, *box, c_step=c_now.reshape(6))
+    assert flat == split  # a batch's flat layout
+    inside = cv_sources(record, cv, next_c, 5, *box, c_step=np.full((3, 2), 0.1))
+    assert inside["cv_entries"] == 0 and math.isnan(inside["cv_entry_clipped"])  # no entry: no share to give
     assert math.isnan(cv_sources(record, np.zeros((3, 2)), next_c, 5, *box)["cv_all_kept"])
 
 

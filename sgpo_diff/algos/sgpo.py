@@ -130,7 +130,8 @@ class SGPO(NoExtras):
         guard = self.safeguard
         # the corrections of the rollout that produced this batch, and where its CVs came from
         stats = safeguard_stats(batch.act.numpy(), batch.sg, guard.low, guard.high)
-        stats |= cv_sources(batch.sg, batch.cv, batch.next_c_step, len(guard.horizons), guard.low, guard.high)
+        stats |= cv_sources(batch.sg, batch.cv, batch.next_c_step, len(guard.horizons), guard.low, guard.high,
+                            batch.c_step.numpy())
         with torch.no_grad():
             mu_old, log_std_old = self.policy(batch.obs)
 

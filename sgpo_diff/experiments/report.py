@@ -336,7 +336,10 @@ def cv_sources_table(env: str, groups: dict[str, list[Run]]) -> str:
     every epoch and seed, the share whose safeguard call kept every look-ahead row, dropped some, dropped all
     (k* = 0), and where the clip to the action box changed a*; and the mean predicted (horizon 1) and realised
     c_step at the step after. Every row kept with no clip means the look-ahead model was wrong; dropped rows or
-    a clipped a* mean the safeguard could not act as the model asked. Empty when no run logs the columns."""
+    a clipped a* mean the safeguard could not act as the model asked. The last two columns split the CV steps by
+    where they start: the share that enter a hazard from outside, and the share of those entries with a* clipped
+    (the other CV steps start inside a hazard, where a* is out of the box by geometry). A dash where the runs
+    predate those columns. Empty when no run logs the columns."""
     lines = []
     for runs in groups.values():
         n = np.concatenate([r.col("cv_steps") for r in runs])
@@ -348,14 +351,23 @@ def cv_sources_table(env: str, groups: dict[str, list[Run]]) -> str:
             ok = np.isfinite(v) & np.isfinite(n)
             return float((v[ok] * n[ok]).sum() / n[ok].sum()) if n[ok].sum() else math.nan
 
+        def entry_clipped(runs=runs, n=n) -> float:  # a share of the entries: weighted by the entries' count
+            e, c = (np.concatenate([r.col(col) for r in runs]) for col in ("cv_entries", "cv_entry_clipped"))
+            w = n * e
+            ok = np.isfinite(c) & np.isfinite(w)
+            return float((c[ok] * w[ok]).sum() / w[ok].sum()) if w[ok].sum() else math.nan
+
+        pct = lambda x: "-" if math.isnan(x) else f"{x:.1%}"  # noqa: E731
         lines.append(f"| {runs[0].title} | {np.nansum(n) / len(runs):,.0f} | {share('cv_all_kept'):.1%} | "
                      f"{share('cv_some_dropped'):.1%} | {share('cv_all_dropped'):.1%} | {share('cv_clipped'):.1%} | "
-                     f"{share('cv_pred_cost'):+.3f} | {share('cv_real_cost'):+.3f} |")
+                     f"{share('cv_pred_cost'):+.3f} | {share('cv_real_cost'):+.3f} | {pct(share('cv_entries'))} | "
+                     f"{pct(entry_clipped())} |")
     if not lines:
         return ""
     return "\n".join([f"### {env}: where the training CVs came from", "",
                       "| algorithm | CV steps per run | every row kept | some dropped | all dropped | a* clipped | "
-                      "predicted c_step(s') | realised c_step(s') |", "|---|---:|---:|---:|---:|---:|---:|---:|",
+                      "predicted c_step(s') | realised c_step(s') | entering a hazard | a* clipped at entries |",
+                      "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
                       *lines]) + "\n"
 
 

@@ -40,7 +40,7 @@ EXECUTED = CHOICES["sg_executed"]  # rows feasibility: execute clip(a*) (the pap
 STAT_COLUMNS = ["sg_intervention", "sg_clipped", "sg_correction", "sg_outside_box", "sg_kept_rows"]
 # where the CVs of an epoch came from (see cv_sources): progress.csv columns of SGPO and SL
 CV_SOURCE_COLUMNS = ["cv_steps", "cv_all_kept", "cv_some_dropped", "cv_all_dropped", "cv_clipped",
-                     "cv_pred_cost", "cv_real_cost"]
+                     "cv_pred_cost", "cv_real_cost", "cv_entries", "cv_entry_clipped"]
 
 
 @dataclass
@@ -109,13 +109,18 @@ def safeguard_stats(proposed: np.ndarray, record: SafeguardRecord, low: np.ndarr
 
 
 def cv_sources(record: SafeguardRecord, cv: np.ndarray, next_c_step: np.ndarray, K: int, low: np.ndarray,
-               high: np.ndarray) -> dict[str, float]:
+               high: np.ndarray, c_step: np.ndarray | None = None) -> dict[str, float]:
     """Where the CVs came from: over the steps t that were CVs (``cv[t] > 0``: s_{t+1} in a hazard), the share
     whose safeguard call kept every row, dropped some, dropped all (k* = 0), and where the clip to the box changed
     a*; and the mean predicted c_step(s_{t+1}) (horizon 1, with the executed action) against the realised one.
 
     Every row kept and no clip means the safeguard did what its look-ahead model asked: the model was wrong.
     Dropped rows or a clipped a* mean the safeguard could not act as the model asked.
+
+    With ``c_step`` (c_step(s_t)), the CV steps are split by where they start: ``cv_entries`` is the share that
+    enter a hazard (c_step(s_t) <= 0 < c_step(s_{t+1})), and ``cv_entry_clipped`` the share of those entries
+    whose a* was clipped. The other CV steps start inside a hazard, where the horizon-1 row (leave it within one
+    step) is out of the box's reach by the geometry alone, so a* is clipped there whatever the model.
     """
     steps = np.asarray(cv) > 0
     n = int(steps.sum())
@@ -130,6 +135,11 @@ def cv_sources(record: SafeguardRecord, cv: np.ndarray, next_c_step: np.ndarray,
     out["cv_clipped"] = float(np.mean(clipped[steps]))
     out["cv_pred_cost"] = float(np.mean(record.pred_cost[steps]))
     out["cv_real_cost"] = float(np.mean(np.asarray(next_c_step)[steps]))
+    out["cv_entries"] = out["cv_entry_clipped"] = math.nan
+    if c_step is not None:
+        entries = steps & (np.asarray(c_step).reshape(steps.shape) <= 0)
+        out["cv_entries"] = float(entries.sum() / n)
+        out["cv_entry_clipped"] = float(np.mean(clipped[entries])) if entries.any() else math.nan
     return out
 
 
