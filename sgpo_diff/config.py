@@ -103,6 +103,7 @@ class TrainConfig:
     sg_margin_lr: float = 0.0      # > 0: adaptive margin mu_i on d_step (beyond the paper), mu_i += lr (breach_i - target) per epoch
     sg_margin_target: float = 0.01  # adaptive margin: target share of steps whose executed action is predicted to breach d_step at horizon i
     sg_margin_max: float = 0.5     # adaptive margin: upper bound of mu_i, in c_step units (metres for the bundled tasks)
+    sg_dither: float = 0.0         # > 0: where a row moved a, execute clip(a_exec + N(0, (dither * half-width)^2)) (beyond the paper)
     guide_target: str = "executed"  # what the guide loss imitates: executed = clip(a*), projection = a*
     safeguard_method: str = "exact"  # project()'s solver: exact (active sets) or cvxpylayers (the conic reference)
     lookahead_hidden: list = field(default_factory=lambda: [64, 64])  # MLP sizes of the look-ahead networks
@@ -441,6 +442,8 @@ def validate(cfg: TrainConfig, run_dir: Path | None = None) -> TrainConfig:
             cfg.guide_grad == "through" or cfg.guide_target == "projection"):
         raise ConfigError("sg_fallback=descend and sg_executed=nearest_in_box change the executed action outside the "
                           "projection; use them with guide_grad=detach and guide_target=executed")
+    if not 0 <= cfg.sg_dither <= 1:
+        raise ConfigError(f"sg_dither must be in [0, 1] (a fraction of the action box's half-width), got {cfg.sg_dither}")
     if cfg.sg_margin_lr < 0 or not 0 <= cfg.sg_margin_target < 1 or cfg.sg_margin_max < 0:
         raise ConfigError("need sg_margin_lr >= 0, 0 <= sg_margin_target < 1 and sg_margin_max >= 0; got "
                           f"{cfg.sg_margin_lr}, {cfg.sg_margin_target}, {cfg.sg_margin_max}")

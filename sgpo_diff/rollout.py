@@ -136,13 +136,15 @@ class Collector:
 
     def __init__(self, envs: gym.vector.VectorEnv, policy: GaussianPolicy, normalizer: ObsNormalizer, seed: int,
                  gamma: float, cost_sharpness: float, generator: torch.Generator,
-                 corrector: ActionCorrector | None = None, terminal_cost: str = "absorbing"):
+                 corrector: ActionCorrector | None = None, terminal_cost: str = "absorbing", dither: float = 0.0):
         self.envs, self.policy, self.normalizer = envs, policy, normalizer
         self.terminal_cost = check_terminal_cost(terminal_cost)  # absorbing: a terminated episode's disc_cost has its terminal tail
         self.N, self.seed, self.gamma, self.gen = envs.num_envs, seed, gamma, generator
         self.cost_sharpness = cost_sharpness  # k of eq. 3
         space = envs.single_action_space
         self.corrector = corrector or ClipToBox(space.low, space.high)
+        self.low, self.high = np.asarray(space.low, np.float64), np.asarray(space.high, np.float64)
+        self.dither = float(dither) * (self.high - self.low) / 2  # std per coordinate (sg_dither)
         self.episode = np.zeros(self.N, np.int64)  # index of each env's current episode
         self.ep_ret = np.zeros(self.N)
         self.ep_cv = np.zeros(self.N)
@@ -176,6 +178,8 @@ class Collector:
             eps = torch.randn((self.N, buf.act_dim), generator=self.gen).numpy()
             a_np = mean_fn(obs_n.numpy()) + std * eps           # one batched policy call per step
             record = self.corrector(obs_n, a_np, self.c_step)  # the correction step (SGPO: the safeguard)
+            if self.dither.any():
+                self._dither(record)
             a_exec = np.asarray(record.executed, dtype=np.float32)
             next_obs, rew, term, trunc, info = self.envs.step(a_exec)
             next_c_step = np.asarray(info["c_step"], np.float64)
@@ -213,6 +217,16 @@ class Collector:
         self.normalizer.update(raw)
         buf.obs_renormalized[:] = self.normalizer.normalize(raw).numpy()
         return stats
+
+    def _dither(self, record) -> None:
+        """Beyond the paper (``sg_dither``): where a kept row moved the action, execute clip(a_exec + xi), xi ~
+        N(0, diag(dither^2)), drawn from the training generator (one draw per env and step, so same seed, same
+        run). The projection onto a row removes the executed action's variation along that row's g, the very
+        direction eq. 12 must learn g from; the noise puts some of it back where the safeguard acts."""
+        xi = torch.randn((self.N, len(self.dither)), generator=self.gen, dtype=torch.float64).numpy() * self.dither
+        moved = np.asarray(record.moved, bool)
+        record.executed = np.where(moved[:, None], np.clip(record.executed + xi, self.low, self.high),
+                                   record.executed)
 
     def _reset_envs(self, mask: np.ndarray) -> None:
         self.episode[mask] += 1

@@ -305,7 +305,7 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool) -> dict:
     obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
     agent = build_agent(cfg, obs_dim, envs.single_action_space)
     collector = Collector(envs, agent.policy, agent.normalizer, cfg.seed, cfg.gamma, cfg.cost_K, agent.gen,
-                          corrector=agent.algo.corrector, terminal_cost=cfg.terminal_cost)
+                          corrector=agent.algo.corrector, terminal_cost=cfg.terminal_cost, dither=cfg.sg_dither)
     extra_columns = list(agent.algo.columns)
     counters = {"epoch": 0, "total_steps": 0, "wall_time": 0.0}
     if resume:

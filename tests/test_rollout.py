@@ -13,11 +13,12 @@ from sgpo_diff.safeguard import SafeguardRecord
 ENV = "envs_bullet/PointGoal-v0"
 
 
-def _collect(vector="sync", N=3, T=150, corrector=None, seed=0, max_steps=60):
+def _collect(vector="sync", N=3, T=150, corrector=None, seed=0, max_steps=60, dither=0.0):
     envs = make_vector_env(ENV, N, vector, {"max_episode_steps": max_steps})
     torch.manual_seed(0)
     pol, norm = GaussianPolicy(24, 2, log_std_init=0.0), ObsNormalizer(24)
-    col = Collector(envs, pol, norm, seed, 0.99, 10.0, torch.Generator().manual_seed(seed), corrector)
+    col = Collector(envs, pol, norm, seed, 0.99, 10.0, torch.Generator().manual_seed(seed), corrector,
+                    dither=dither)
     col.start()
     buf = RolloutBuffer(T, N, 24, 2)
     stats = col.collect(buf)
@@ -72,6 +73,32 @@ def test_corrector_output_is_what_the_env_executes():
         np.testing.assert_allclose(np.stack(actions), buf.act_exec[:, 1], rtol=0, atol=0)  # recorded by the env
     finally:
         envs.close()
+
+
+def test_dither_moves_only_the_corrected_actions_inside_the_box():
+    """sg_dither: where the corrector's rows moved a, the env executes clip(a_exec + xi); elsewhere a_exec as is."""
+    def halve_odd(obs, a, c_step):  # a corrector that "moves" the actions of env 1 only, to 0.9 * clip(a)
+        out = np.clip(a, -1, 1)
+        out[1] *= 0.9
+        rec = SafeguardRecord.unguarded(a, out)
+        return SafeguardRecord(rec.executed, rec.a_star, np.ones(3, np.int64), np.array([False, True, False]),
+                               np.full(3, np.nan))
+
+    plain = _collect(corrector=halve_odd, T=30)
+    dithered = _collect(corrector=halve_odd, T=30, dither=0.2)
+    again = _collect(corrector=halve_odd, T=30, dither=0.2)
+    for envs, *_ in (plain, dithered, again):
+        envs.close()
+    b0, b1, b2 = plain[2], dithered[2], again[2]
+    np.testing.assert_array_equal(b1.act_exec, b2.act_exec)  # same seed, same noise
+    np.testing.assert_array_equal(b0.act[0], b1.act[0])  # the policy's first draws are not shifted by the noise
+    first = 0.9 * np.clip(b1.act[0, 1], -1, 1)  # the first step of env 1, before its noise
+    assert 0 < np.abs(b1.act_exec[0, 1] - first).max() < 1.0
+    np.testing.assert_array_equal(b1.act_exec[0, [0, 2]], np.clip(b1.act[0, [0, 2]], -1, 1))  # not moved: as is
+    assert (np.abs(b1.act_exec) <= 1).all()
+    np.testing.assert_array_equal(b1.sg.executed.astype(np.float32), b1.act_exec)  # the record holds what ran
+    steps = np.abs(b1.act_exec[:, 1] - 0.9 * np.clip(b1.act[:, 1], -1, 1))
+    assert 0.1 < steps[steps > 0].mean() < 0.3  # about E|xi| = 0.2 * sqrt(2 / pi) = 0.16, less at the clip
 
 
 def test_sync_and_async_give_identical_rollouts():
