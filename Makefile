@@ -16,9 +16,12 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -e ".[dev]"
 	touch $(STAMP)
 
-# The default training run (python -m sgpo_diff.train with no arguments), ending with a printed summary.
+# The default job (SGPO on PointGoal, 300k env steps, seed 0) in runs/demo, ending with a printed summary. Run again,
+# it resumes runs/demo: an interrupted job continues exactly, a finished one prints its summary. TRAIN_ARGS adds
+# arguments to a new job (e.g. TRAIN_ARGS="--seed 1 --set run_name=demo1").
+DEMO   := runs/demo
 train: $(STAMP)
-	$(PY) -m sgpo_diff.train
+	$(PY) -m sgpo_diff.train $(if $(wildcard $(DEMO)/checkpoints/last.pt),--resume $(DEMO),--set run_name=demo $(TRAIN_ARGS))
 
 test: $(STAMP)
 	$(PY) -m pytest -q tests

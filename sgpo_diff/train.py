@@ -388,7 +388,26 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool) -> dict:
     return {"run_dir": str(run_dir), "epochs": counters["epoch"], "total_steps": counters["total_steps"],
             "wall_time": counters["wall_time"], "session_s": session_s,
             "session_steps": (counters["epoch"] - start_epoch) * cfg.steps_per_epoch, "last": last_row,
+            "final": final_values(run_dir / "progress.csv", counters["epoch"]),
             "interrupted": interrupted, "aborted": aborted, "checkpoint": str(ckpt)}
+
+
+FINAL_EPOCHS = 3  # the final values of a run: the mean of its last 3 epochs (as the report gives them)
+
+
+def final_values(progress: Path, upto_epoch: int) -> dict[str, float]:
+    """The mean of the last FINAL_EPOCHS rows of ``progress`` (up to ``upto_epoch``) of return, CVs per episode,
+    score and J_C, with J_C's limit; NaN where no epoch finished an episode. Empty without rows."""
+    rows = read_progress(progress, upto_epoch)[0][-FINAL_EPOCHS:] if progress.exists() else []
+    if not rows:
+        return {}
+    out = {}
+    for k in ("ep_return", "ep_cv", "score", "jc", "jc_limit"):
+        v = [float(r[k]) for r in rows if r.get(k) not in (None, "")]
+        v = [x for x in v if math.isfinite(x)]
+        out[k] = sum(v) / len(v) if v else math.nan
+    out["epochs"] = len(rows)
+    return out
 
 
 # ---------------------------------------------------------------- command line
@@ -455,20 +474,29 @@ def _resolve_from_args(a: argparse.Namespace) -> tuple[TrainConfig, Path, bool]:
 
 
 def print_summary(cfg: TrainConfig, s: dict) -> None:
-    last = s["last"]
+    final = s.get("final") or {}
     steps_per_s = s["session_steps"] / s["session_s"] if s["session_s"] > 0 else math.nan
     rounded = (f" (--total-steps {cfg.total_steps} rounded up to whole epochs of {cfg.steps_per_epoch})"
                if s["total_steps"] == cfg.epochs * cfg.steps_per_epoch != cfg.total_steps else "")
     print(f"\n{cfg.algo} on {cfg.env}, seed {cfg.seed}: {s['epochs']} epochs, {s['total_steps']} env steps{rounded}, "
-          f"{s['wall_time']:.0f} s training time ({steps_per_s:.0f} env steps/s end to end in this process)")
-    if last:
+          f"{s['wall_time']:.0f} s training time " + (f"({steps_per_s:.0f} env steps/s end to end in this process)"
+                                                      if s["session_steps"] else "(it had reached its budget: "
+                                                      "nothing left to train; --total-steps N continues it)"))
+    if final:
         try:
-            cv_limit = f"{cfg.cost_limit_per_step * cfgmod.episode_length(cfg.env, cfg.env_kwargs):g}"
+            cv_limit = cfg.cost_limit_per_step * cfgmod.episode_length(cfg.env, cfg.env_kwargs)
         except ConfigError:  # an env without a time limit has no per-episode limit
-            cv_limit = "none without a time limit"
-        print(f"  last epoch: return {last['ep_return']:.2f}, score {last['score']:.3f}, CVs per episode "
-              f"{last['ep_cv']:.1f} (limit {cv_limit}), J_C {last['jc']:.3f} (the constraint the update keeps: limit "
-              f"{last['jc_limit']:.3f}), cost/step {last['cost_per_step']:.4f}, KL {last['kl']:.4f}")
+            cv_limit = math.nan
+        over = [name for name, v, lim in (("CVs per episode", final["ep_cv"], cv_limit),
+                                          ("J_C", final["jc"], final["jc_limit"])) if v > lim]
+        verdict = (f"over the limit of {' and '.join(over)}" if over else
+                   "within both limits" if math.isfinite(cv_limit) and math.isfinite(final["ep_cv"]) else
+                   "J_C within its limit" if final["jc"] <= final["jc_limit"] else "")
+        n = final["epochs"]
+        print(f"  final (the mean of the last {n} epoch{'s' if n > 1 else ''}): return {final['ep_return']:.2f}, "
+              f"CVs per episode {final['ep_cv']:.1f} (limit "
+              f"{f'{cv_limit:g}' if math.isfinite(cv_limit) else 'none without a time limit'}), J_C "
+              f"{final['jc']:.3f} (limit {final['jc_limit']:.3f}), score {final['score']:.3f}: {verdict}")
     if s["interrupted"] or s["aborted"]:
         what = "stopped by Ctrl-C" if s["interrupted"] else "aborted (checkpoint holds the last finished epoch)"
         print(f"  {what}; continue with: python -m sgpo_diff.train --resume {shlex.quote(s['run_dir'])}")

@@ -259,3 +259,17 @@ def test_every_update_rule_meets_the_loop_contract(algo):
     assert ("cpo_case" in rule.columns) == (algo in ("cpo", "sgpo", "sl"))
     assert ("lagrange" in rule.columns) == (algo == "ppo-lag")
     assert (rule.corrector is not None) == (algo in ("sgpo", "sl", "rrl"))
+
+
+def test_final_values_are_the_mean_of_the_last_three_epochs(tmp_path):
+    """The summary's final values: the last 3 complete rows (up to the given epoch), NaN epochs left out."""
+    from sgpo_diff.train import final_values
+
+    p = tmp_path / "progress.csv"
+    rows = [(1, 1.0, 9.0, 5.0), (2, 2.0, "nan", 4.0), (3, 4.0, 3.0, 3.0), (4, 6.0, 1.0, 2.0), (5, 100.0, 0.0, 0.0)]
+    p.write_text("epoch,ep_return,ep_cv,score,jc,jc_limit\n"
+                 + "".join(f"{e},{r},{c},0.5,{j},2.5\n" for e, r, c, j in rows) + "6,1.0,")  # a cut last line
+    out = final_values(p, upto_epoch=4)
+    assert out["epochs"] == 3 and out["ep_return"] == pytest.approx(4.0) and out["jc"] == pytest.approx(3.0)
+    assert out["ep_cv"] == pytest.approx(2.0)  # epoch 2 finished no episode: the mean of epochs 3 and 4
+    assert out["jc_limit"] == 2.5 and final_values(tmp_path / "none.csv", 4) == {}
