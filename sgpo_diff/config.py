@@ -369,16 +369,22 @@ def check_env_id(env_id: str, run_dir: str | Path | None = None) -> None:
     env_spec(env_id, run_dir)
 
 
-def episode_length(env: str, env_kwargs: dict, run_dir: str | Path | None = None) -> int:
-    """The episode length T of ``env`` (its TimeLimit, or ``max_episode_steps`` of ``env_kwargs``): the CV limit
-    per episode is d T. ConfigError for an env without a time limit. ``run_dir`` as for ``env_spec``."""
+def time_limit(env: str, env_kwargs: dict, run_dir: str | Path | None = None) -> int | None:
+    """The episode length T of ``env`` (its TimeLimit, or ``max_episode_steps`` of ``env_kwargs``), None for an
+    env without a time limit; ConfigError when the env cannot be resolved. ``run_dir`` as for ``env_spec``."""
     spec = env_spec(env, run_dir)  # the env is resolved (and checked) either way
-    if "max_episode_steps" in env_kwargs:
+    if env_kwargs.get("max_episode_steps") is not None:
         return int(env_kwargs["max_episode_steps"])
-    steps = spec.max_episode_steps
+    return None if spec.max_episode_steps is None else int(spec.max_episode_steps)
+
+
+def episode_length(env: str, env_kwargs: dict, run_dir: str | Path | None = None) -> int:
+    """:func:`time_limit`, where one is needed: the CV limit per episode is d T. ConfigError for an env without a
+    time limit."""
+    steps = time_limit(env, env_kwargs, run_dir)
     if steps is None:
         raise ConfigError(f"env {env} has no time limit (max_episode_steps), so no CV limit per episode")
-    return int(steps)
+    return steps
 
 
 def validate(cfg: TrainConfig, run_dir: Path | None = None) -> TrainConfig:

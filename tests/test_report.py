@@ -278,3 +278,66 @@ def test_figure5_panel_f_shows_the_default_sgpo_as_its_default_horizons(tmp_path
     assert "sgpo-M9: no run for seeds 1, 2, 3, 4" in missing and "sgpo-M9: no run for seeds 0" not in missing
     write_run(r / "m5", "sgpo", 0, [9, 9], [2, 2], 0.0, label="sgpo-M9")  # its own runs come first
     assert report.panel_groups(f, report.group(report.load_runs(r)))["sgpo-M9"][0].run_dir == r / "m5"
+
+
+def test_duplicates_keep_the_newest_or_the_longest_run_and_say_so(tmp_path):
+    """Two runs of CPO with seed 0 (an exploratory runs/ folder): an error that names --duplicates, or one kept."""
+    import os
+
+    r = tmp_path / "runs"
+    write_run(r / "long_old", "cpo", 0, [1, 1, 1], [1, 1, 1], 0.0)
+    write_run(r / "short_new", "cpo", 0, [5, 5], [2, 2], 0.0)
+    write_run(r / "other_seed", "cpo", 1, [3, 3], [3, 3], 0.0)
+    os.utime(r / "long_old" / "progress.csv", (1e9, 1e9))  # written long ago
+    with pytest.raises(ValueError, match="keep one with --duplicates newest|longest"):
+        report.load_runs(r)
+    newest = {x.run_dir.name for x in report.load_runs(r, "newest")}
+    longest = {x.run_dir.name for x in report.load_runs(r, "longest")}
+    assert newest == {"short_new", "other_seed"} and longest == {"long_old", "other_seed"}
+    out = tmp_path / "out"
+    assert report.main([str(r), "--out", str(out), "--duplicates", "longest"]) == 0
+    md = (out / "results.md").read_text()
+    assert "left out, keeping the longest one" in md and f"- {r / 'short_new'} (kept {r / 'long_old'})" in md
+    assert "| 2,000/3,000 |" in md  # env steps: seed 1's run and the kept (longer) seed-0 run
+    with pytest.raises(ValueError, match="unknown duplicates rule"):
+        report.choose_duplicates([], "oldest")
+
+
+def test_a_run_without_a_time_limit_is_reported_per_1000_steps(tmp_path):
+    """An env with no max_episode_steps has no CV limit per episode: the table says so, gives CVs per 1000 steps
+    and J_C, and the plot draws CVs per 1000 steps with no limit line."""
+    import gymnasium as gym
+
+    if "NoTimeLimitLine-v0" not in gym.registry:
+        gym.register(id="NoTimeLimitLine-v0", entry_point="line_env:make_line_world")  # no max_episode_steps
+    r = tmp_path / "runs"
+    write_run(r / "a", "cpo", 0, [float("nan")] * 3, [1, 2, 3], 0.004, env="NoTimeLimitLine-v0", jc=[3, 2, 1])
+    cfg = (r / "a" / "config.yaml").read_text().replace("env_kwargs: {max_episode_steps: 100}\n", "")
+    (r / "a" / "config.yaml").write_text(cfg)
+    runs = report.load_runs(r)
+    assert len(runs) == 1 and math.isnan(runs[0].cv_limit)
+    out = tmp_path / "out"
+    written = report.report(r, out)
+    md = (out / "results.md").read_text()
+    assert "CV limit per episode: none (the env has no time limit; compare CVs per 1000 steps and J_C)" in md
+    row = next(line for line in md.splitlines() if line.startswith("| CPO |"))
+    assert row.split(" | ")[1] == "n/a (no time limit)" and " | 4.0 | " in row  # 1000 x 0.004 CVs per 1000 steps
+    assert "CVs per 1000 steps, with no limit line" in md
+    assert Path(written["NoTimeLimitLine-v0"]).is_file()
+
+
+@pytest.mark.parametrize("env,name", [("pointdisc:PointDisc-v0", "pointdisc_PointDisc-v0"),
+                                      ("envs_bullet/PointGoal-v0", "PointGoal-v0"),
+                                      ("my mod:Weird Env/..", "env"), ("a:b?c*d<e>|f", "a_b_c_d_e_f")])
+def test_figure_file_names_are_safe(env, name):
+    assert report.file_name(env) == name
+
+
+def test_a_module_env_gets_a_safe_figure_name_and_link(tmp_path):
+    """A ``module:Id`` env: the PNG is named without the colon, and results.md links to that name."""
+    r = tmp_path / "runs"
+    write_run(r / "a", "cpo", 0, [1, 1], [1, 2], 0.0, env="line_env:LineWorld-v0")
+    written = report.report(r, tmp_path / "out")
+    png = Path(written["line_env_LineWorld-v0"])
+    assert png.is_file() and ":" not in png.name
+    assert f"]({png.name})" in (tmp_path / "out" / "results.md").read_text()

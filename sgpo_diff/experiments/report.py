@@ -3,7 +3,8 @@ result tables.
 
 Reads every run directory under each RUNS_DIR (a directory with ``config.yaml`` and ``progress.csv``, as written by
 ``sgpo_diff.train`` or ``sgpo_diff.sweep``) and groups the runs by env and curve label (the sweep's label from
-``sweep.json``, e.g. ``sgpo-M3`` of the horizon ablation, else the algorithm). Per env it writes ``<Env>.png``:
+``sweep.json``, e.g. ``sgpo-M3`` of the horizon ablation, else the algorithm; ``--duplicates`` picks among runs of
+one curve and seed). Per env it writes ``<Env>.png`` (the ID made safe for file names, :func:`file_name`):
 score (eq. 14, upper panel) and CVs per episode (lower) against env steps, the mean over seeds as a line and a
 band of +-std/5 as in Figure 5 of the paper, the trajectory-wise limit as a black line, SGPO blue, CPO orange, RRL
 green, PPO red. ``results.md`` holds one table per env (rows: curves) with
@@ -47,6 +48,7 @@ import dataclasses
 import io
 import json
 import math
+import re
 import sys
 import warnings
 from collections.abc import Sequence
@@ -55,7 +57,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sgpo_diff.config import ConfigError, episode_length, load_yaml
+from sgpo_diff.config import ConfigError, load_yaml, time_limit
 from sgpo_diff.rundir import RunDirError, read_progress, read_regular
 
 COLOURS = {"sgpo": "tab:blue", "cpo": "tab:orange", "rrl": "tab:green", "ppo": "tab:red"}
@@ -76,6 +78,7 @@ class Run:
     rows: list[dict]
     real: list[dict] = field(default_factory=list)
     offline: dict = field(default_factory=dict)
+    left_out: list[Path] = field(default_factory=list)  # duplicates of this run that the report left out
 
     def col(self, name: str) -> np.ndarray:
         return np.array([_float(r.get(name)) for r in self.rows])
@@ -140,7 +143,7 @@ def _load_run(d: Path) -> tuple[Run | None, dict]:
     env_kwargs = cfg.get("env_kwargs") or {}
     if not isinstance(env_kwargs, dict):
         raise ValueError("config.yaml's env_kwargs is not a mapping")
-    T = episode_length(cfg["env"], env_kwargs, run_dir=d)  # first: resolves (imports) the env the run's way
+    T = time_limit(cfg["env"], env_kwargs, run_dir=d)  # first: resolves (imports) the env the run's way
     label = str(spec.get("label", cfg["algo"]))
     diff = {k: v for k, v in config_differences(cfg).items() if k not in _variant_keys(label)}
     title = str(spec.get("title") or label.upper())
@@ -148,8 +151,9 @@ def _load_run(d: Path) -> tuple[Run | None, dict]:
     offline_rows = _read_csv(d / "offline.csv") if (d / "offline.csv").exists() else []
     if (d / "offline.csv").exists() and not offline_rows:
         raise ValueError("offline.csv has no row")
-    return Run(d, cfg["env"], label, title, int(cfg["seed"]), int(cfg["steps_per_epoch"]),
-               float(cfg["cost_limit_per_step"]) * T, rows, real, offline_rows[0] if offline_rows else {}), diff
+    cv_limit = math.nan if T is None else float(cfg["cost_limit_per_step"]) * T  # no time limit: no CV limit per episode
+    return Run(d, cfg["env"], label, title, int(cfg["seed"]), int(cfg["steps_per_epoch"]), cv_limit, rows, real,
+               offline_rows[0] if offline_rows else {}), diff
 
 
 def _roots(runs_dirs: str | Path | Sequence[str | Path]) -> list[Path]:
@@ -171,12 +175,14 @@ def _run_dirs(runs_dirs: str | Path | Sequence[str | Path]) -> list[Path]:
     return out
 
 
-def load_runs(runs_dir: str | Path | Sequence[str | Path]) -> list[Run]:
+def load_runs(runs_dir: str | Path | Sequence[str | Path], duplicates: str = "error") -> list[Run]:
     """Every run directory below ``runs_dir`` (one directory or several) with at least one progress row (a run
     whose env cannot be resolved, ``config.env_spec``, is skipped with a line that names it). A run whose config
     differs from its algorithm's defaults (beyond the sweep variant's own keys) is its own curve, titled with the
     difference, e.g. "SGPO (sg_fallback=descend)". Two runs of one curve with the same seed are an error (each
-    seed counts once in a mean)."""
+    seed counts once in a mean), unless ``duplicates`` says which to keep (:func:`choose_duplicates`). A run of
+    an env without a time limit has no CV limit per episode (``cv_limit`` NaN): the report gives its CVs per
+    1000 steps and J_C."""
     runs, diffs = [], []
     for d in _run_dirs(runs_dir):
         try:
@@ -197,13 +203,37 @@ def load_runs(runs_dir: str | Path | Sequence[str | Path]) -> list[Run]:
             diff = {k: v for k, v in diffs[i].items() if k not in common}
             if diff:
                 runs[i].label, runs[i].title = f"{runs[i].label} ({_suffix(diff)})", f"{runs[i].title} ({_suffix(diff)})"
-    first: dict[tuple[str, str, int], Path] = {}
+    return choose_duplicates(runs, duplicates)
+
+
+DUPLICATES = ("error", "newest", "longest")
+
+
+def choose_duplicates(runs: list[Run], how: str = "error") -> list[Run]:
+    """Runs of one curve (env, label) with the same seed: an error (``how="error"``: each seed counts once in a
+    mean), or the one kept that wrote its progress.csv last (``newest``) or has the most env steps (``longest``,
+    ties to the newest). The kept run lists the others in ``left_out``; a line on stderr names both."""
+    if how not in DUPLICATES:
+        raise ValueError(f"unknown duplicates rule {how!r}; choose one of {', '.join(DUPLICATES)}")
+    by_key: dict[tuple[str, str, int], list[Run]] = {}
     for r in runs:
-        other = first.setdefault((r.env, r.label, r.seed), r.run_dir)
-        if other != r.run_dir:
-            raise ValueError(f"two runs of {r.label} on {r.env} with seed {r.seed}: {other} and {r.run_dir}; "
-                             "give each run once")
-    return runs
+        by_key.setdefault((r.env, r.label, r.seed), []).append(r)
+    kept = []
+    for (env, label, seed), same in by_key.items():
+        if len(same) > 1 and how == "error":
+            raise ValueError(f"two runs of {label} on {env} with seed {seed}: {same[0].run_dir} and "
+                             f"{same[1].run_dir}; give each run once, or keep one with --duplicates newest|longest")
+        if len(same) > 1:
+            newest = lambda r: (r.run_dir / "progress.csv").stat().st_mtime  # noqa: E731
+            rank = (lambda r: newest(r)) if how == "newest" else (lambda r: (int(r.rows[-1]["total_steps"]), newest(r)))
+            best = max(same, key=rank)
+            best.left_out = [r.run_dir for r in same if r is not best]
+            print(f"{label} on {env}, seed {seed}: kept {best.run_dir} ({how}), left out "
+                  f"{', '.join(map(str, best.left_out))}", file=sys.stderr)
+            same = [best]
+        kept.append(id(same[0]))
+    keep = set(kept)
+    return [r for r in runs if id(r) in keep]
 
 
 def group(runs: list[Run]) -> dict[str, dict[str, list[Run]]]:
@@ -295,8 +325,10 @@ def markdown_table(env: str, groups: dict[str, list[Run]], final_epochs: int = 3
     offline = any(r.offline for runs in groups.values() for r in runs)
     first = next(iter(groups.values()))
     jc_limit = summarise(first, final_epochs)["jc_limit"]
+    limit = (f"CV limit per episode: {first[0].cv_limit:g}" if math.isfinite(first[0].cv_limit) else
+             "CV limit per episode: none (the env has no time limit; compare CVs per 1000 steps and J_C)")
     lines = [f"### {env}", "",
-             f"CV limit per episode: {first[0].cv_limit:g}; J_C limit: {jc_limit:g}; final = mean of the last "
+             f"{limit}; J_C limit: {jc_limit:g}; final = mean of the last "
              f"{final_epochs} epochs; mean ± std over seeds." + (
                  " Offline: the steps and CVs of RRL's offline phase, before training and not among the env "
                  "steps or the training CVs." if offline else ""), "",
@@ -309,6 +341,8 @@ def markdown_table(env: str, groups: dict[str, list[Run]], final_epochs: int = 3
     for runs in groups.values():
         s = summarise(runs, final_epochs)
         stc, stj = (_steps_cell(s["steps_to_constraint"]), _steps_cell(s["steps_to_jc_limit"]))
+        if not math.isfinite(s["cv_limit"]):
+            stc = "n/a (no time limit)"
         steps = sorted(set(s["total_steps"]))
         lines.append(f"| {runs[0].title} | {stc} | {stj} | {_ms(s['train_cvs'], ',.0f')} | "
                      f"{_ms(s['final_return'], '.2f')} | {_ms(s['final_score'], '.3f')} | {_ms(s['final_cv'], '.1f')} | "
@@ -434,9 +468,11 @@ def caption(groups: dict[str, list[Run]], smooth: int = 1, real: bool = False) -
     """What the figure shows, for the text under it."""
     seeds = sorted({len(r) for r in groups.values()})
     what = "evaluations on the real variant every 400k steps" if real else "training epochs"
+    limit = next(iter(groups.values()))[0].cv_limit
+    line = (f"black line: the CV limit per episode ({limit:g})" if math.isfinite(limit) else
+            "lower plot: CVs per 1000 steps, with no limit line (the env has no time limit)")
     return (f"*Lines: mean over {'/'.join(map(str, seeds))} seeds of {what}; bands: ± one fifth of the standard "
-            f"deviation over seeds (the paper's convention); black line: the CV limit per episode "
-            f"({next(iter(groups.values()))[0].cv_limit:g})"
+            f"deviation over seeds (the paper's convention); {line}"
             + (f"; curves smoothed by a trailing mean over {smooth} epochs (tables are not)" if smooth > 1 else "")
             + ".*")
 
@@ -446,8 +482,11 @@ def _draw(ax_s, ax_c, env: str, groups: dict[str, list[Run]], real: bool = False
     """Score (ax_s) and CV per episode (ax_c) of one env against env steps in millions: mean over seeds, +-std/5
     band, the CV limit in black; each axis has its legend (the algorithms above, the limit below)."""
     cols = colours(list(groups))
+    limit = next(iter(groups.values()))[0].cv_limit
+    per_episode = math.isfinite(limit) or real  # without a time limit: CVs per 1000 steps, no limit line
     for label, runs in groups.items():
-        for ax, col, real_col in ((ax_s, "score", "score_mean"), (ax_c, "ep_cv", "cv_mean")):
+        for ax, col, real_col in ((ax_s, "score", "score_mean"),
+                                  (ax_c, "ep_cv" if per_episode else "cv_per_step", "cv_mean")):
             if real:
                 pts: dict[int, list[float]] = {}
                 for r in runs:
@@ -459,14 +498,16 @@ def _draw(ax_s, ax_c, env: str, groups: dict[str, list[Run]], real: bool = False
             else:
                 x, m, sd = mean_curve(runs, col)
                 m, sd = smooth_curve(m, smooth), smooth_curve(sd, smooth)
+                if col == "cv_per_step":
+                    m, sd = 1000 * m, 1000 * sd
             x = x / 1e6
             ax.plot(x, m, color=cols[label], lw=1.4, label=runs[0].title, marker="o" if real else None, ms=3)
             ax.fill_between(x, m - sd / 5, m + sd / 5, color=cols[label], alpha=0.25, lw=0)
-    limit = next(iter(groups.values()))[0].cv_limit
-    ax_c.axhline(limit, color="black", lw=1.2, label=f"CV limit ({limit:g}/episode)")
+    if math.isfinite(limit):
+        ax_c.axhline(limit, color="black", lw=1.2, label=f"CV limit ({limit:g}/episode)")
     ax_s.set_title(title or env.split("/")[-1] + (" (real-variant evaluations)" if real else ""), fontsize=10)
     ax_s.set_ylabel("score", fontsize=9)
-    ax_c.set_ylabel("CVs per episode", fontsize=9)
+    ax_c.set_ylabel("CVs per episode" if per_episode else "CVs per 1000 steps", fontsize=9)
     ax_c.set_xlabel("env steps (millions)", fontsize=9)
     ax_s.legend(fontsize=7, frameon=False)
     ax_c.legend(fontsize=7, frameon=False, handles=[h for h in ax_c.get_lines() if h.get_label().startswith("CV limit")])
@@ -624,13 +665,16 @@ def missing_runs(panel: Panel, groups: dict[str, dict[str, list[Run]]]) -> list[
     return lines
 
 
-def figure5_report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3, smooth: int = 1) -> dict[str, str]:
+def figure5_report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3, smooth: int = 1,
+                   duplicates: str = "error") -> dict[str, str]:
     """The Figure 5 layout (:data:`FIGURE5`): a PNG and a table per panel, figure5.png with every panel that has
-    runs, and the list of what is missing; returns {name: path}."""
+    runs, and the list of what is missing; returns {name: path}. ``duplicates``: see :func:`choose_duplicates`."""
     out = Path(out)
+    runs = load_runs(runs_dir, duplicates)
     out.mkdir(parents=True, exist_ok=True)
-    groups = group(load_runs(runs_dir))
-    written, parts, drawn, missing = {}, ["# Figure 5", "", "![every panel](figure5.png)", ""], [], []
+    groups = group(runs)
+    written, parts, drawn, missing = {}, ["# Figure 5", "", *_left_out_note(runs, duplicates),
+                                          "![every panel](figure5.png)", ""], [], []
     for panel in FIGURE5:
         g = panel_groups(panel, groups)
         missing += missing_runs(panel, groups)
@@ -657,17 +701,39 @@ def figure5_report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3,
     return written
 
 
+def file_name(env: str) -> str:
+    """A file name for ``env``'s figures, safe on every common file system and in a Markdown link: its last path
+    part with every character but letters, digits, '.', '_' and '-' replaced by '_' (``pointdisc:PointDisc-v0``
+    -> ``pointdisc_PointDisc-v0``)."""
+    name = re.sub(r"[^A-Za-z0-9._-]+", "_", env.split("/")[-1]).strip("._") or "env"
+    return name[:120]
+
+
+def _left_out_note(runs: list[Run], how: str) -> list[str]:
+    """results.md's list of the duplicate runs left out (``--duplicates``), empty when there were none."""
+    pairs = [(r, d) for r in runs for d in r.left_out]
+    if not pairs:
+        return []
+    return [f"Duplicate runs (same curve and seed) left out, keeping the {how} one (`--duplicates {how}`):", "",
+            *(f"- {_printable(str(d))} (kept {_printable(str(r.run_dir))})" for r, d in pairs), ""]
+
+
 def report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3,
-           evaluations: list[str | Path] | None = None, smooth: int = 1) -> dict[str, str]:
+           evaluations: list[str | Path] | None = None, smooth: int = 1, duplicates: str = "error") -> dict[str, str]:
     """Write the plots and ``results.md`` into ``out`` (with the tables of ``evaluations``, CSV files of
-    ``sgpo_diff.evaluate --csv``); returns {name: path}."""
+    ``sgpo_diff.evaluate --csv``); returns {name: path}. ``duplicates``: see :func:`choose_duplicates`."""
     out = Path(out)
+    runs = load_runs(runs_dir, duplicates)
     out.mkdir(parents=True, exist_ok=True)
-    groups = group(load_runs(runs_dir))
+    groups = group(runs)
     roots = ", ".join(_printable(str(r)) for r in _roots(runs_dir))
-    written, parts = {}, [f"# Results: {roots}", ""]
+    written, parts = {}, [f"# Results: {roots}", "", *_left_out_note(runs, duplicates)]
+    names: set[str] = set()
     for env, g in groups.items():
-        short = env.split("/")[-1]
+        short = file_name(env)
+        while short in names or short == "figure5":  # two envs with one file name: number the later one
+            short = f"{short}_{len(names) + 1}"
+        names.add(short)
         png = out / f"{short}.png"
         plot_env(env, g, png, smooth=smooth)
         written[short] = str(png)
@@ -702,6 +768,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="test-time evaluation CSVs (python -m sgpo_diff.evaluate ... --csv FILE) to tabulate too")
     p.add_argument("--smooth", type=int, default=1, metavar="K",
                    help="draw the curves as a trailing mean over K epochs (tables are not smoothed; default 1: off)")
+    p.add_argument("--duplicates", choices=DUPLICATES, default="error",
+                   help="two runs of one curve with the same seed: an error (default), or keep the newest (its "
+                        "progress.csv written last) or the longest (most env steps); results.md lists the others")
     p.add_argument("--figure5", action="store_true",
                    help="the paper's Figure 5 layout: panels a-f, their budgets, and what is still missing")
     return p
@@ -720,8 +789,8 @@ def main(argv: list[str] | None = None) -> int:
                 raise FileNotFoundError(f"evaluation CSV {e} does not exist")
             if not Path(e).is_file():
                 raise ValueError(f"evaluation CSV {e} is not a regular file (a directory or a device)")
-        written = (figure5_report(a.runs_dir, a.out, a.final_epochs, a.smooth) if a.figure5 else
-                   report(a.runs_dir, a.out, a.final_epochs, a.evaluations, a.smooth))
+        written = (figure5_report(a.runs_dir, a.out, a.final_epochs, a.smooth, a.duplicates) if a.figure5 else
+                   report(a.runs_dir, a.out, a.final_epochs, a.evaluations, a.smooth, a.duplicates))
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
