@@ -209,6 +209,14 @@ def load_runs(runs_dir: str | Path | Sequence[str | Path], duplicates: str = "er
 DUPLICATES = ("error", "newest", "longest")
 
 
+def _newest(run: Run) -> float:  # when the run last wrote its progress.csv
+    return (run.run_dir / "progress.csv").stat().st_mtime
+
+
+def _longest(run: Run) -> tuple[int, float]:  # the most env steps, then the newest
+    return int(run.rows[-1]["total_steps"]), _newest(run)
+
+
 def choose_duplicates(runs: list[Run], how: str = "error") -> list[Run]:
     """Runs of one curve (env, label) with the same seed: an error (``how="error"``: each seed counts once in a
     mean), or the one kept that wrote its progress.csv last (``newest``) or has the most env steps (``longest``,
@@ -224,9 +232,7 @@ def choose_duplicates(runs: list[Run], how: str = "error") -> list[Run]:
             raise ValueError(f"two runs of {label} on {env} with seed {seed}: {same[0].run_dir} and "
                              f"{same[1].run_dir}; give each run once, or keep one with --duplicates newest|longest")
         if len(same) > 1:
-            newest = lambda r: (r.run_dir / "progress.csv").stat().st_mtime  # noqa: E731
-            rank = (lambda r: newest(r)) if how == "newest" else (lambda r: (int(r.rows[-1]["total_steps"]), newest(r)))
-            best = max(same, key=rank)
+            best = max(same, key=_newest if how == "newest" else _longest)
             best.left_out = [r.run_dir for r in same if r is not best]
             print(f"{label} on {env}, seed {seed}: kept {best.run_dir} ({how}), left out "
                   f"{', '.join(map(str, best.left_out))}", file=sys.stderr)
