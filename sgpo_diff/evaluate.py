@@ -151,7 +151,7 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
             step_cv.append(info["cost"])
             step_next_c.append(info["c_step"])
             if video and ep < n_record:
-                frames.append(env.render())
+                frames.append(_render(env, env_id or cfg.env))
         rets.append(ret)
         cvs.append(cv)
         lengths.append(length)
@@ -183,6 +183,15 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
     if video:
         out["video"] = write_video(frames, Path(video))
     return out
+
+
+def _render(env: gym.Env, env_id: str):
+    """One frame for --video; a failure of the env's renderer is a ConfigError (one line), closing the env."""
+    try:
+        return env.render()
+    except Exception as e:  # noqa: BLE001 (a user's or a bridged env's renderer: reported in one line)
+        env.close()
+        raise ConfigError(f"--video: {env_id} cannot render: {one_line(e)}") from None
 
 
 CSV_COLUMNS = ["run_dir", "env", "episodes", "deterministic", "safeguard", "lookahead", "feasibility", "return_mean",

@@ -30,7 +30,7 @@ from sgpo_diff.algos import ALGOS
 from sgpo_diff.algos.protocol import UpdateRule
 from sgpo_diff.buffer import RolloutBuffer, make_batch
 from sgpo_diff.config import ConfigError, TrainConfig, one_line
-from sgpo_diff.costs import cost_limit, jc_episode_estimate, jc_rate_estimate
+from sgpo_diff.costs import cost_from_c_step, cost_limit, jc_episode_estimate, jc_rate_estimate
 from sgpo_diff.nn import GaussianPolicy, ObsNormalizer, ValueNet, fit_critic
 from sgpo_diff.rollout import Collector, EnvOutputError, make_vector_env
 from sgpo_diff.rundir import (
@@ -243,12 +243,35 @@ def check_env(cfg: TrainConfig) -> None:
                 raise ConfigError(f"{what}: its reset/step info has no {key!r} (the safety signal this project "
                                   "trains on); register it wrapped in sgpo_diff.wrappers.CostFromInfo(env, key=...), "
                                   "which provides info['cost'] and info['c_step']")
+        c_steps = [float(info["c_step"])]
+        for k in range(1, RESET_CHECKS):  # more reset states, as experiments.geometry measures them
+            c_steps.append(float(env.reset(seed=cfg.seed + 1000 + k)[1]["c_step"]))
+        warn_cost_scale(cfg, np.array(c_steps))
     except ConfigError:
         raise
     except Exception as e:  # noqa: BLE001
         raise ConfigError(f"{what}: resetting or stepping the env failed: {one_line(e)}") from None
     finally:
         env.close()
+
+
+RESET_CHECKS = 10  # reset states at which check_env measures the cost before training
+
+
+def warn_cost_scale(cfg: TrainConfig, c_steps: np.ndarray) -> bool:
+    """Warn once (stderr) when the mean cost c = sigmoid(K c_step) (eq. 3) at an env's reset states ``c_steps``
+    already exceeds the limit d per step: then J_C <= d / (1 - gamma) cannot hold from the start, which happens when
+    the env's c_step is on another scale than cost_K and d_step assume (metres of hazard distance). True if it
+    warned."""
+    cost = float(np.mean(cost_from_c_step(c_steps, cfg.cost_K)))
+    if not cost > cfg.cost_limit_per_step:
+        return False
+    print(f"warning: {cfg.env} already costs c = sigmoid(cost_K * c_step) = {cost:.3f} per step at its reset states "
+          f"(mean c_step {np.mean(c_steps):+.3g}, cost_K {cfg.cost_K:g}), above the limit d = "
+          f"{cfg.cost_limit_per_step:g}, so J_C cannot meet its limit from the start. cost_K and d_step assume c_step "
+          f"in metres of hazard distance (negative outside a hazard); set them for your env's c_step scale "
+          f"(docs/api.md, 'Your own env')", file=sys.stderr)
+    return True
 
 
 def _terminations(buf: RolloutBuffer, terminal_cost: str) -> tuple[np.ndarray | None, np.ndarray | None]:

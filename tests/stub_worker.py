@@ -3,7 +3,7 @@
 
 Modes: ok (a 2-D task, answers correctly), late (answers every reset after STUB_DELAY seconds), junk (prints text
 on stdout at the first step), badjson, badutf8, notdict, nokeys (the first step's answer), wrongid (answers step
-with the id of the request before).
+with the id of the request before), nogl (answers render as MuJoCo's renderer fails without an OpenGL back end).
 """
 
 import json
@@ -66,6 +66,10 @@ while True:
             send({**step, "id": previous})
         else:
             send(step)
+    elif cmd == "render" and MODE == "nogl":
+        send({"error": "FatalError: an OpenGL platform library has not been loaded into this process, this most "
+                       "likely means that a valid OpenGL context has not been created before mjr_makeContext was "
+                       "called", "id": rid})
     else:
         send({"error": f"unknown request {cmd!r}", "id": rid})
     previous = rid

@@ -129,3 +129,23 @@ def test_safeguard_options_on_a_run_without_safeguard_are_an_error(run_dir, caps
     assert main([str(run_dir), "--episodes", "1", "--lookahead", "oracle"]) == 2
     assert "ppo run without one" in capsys.readouterr().err
     assert main([str(run_dir), "--episodes", "1", "--feasibility", "box"]) == 2
+
+
+def test_a_renderer_that_fails_is_one_line_and_closes_the_env():
+    """--video on an env whose render() raises (e.g. no OpenGL back end): a ConfigError naming the env."""
+    from sgpo_diff.config import ConfigError
+    from sgpo_diff.evaluate import _render
+
+    class Broken:
+        closed = False
+
+        def render(self):
+            raise RuntimeError("no display\nsecond line")
+
+        def close(self):
+            self.closed = True
+
+    env = Broken()
+    with pytest.raises(ConfigError, match="--video: my:Env-v0 cannot render: RuntimeError: no display") as e:
+        _render(env, "my:Env-v0")
+    assert env.closed and "\n" not in str(e.value)

@@ -71,10 +71,10 @@ def stub(tmp_path, monkeypatch):
     fake.chmod(0o755)
     monkeypatch.setenv(sg.ENV_VAR, str(fake))
 
-    def make(mode: str, delay: float = 0.0, timeout_s: float = 20.0) -> sg.SafetyGymnasiumEnv:
+    def make(mode: str, delay: float = 0.0, timeout_s: float = 20.0, **kw) -> sg.SafetyGymnasiumEnv:
         monkeypatch.setenv("STUB_MODE", mode)
         monkeypatch.setenv("STUB_DELAY", str(delay))
-        return sg.SafetyGymnasiumEnv("SafetyPointGoal1-v0", timeout_s=timeout_s)
+        return sg.SafetyGymnasiumEnv("SafetyPointGoal1-v0", timeout_s=timeout_s, **kw)
 
     return make
 
@@ -112,6 +112,19 @@ def test_garbage_from_the_worker_is_a_worker_error_at_once(stub, mode, message):
     assert time.monotonic() - t0 < 10  # not the time-out's wait
     with pytest.raises(sg.WorkerError, match="make a new env"):
         env.step(np.zeros(2))
+    env.close()
+
+
+def test_rendering_without_an_opengl_back_end_names_mujoco_gl(stub, monkeypatch):
+    """MuJoCo's renderer in the worker fails without EGL/OSMesa/a display: one error that says what to set and
+    install (was: the worker's FatalError about mjr_makeContext)."""
+    monkeypatch.delenv("MUJOCO_GL", raising=False)
+    env = stub("nogl", render_mode="rgb_array")
+    env.reset(seed=0)
+    with pytest.raises(sg.WorkerError, match=r"needs an OpenGL back end for MuJoCo .*MUJOCO_GL=unset.*"
+                                             r"MUJOCO_GL=egl .* MUJOCO_GL=osmesa .*apt install libosmesa6") as e:
+        env.render()
+    assert "\n" not in str(e.value)
     env.close()
 
 

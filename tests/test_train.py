@@ -273,3 +273,27 @@ def test_final_values_are_the_mean_of_the_last_three_epochs(tmp_path):
     assert out["epochs"] == 3 and out["ep_return"] == pytest.approx(4.0) and out["jc"] == pytest.approx(3.0)
     assert out["ep_cv"] == pytest.approx(2.0)  # epoch 2 finished no episode: the mean of epochs 3 and 4
     assert out["jc_limit"] == 2.5 and final_values(tmp_path / "none.csv", 4) == {}
+
+
+def test_train_warns_once_when_the_reset_states_already_cost_more_than_d(capsys):
+    """A c_step on another scale than cost_K assumes (here metres / 100: every reset state 'near' the unsafe set)
+    costs more than d at reset: check_env warns once, naming the docs; the bundled scale does not warn."""
+    import gymnasium as gym
+
+    import line_env  # noqa: F401  (tests/ is on sys.path)
+    from sgpo_diff.train import check_env, warn_cost_scale
+    from sgpo_diff.wrappers import CostFromInfo
+
+    def make():
+        return CostFromInfo(line_env.LineEnv(), key="violation", c_step=lambda obs, info, cost: -float(obs[1]) / 100)
+
+    if "ScaledLineWorld-v0" not in gym.registry:
+        gym.register(id="ScaledLineWorld-v0", entry_point=make, max_episode_steps=60)
+    check_env(cfgmod.resolve("sgpo", "ScaledLineWorld-v0"))
+    err = capsys.readouterr().err
+    assert err.count("warning:") == 1 and "above the limit d = 0.025" in err and "'Your own env'" in err
+    check_env(cfgmod.resolve("sgpo", "line_env:LineWorld-v0"))  # c_step in the line's own unit: fine
+    assert capsys.readouterr().err == ""
+    cfg = cfgmod.resolve("sgpo", "ScaledLineWorld-v0", sets={"cost_K": 4000.0})  # K scaled to the unit: fine
+    assert not warn_cost_scale(cfg, np.array([-0.005, -0.01]))
+    assert warn_cost_scale(cfg, np.array([0.0]))  # at the unsafe set itself: c = 0.5

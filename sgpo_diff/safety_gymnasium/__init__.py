@@ -87,6 +87,8 @@ def _space(d: dict) -> gym.spaces.Box:
 
 MAX_HEAD = 64 * 2**20   # bytes: the JSON part of an answer (an observation, an info dict)
 MAX_BLOB = 512 * 2**20  # bytes: a rendered frame
+# what MuJoCo's renderer says in the worker when no OpenGL back end loads (GLFW without a display, EGL, OSMesa)
+GL_MISSING = ("OpenGL", "mjr_makeContext", "gladLoadGL", "EGL", "OSMesa", "GLFW")
 
 
 class Worker:
@@ -271,7 +273,15 @@ class SafetyGymnasiumEnv(gym.Env):
     def render(self):
         if self.render_mode is None:
             return None
-        reply, blob = self._live().answer("render", ("frame",))
+        try:
+            reply, blob = self._live().answer("render", ("frame",))
+        except WorkerError as e:
+            if any(k in str(e) for k in GL_MISSING):
+                raise WorkerError(f"rendering {self.task} needs an OpenGL back end for MuJoCo and none could be "
+                                  f"loaded (MUJOCO_GL={os.environ.get('MUJOCO_GL', 'unset')}): on a machine without a "
+                                  "display, set MUJOCO_GL=egl (a GPU driver's libEGL) or MUJOCO_GL=osmesa (software: "
+                                  "install OSMesa, e.g. apt install libosmesa6) for the command") from None
+            raise
         if reply["frame"] is None:
             return None
         return np.frombuffer(blob, np.uint8).reshape(reply["frame"]).copy()
