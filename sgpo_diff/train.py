@@ -518,8 +518,9 @@ def print_summary(cfg: TrainConfig, s: dict) -> None:
         n = final["epochs"]
         print(f"  final (the mean of the last {n} epoch{'s' if n > 1 else ''}): return {final['ep_return']:.2f}, "
               f"CVs per episode {final['ep_cv']:.1f} (limit "
-              f"{f'{cv_limit:g}' if math.isfinite(cv_limit) else 'none without a time limit'}), J_C "
-              f"{final['jc']:.3f} (limit {final['jc_limit']:.3f}), score {final['score']:.3f}: {verdict}")
+              f"{f'd T = {cv_limit:g}' if math.isfinite(cv_limit) else 'none without a time limit'}), J_C "
+              f"{final['jc']:.3f} (limit d / (1 - gamma) = {final['jc_limit']:.3f}), score {final['score']:.3f}: "
+              f"{verdict}")
     if s["interrupted"] or s["aborted"]:
         what = "stopped by Ctrl-C" if s["interrupted"] else "aborted (checkpoint holds the last finished epoch)"
         print(f"  {what}; continue with: python -m sgpo_diff.train --resume {shlex.quote(s['run_dir'])}")
