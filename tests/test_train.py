@@ -201,7 +201,8 @@ def test_cli_resume_and_fresh_run_refuses_existing_dir(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "ppo on envs_bullet/PointGoal-v0, seed 0: 1 epochs" in out
     # the summary names both constraints: CVs per episode against d T = 0.025 x 1000, J_C against d / (1 - gamma)
-    assert "(limit 25)" in out and "J_C" in out and "limit 2.500)" in out and "rounded up" not in out
+    assert "(limit d T = 25)" in out and "J_C" in out and "(limit d / (1 - gamma) = 2.500)" in out
+    assert "final (the mean of the last 1 epoch)" in out and "rounded up" not in out
     assert main(args) == 2
     assert "already exists" in capsys.readouterr().err
     assert main(["--resume", str(tmp_path / "r"), "--seed", "3"]) == 2
