@@ -280,8 +280,8 @@ def test_train_warns_once_when_the_reset_states_already_cost_more_than_d(capsys)
     """A c_step on another scale than cost_K assumes (here metres / 100: every reset state 'near' the unsafe set)
     costs more than d at reset: check_env warns once, naming the docs; the bundled scale does not warn."""
     import gymnasium as gym
-
     import line_env  # noqa: F401  (tests/ is on sys.path)
+
     from sgpo_diff.train import check_env, warn_cost_scale
     from sgpo_diff.wrappers import CostFromInfo
 

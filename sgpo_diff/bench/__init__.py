@@ -1,4 +1,4 @@
-"""Benchmarks: ``python -m sgpo_diff.bench {safeguard,envs,train,safety_gymnasium,all}``, and ``compare``.
+"""Benchmarks: ``python -m sgpo_diff.bench {safeguard,envs,train,safety_gymnasium,profile,all}``, and ``compare``.
 
 Speed is measured here, never asserted in tests. Each figure is the best (minimum) over repeats of the wall
 time per action, as ``timeit`` recommends: other processes on the machine only ever add time.
@@ -182,6 +182,12 @@ def bench_train(quick: bool = False) -> str:
     return train.run(quick=quick)
 
 
+def bench_profile(quick: bool = False) -> str:
+    from sgpo_diff.bench import profile
+
+    return profile.run(quick=quick)
+
+
 def bench_safety_gymnasium(quick: bool = False) -> str:
     from sgpo_diff.bench import safety_gymnasium
 
@@ -189,7 +195,7 @@ def bench_safety_gymnasium(quick: bool = False) -> str:
 
 
 BENCHES = {"safeguard": bench_safeguard, "envs": bench_envs, "train": bench_train,
-           "safety_gymnasium": bench_safety_gymnasium}
+           "safety_gymnasium": bench_safety_gymnasium, "profile": bench_profile}
 
 
 def build_parser() -> argparse.ArgumentParser:
