@@ -23,8 +23,11 @@ DEMO   := runs/demo
 train: $(STAMP)
 	$(PY) -m sgpo_diff.train $(if $(wildcard $(DEMO)/checkpoints/last.pt),--resume $(DEMO),--set run_name=demo $(TRAIN_ARGS))
 
+# The suite on PYTEST_WORKERS processes (pytest-xdist; each test module stays on one worker, so its module-scoped
+# fixtures are built once). PYTEST_WORKERS=0 runs it in this process.
+PYTEST_WORKERS ?= 2
 test: $(STAMP)
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q tests $(if $(filter 0,$(PYTEST_WORKERS)),,-n $(PYTEST_WORKERS) --dist loadscope)
 
 bench: $(STAMP)
 	$(PY) -m sgpo_diff.bench all

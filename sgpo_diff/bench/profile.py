@@ -38,6 +38,7 @@ PARTS = [
     ("rollout", 0, [("sgpo_diff/rollout.py", "collect")]),
     ("env stepping", 1, [("gymnasium/vector/sync_vector_env.py", "step"),
                          ("gymnasium/vector/async_vector_env.py", "step")]),
+    ("env resets (episode ends)", 1, [("sgpo_diff/rollout.py", "_reset_envs")]),
     ("policy forward", 1, [("POLICY", "forward")]),
     ("safeguard: look-ahead forward", 1, [("sgpo_diff/lookahead.py", "forward_numpy")]),
     ("safeguard: projection", 1, [("sgpo_diff/safeguard/__init__.py", "project")]),
