@@ -4,7 +4,8 @@ from sgpo_diff.bench import profile
 
 
 def test_profile_of_a_tiny_sgpo_epoch_finds_every_part():
-    res = profile.profile_epoch("envs_bullet/PointGoal-v0", "sgpo", steps_per_epoch=400, num_envs=2)
+    res = profile.profile_epoch("envs_bullet/PointGoal-v0", "sgpo", steps_per_epoch=400, num_envs=2,
+                                sets={"env_kwargs": {"max_episode_steps": 50}})  # episodes end within the epoch
     parts = res["parts"]
     for name, _, _ in profile.PARTS:
         assert parts[name] > 0, f"{name}: no time found; a function it names was renamed or moved"

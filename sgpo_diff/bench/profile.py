@@ -80,11 +80,12 @@ def part_times(stats: pstats.Stats) -> dict[str, float]:
     return out
 
 
-def profile_epoch(env: str, algo: str = "sgpo", steps_per_epoch: int | None = None, num_envs: int | None = None) -> dict:
+def profile_epoch(env: str, algo: str = "sgpo", steps_per_epoch: int | None = None, num_envs: int | None = None,
+                  sets: dict | None = None) -> dict:
     """Train one warm-up epoch of ``algo`` on ``env``, then profile the next one; returns the parts' seconds, the
     profiled sum of the top-level parts, and the unprofiled warm epoch's rollout and update seconds."""
     with tempfile.TemporaryDirectory() as tmp:
-        sets = {"tensorboard": False, "progress_bar": False, "logdir": tmp, "run_name": "profile"}
+        sets = {**(sets or {}), "tensorboard": False, "progress_bar": False, "logdir": tmp, "run_name": "profile"}
         if steps_per_epoch:
             sets["steps_per_epoch"] = steps_per_epoch
         if num_envs:
