@@ -1,4 +1,4 @@
-"""``python -m sgpo_diff.bench {safeguard,envs,train,safety_gymnasium,all,compare}``."""
+"""``python -m sgpo_diff.bench {safeguard,envs,train,safety_gymnasium,profile,all,compare}``."""
 
 import sys
 
