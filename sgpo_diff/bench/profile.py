@@ -126,5 +126,14 @@ def markdown(result: dict) -> str:
 
 
 def run(quick: bool = False, envs: tuple[str, ...] = TASKS) -> str:
-    """The profile of each task (quick: epochs of 2,000 steps instead of the task's own)."""
-    return "\n\n".join(markdown(profile_epoch(env, "sgpo", 2000 if quick else None)) for env in envs)
+    """The profile of each task (quick: epochs of 2,000 steps instead of the task's own); a Safety-Gymnasium task
+    without its worker installed is skipped with a line that says so."""
+    from sgpo_diff import safety_gymnasium as sg
+
+    out = []
+    for env in envs:
+        try:
+            out.append(markdown(profile_epoch(env, "sgpo", 2000 if quick else None)))
+        except sg.WorkerError as e:
+            out.append(f"**{env}**: skipped: {e}")
+    return "\n\n".join(out)
