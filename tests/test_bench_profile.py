@@ -16,3 +16,22 @@ def test_profile_of_a_tiny_sgpo_epoch_finds_every_part():
     assert abs(top - res["profiled_s"]) < 1e-9 and res["rollout_s"] > 0 and res["update_s"] > 0
     md = profile.markdown(res)
     assert "| rollout |" in md and "look-ahead fit (eq. 12)" in md
+
+
+def test_per_task_train_bench_gives_a_row_per_task(monkeypatch):
+    """bench train's per-task table: one row per task with the bare env's rate and both algorithms' (the run
+    itself is stubbed: the real one is a benchmark, never a test)."""
+    from sgpo_diff.bench import train as bench_train
+
+    calls = []
+
+    def fake_measure(num_envs, epochs, spe, algo, env):
+        calls.append((algo, env, num_envs))
+        return {"end_to_end": 500.0 if algo == "sgpo" else 600.0}
+
+    monkeypatch.setattr(bench_train, "measure", fake_measure)
+    monkeypatch.setattr(bench_train, "bare_rate", lambda env, seconds: 1000.0)
+    md = bench_train.per_task(2, 1000, ("envs_bullet/PointGoal-v0", "envs_bullet/JackalNav-v0"))
+    assert "| PointGoal-v0 | 1,000 | 600 | 500 | 0.50 | 1.20x |" in md and "| JackalNav-v0 |" in md
+    assert calls == [("cpo", "envs_bullet/PointGoal-v0", 8), ("sgpo", "envs_bullet/PointGoal-v0", 8),
+                     ("cpo", "envs_bullet/JackalNav-v0", 8), ("sgpo", "envs_bullet/JackalNav-v0", 8)]

@@ -1,6 +1,7 @@
 """``bench train``: end-to-end env steps/s (rollout + GAE + update + critics + logging + checkpoint) of CPO on
 PointGoal with 1, 4 and 8 Sync envs, and of SGPO with 8 envs (its wall time per env step against CPO's, and its steps/s
-against the bare env's). Each row trains a fresh run in a temporary directory; the first epoch (warm up: CasADi
+against the bare env's); then, per task (PointGoal, CarGoal, DoggoGoal, JackalNav, SafetyPointGoal1), SGPO's and
+CPO's end-to-end rates against the bare env's (:func:`per_task`). Each row trains a fresh run in a temporary directory; the first epoch (warm up: CasADi
 solver build, allocator) is left out of the figures. Targets on the 2-core machine: CPO >= 2500 steps/s, SGPO <=
 1.2x CPO's time per step, SGPO end to end >= 0.4 of the bare env's steps/s.
 """
@@ -52,6 +53,46 @@ def sgpo_cpo_ratio(epochs: int, steps_per_epoch: int, rounds: int = 2) -> tuple[
     return sgpo / cpo, cpo, sgpo
 
 
+PER_TASK = ("envs_bullet/PointGoal-v0", "envs_bullet/CarGoal-v0", "envs_bullet/DoggoGoal-v0",
+            "envs_bullet/JackalNav-v0", "sgpo_diff/SafetyPointGoal1-v0")
+
+
+def bare_rate(env: str, seconds: float) -> float:
+    """The bare env's steps/s in one process with random actions: envs_bullet's loop, or for a Safety-Gymnasium
+    task the worker's own loop (``SafetyGymnasiumEnv.bench``: the bridge's cost left out)."""
+    if env.startswith("sgpo_diff/"):
+        import gymnasium as gym
+
+        e = gym.make(env)
+        try:
+            return float(e.unwrapped.bench(max(500, int(200 * seconds))))
+        finally:
+            e.close()
+    return single_process(env, seconds)
+
+
+def per_task(epochs: int = 3, steps_per_epoch: int = 8000, tasks: tuple[str, ...] = PER_TASK) -> str:
+    """SGPO's and CPO's end-to-end steps/s (8 envs, the task's default vector env, first epoch left out) against
+    the bare env's, per task, in one process; a Safety-Gymnasium task without its worker is skipped with a line."""
+    from sgpo_diff import safety_gymnasium as sg
+
+    lines = ["| task | bare env (steps/s) | CPO end to end | SGPO end to end | SGPO / bare env | SGPO / CPO time per "
+             "step |", "|---|---:|---:|---:|---:|---:|"]
+    for env in tasks:
+        try:
+            bare = bare_rate(env, 2.0)
+            cpo = measure(8, epochs, steps_per_epoch, "cpo", env=env)["end_to_end"]
+            sgpo = measure(8, epochs, steps_per_epoch, "sgpo", env=env)["end_to_end"]
+        except sg.WorkerError as e:
+            lines.append(f"| {env} | skipped: {e} | | | | |")
+            continue
+        lines.append(f"| {env.split('/')[-1]} | {bare:,.0f} | {cpo:,.0f} | {sgpo:,.0f} | {sgpo / bare:.2f} | "
+                     f"{cpo / sgpo:.2f}x |")
+    lines.append(f"\n{epochs} epochs of {steps_per_epoch} steps per run, the first left out; targets: SGPO >= 0.5 of "
+                 "the bare env's rate, SGPO <= 1.2x CPO's time per step.")
+    return "\n".join(lines)
+
+
 def run(quick: bool = False) -> str:
     """The Markdown table of ``measure`` for 1, 4 and 8 envs (quick: 3 epochs of 4000 steps, else 5 of 8000)."""
     epochs, spe = (3, 4000) if quick else (5, 8000)
@@ -82,6 +123,8 @@ def run(quick: bool = False) -> str:
     lines.append(f"SGPO with safeguard_method=cvxpylayers (8 envs, 2 epochs of 2000 steps, second epoch): rollout "
                  f"{per(conic):.2f} ms per env step against {per(exact):.3f} ms with the exact solver "
                  f"({per(conic) / per(exact):.0f}x)")
+    lines.append("\nPer task (SGPO and CPO against the bare env, one process each):\n")
+    lines.append(per_task(*((2, 2000) if quick else (3, 8000))))
     return "\n".join(lines)
 
 
