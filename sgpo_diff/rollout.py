@@ -144,6 +144,9 @@ class Collector:
         space = envs.single_action_space
         self.corrector = corrector or ClipToBox(space.low, space.high)
         self.low, self.high = np.asarray(space.low, np.float64), np.asarray(space.high, np.float64)
+        if dither > 0 and not (np.isfinite(self.low).all() and np.isfinite(self.high).all()):
+            raise ValueError(f"sg_dither is a fraction of the action box's half-width and needs a bounded box; this "
+                             f"env's is [{space.low}, {space.high}]: set sg_dither=0")
         self.dither = float(dither) * (self.high - self.low) / 2  # std per coordinate (sg_dither)
         self.episode = np.zeros(self.N, np.int64)  # index of each env's current episode
         self.ep_ret = np.zeros(self.N)
