@@ -236,6 +236,9 @@ def check_env(cfg: TrainConfig) -> None:
             raise ConfigError(f"{what}: needs a 1-D Box observation space, got {obs_space}")
         if not isinstance(act_space, gym.spaces.Box) or len(act_space.shape) != 1:
             raise ConfigError(f"{what}: needs a 1-D Box action space, got {act_space}")
+        if cfg.sg_dither > 0 and not act_space.is_bounded():
+            raise ConfigError(f"{what}: sg_dither is a fraction of the action box's half-width and needs a bounded "
+                              f"box; this env's is {act_space}: set sg_dither=0")
         _, info = env.reset(seed=cfg.seed)
         _, _, _, _, info2 = env.step(np.zeros(act_space.shape, act_space.dtype))
         for key in ("c_step", "cost"):

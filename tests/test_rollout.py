@@ -142,3 +142,31 @@ def test_reused_buffer_forgets_last_epochs_truncations():
         assert set(buf.final_obs) == {(29, 0), (29, 1), (29, 2)}
     finally:
         envs.close()
+
+
+def test_dither_needs_a_bounded_action_box():
+    import gymnasium as gym
+
+    from sgpo_diff import config as cfgmod
+    from sgpo_diff.config import ConfigError
+    from sgpo_diff.train import check_env
+
+    class Unbounded(gym.Env):
+        observation_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+        action_space = gym.spaces.Box(-np.inf, np.inf, (1,), np.float32)
+
+        def reset(self, *, seed=None, options=None):
+            return np.zeros(1, np.float32), {"cost": 0.0, "c_step": -1.0}
+
+        def step(self, action):
+            return np.zeros(1, np.float32), 0.0, False, False, {"cost": 0.0, "c_step": -1.0}
+
+    if "UnboundedBox-v0" not in gym.registry:
+        gym.register(id="UnboundedBox-v0", entry_point=Unbounded, max_episode_steps=10)
+    with pytest.raises(ConfigError, match="sg_dither .* needs a bounded box"):
+        check_env(cfgmod.resolve("sgpo", "UnboundedBox-v0", sets={"sg_dither": 0.1}))
+    check_env(cfgmod.resolve("sgpo", "UnboundedBox-v0"))  # without the dither: fine
+    envs = make_vector_env("UnboundedBox-v0", 1)
+    with pytest.raises(ValueError, match="needs a bounded box"):
+        Collector(envs, GaussianPolicy(1, 1), ObsNormalizer(1), 0, 0.99, 10.0, torch.Generator(), dither=0.1)
+    envs.close()
