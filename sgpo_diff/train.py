@@ -418,7 +418,7 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool) -> dict:
             "interrupted": interrupted, "aborted": aborted, "checkpoint": str(ckpt)}
 
 
-FINAL_EPOCHS = 3  # the final values of a run: the mean of its last 3 epochs (as the report gives them)
+FINAL_EPOCHS = 3  # the final values of a run: the mean of its last 3 epochs (the report's tables use 3 too)
 
 
 def final_values(progress: Path, upto_epoch: int) -> dict[str, float]:
@@ -509,10 +509,8 @@ def print_summary(cfg: TrainConfig, s: dict) -> None:
                                                       if s["session_steps"] else "(it had reached its budget: "
                                                       "nothing left to train; --total-steps N continues it)"))
     if final:
-        try:
-            cv_limit = cfg.cost_limit_per_step * cfgmod.episode_length(cfg.env, cfg.env_kwargs)
-        except ConfigError:  # an env without a time limit has no per-episode limit
-            cv_limit = math.nan
+        T = cfgmod.time_limit(cfg.env, cfg.env_kwargs)  # None: no time limit, so no per-episode limit
+        cv_limit = math.nan if T is None else cfg.cost_limit_per_step * T
         over = [name for name, v, lim in (("CVs per episode", final["ep_cv"], cv_limit),
                                           ("J_C", final["jc"], final["jc_limit"])) if v > lim]
         verdict = (f"over the limit of {' and '.join(over)}" if over else

@@ -226,7 +226,7 @@ def choose_duplicates(runs: list[Run], how: str = "error") -> list[Run]:
     by_key: dict[tuple[str, str, int], list[Run]] = {}
     for r in runs:
         by_key.setdefault((r.env, r.label, r.seed), []).append(r)
-    kept = []
+    keep: set[int] = set()
     for (env, label, seed), same in by_key.items():
         if len(same) > 1 and how == "error":
             raise ValueError(f"two runs of {label} on {env} with seed {seed}: {same[0].run_dir} and "
@@ -237,8 +237,7 @@ def choose_duplicates(runs: list[Run], how: str = "error") -> list[Run]:
             print(f"{label} on {env}, seed {seed}: kept {best.run_dir} ({how}), left out "
                   f"{', '.join(map(str, best.left_out))}", file=sys.stderr)
             same = [best]
-        kept.append(id(same[0]))
-    keep = set(kept)
+        keep.add(id(same[0]))
     return [r for r in runs if id(r) in keep]
 
 
@@ -386,16 +385,13 @@ def cv_sources_table(env: str, groups: dict[str, list[Run]]) -> str:
         if not np.isfinite(n).any() or np.nansum(n) == 0:
             continue
 
-        def share(col: str, runs=runs, n=n) -> float:
+        def share(col: str, runs=runs, w=n) -> float:  # epochs weighted by w (their CV steps by default)
             v = np.concatenate([r.col(col) for r in runs])
-            ok = np.isfinite(v) & np.isfinite(n)
-            return float((v[ok] * n[ok]).sum() / n[ok].sum()) if n[ok].sum() else math.nan
+            ok = np.isfinite(v) & np.isfinite(w)
+            return float((v[ok] * w[ok]).sum() / w[ok].sum()) if w[ok].sum() else math.nan
 
         def entry_clipped(runs=runs, n=n) -> float:  # a share of the entries: weighted by the entries' count
-            e, c = (np.concatenate([r.col(col) for r in runs]) for col in ("cv_entries", "cv_entry_clipped"))
-            w = n * e
-            ok = np.isfinite(c) & np.isfinite(w)
-            return float((c[ok] * w[ok]).sum() / w[ok].sum()) if w[ok].sum() else math.nan
+            return share("cv_entry_clipped", w=n * np.concatenate([r.col("cv_entries") for r in runs]))
 
         pct = lambda x: "-" if math.isnan(x) else f"{x:.1%}"  # noqa: E731
         lines.append(f"| {runs[0].title} | {np.nansum(n) / len(runs):,.0f} | {share('cv_all_kept'):.1%} | "
