@@ -4,7 +4,7 @@ from sgpo_diff.cli import COMMANDS
 
 
 def main() -> None:
-    from sgpo_diff import __version__
+    from sgpo_diff.version import __version__
 
     print(f"sgpo-diff {__version__}: Safety Guided Policy Optimization with a differentiable safeguard\n")
     print("command lines (each also as python -m MODULE; --help for its options):")

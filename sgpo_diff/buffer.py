@@ -2,7 +2,7 @@
 
 Per step t and env i the buffer holds s_t (normalised, as the policy saw it), the sampled action a_t ~ pi(.|s_t),
 the executed action a*_t (the correction step's output; for SGPO the safeguard's, eq. 9) and the correction
-step's whole record (``sg``: a*, k*, ..., see ``sgpo_diff.safeguard.SafeguardRecord``), r_t, the cost
+step's whole record (``sg``: a*, k*, ..., see ``sgpo_diff.correction.CorrectionRecord``), r_t, the cost
 c_t = c(s_{t+1}) (eq. 3), c_step(s_t), c_step(s_{t+1}), the CV indicator, the episode-end flags and, where an
 episode terminated, the steps it had left to its time limit (for the absorbing terminal cost, costs.py).
 """
@@ -14,8 +14,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from sgpo_diff.correction import CorrectionRecord
 from sgpo_diff.costs import absorbing_tail, check_terminal_cost
-from sgpo_diff.safeguard.filter import SafeguardRecord
 
 
 def gae(rewards: np.ndarray, values: np.ndarray, next_values: np.ndarray, ends: np.ndarray, gamma: float,
@@ -48,7 +48,7 @@ class RolloutBuffer:
     obs_renormalized: np.ndarray = field(init=False)
     act: np.ndarray = field(init=False)
     act_exec: np.ndarray = field(init=False)
-    sg: SafeguardRecord = field(init=False)
+    sg: CorrectionRecord = field(init=False)
     rew: np.ndarray = field(init=False)
     cost: np.ndarray = field(init=False)
     c_step: np.ndarray = field(init=False)
@@ -68,7 +68,7 @@ class RolloutBuffer:
         self.obs_renormalized = np.zeros((T, N, self.obs_dim), np.float32)
         self.act = np.zeros((T, N, self.act_dim), np.float32)
         self.act_exec = np.zeros((T, N, self.act_dim), np.float32)
-        self.sg = SafeguardRecord.zeros((T, N), self.act_dim)  # what the correction step did at each step
+        self.sg = CorrectionRecord.zeros((T, N), self.act_dim)  # what the correction step did at each step
         for name in ("rew", "cost", "c_step", "next_c_step", "cv"):
             setattr(self, name, np.zeros((T, N), np.float64))
         self.terminated = np.zeros((T, N), bool)
@@ -115,7 +115,7 @@ class Batch:
     jc: float          # J_C estimate of the current policy (see costs.py and docs/training.md)
     cost_limit: float  # D = d / (1 - gamma)
     gamma: float
-    sg: SafeguardRecord | None = None      # the correction step's record of each step (buffer.sg, flattened)
+    sg: CorrectionRecord | None = None      # the correction step's record of each step (buffer.sg, flattened)
     cv: np.ndarray | None = None           # the CV indicator of each step
     next_c_step: np.ndarray | None = None  # c_step(s_{t+1})
 

@@ -25,7 +25,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from sgpo_diff.config import TrainConfig, one_line
+from sgpo_diff.config import TrainConfig
+from sgpo_diff.errors import one_line
 
 FORMAT = 2  # the "format" entry of every checkpoint written by save()
 _ND = "__ndarray__"
@@ -83,9 +84,13 @@ def save(path: Path, state: dict) -> None:
                               f"({' '.join(str(e).split())[:160]}){kept}") from None
 
 
-def load(path: Path, mmap: bool = False) -> dict:
+FULL_KEYS = ("policy", "normalizer", "algo", "counters")  # the mappings every training checkpoint holds
+
+
+def load(path: Path, mmap: bool = False, required: tuple[str, ...] = FULL_KEYS) -> dict:
     """Read a checkpoint with ``weights_only=True``; CheckpointError (naming the file) if it is missing, damaged,
-    of an older format, or holds anything but tensors and plain values."""
+    of an older format, lacks one of the ``required`` mappings, or holds anything but tensors and plain values.
+    (An actor file, ``sgpo_diff.agent``, is read with its own ``required``.)"""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist")
@@ -114,7 +119,7 @@ def load(path: Path, mmap: bool = False) -> dict:
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise CheckpointError(f"checkpoint {path} is not an sgpo-diff checkpoint of format {FORMAT}")
     state = decode({k: v for k, v in state.items() if k != "format"})
-    for key in ("policy", "normalizer", "algo", "counters"):
+    for key in required:
         if key not in state:
             raise CheckpointError(f"checkpoint {path} is damaged (no {key!r} entry)")
         if not isinstance(state[key], dict):
@@ -155,28 +160,29 @@ def check_matches(state: dict, cfg: TrainConfig, path: Path) -> None:
         raise CheckpointError(f"checkpoint {path} holds the state of {len(envs)} envs, but the run's config.yaml says "
                               f"num_envs: {cfg.num_envs}; a run resumes with the envs it started with: set num_envs: "
                               f"{len(envs)} in that config.yaml")
-    if cfg.algo in ("sgpo", "sl") and "lookahead" not in state["algo"]:
+    guarded = ("lookahead" in state["algo"]) if "algo" in state else (state.get("corrector", {}).get("kind") == "safeguard")
+    if cfg.algo in ("sgpo", "sl") and not guarded:
         raise CheckpointError(f"checkpoint {path} holds no look-ahead networks, so it was not written by an SGPO "
                               f"or SL run, but the run's config.yaml says algo={cfg.algo!r}")
 
 
 def epoch_files(ckpt_dir: Path) -> list[Path]:
-    """The ``epoch_NNNN.pt`` files of a run's checkpoints/ directory, newest first."""
+    """The ``epoch_NNNN.pt`` files of a run's checkpoints/ (or actor/) directory, newest first."""
     return sorted(Path(ckpt_dir).glob("epoch_[0-9]*.pt"), reverse=True)
 
 
-def load_with_fallback(last: Path, warn=print) -> tuple[dict, Path]:
+def load_with_fallback(last: Path, warn=print, required: tuple[str, ...] = FULL_KEYS) -> tuple[dict, Path]:
     """``last`` if it loads; else the newest intact ``epoch_NNNN.pt`` beside it (saying so through ``warn``).
     Refusals of unsafe content are never fallen back from: they raise. CheckpointError if none is usable."""
     try:
-        return load(last), Path(last)
+        return load(last, required=required), Path(last)
     except CheckpointRefused:
         raise
     except CheckpointError as e:
         first = e
     for f in epoch_files(Path(last).parent):
         try:
-            state = load(f)
+            state = load(f, required=required)
         except CheckpointError:
             continue
         warn(f"warning: {first}; using {f} (epoch {state['counters']['epoch']}) instead")

@@ -19,6 +19,8 @@ from typing import Any
 import yaml
 
 from sgpo_diff.costs import D_STEP_DEFAULT, SHARPNESS_DEFAULT, TERMINAL_COSTS
+from sgpo_diff.envs import check_env_id, expand_env_id
+from sgpo_diff.errors import ConfigError
 from sgpo_diff.rundir import RunDirError, atomic_write_text, read_regular
 
 ALGO_NAMES = ("sgpo", "sl", "cpo", "trpo", "ppo", "ppo-lag", "rrl")
@@ -29,16 +31,6 @@ CHOICES = {"algo": ALGO_NAMES, "vector": ("sync", "async"), "jc_estimator": ("ra
            "sg_feasibility": ("rows", "box"), "guide_target": ("executed", "projection"),
            "sg_executed": ("clip", "nearest_in_box"),
            "lookahead_g_fit": ("all", "uncorrected"), "safeguard_method": ("exact", "cvxpylayers")}
-
-
-def one_line(e: BaseException, limit: int = 300) -> str:
-    """``Type: first line of the message``, at most ``limit`` characters: an exception inside a one-line error."""
-    text = str(e).strip().splitlines()
-    return f"{type(e).__name__}: {text[0] if text else ''}"[:limit]
-
-
-class ConfigError(ValueError):
-    """A bad configuration: the message names the key and what to do."""
 
 
 @dataclass
@@ -261,135 +253,10 @@ def parse_set(items: list[str]) -> dict:
     return out
 
 
-def expand_env_id(env_id: str) -> str:
-    """A short name of this project's envs (``PointGoal`` or ``PointGoal-v0``; ``SafetyPointGoal1`` for the
-    Safety-Gymnasium bridge) -> ``envs_bullet/PointGoal-v0`` (``sgpo_diff/SafetyPointGoal1-v0``); anything else (a
-    registered ID, ``module:EnvId``) passes through."""
-    if "/" in env_id or ":" in env_id:
-        return env_id
-    import gymnasium as gym
-
-    import envs_bullet  # noqa: F401  (the sgpo_diff/ IDs: registered by import sgpo_diff, above this module)
-
-    if env_id in gym.registry:
-        return env_id
-    name = env_id if env_id.endswith(("-v0", "-v1")) else env_id + "-v0"
-    return next((f"{ns}/{name}" for ns in ("envs_bullet", "sgpo_diff") if f"{ns}/{name}" in gym.registry), env_id)
-
-
-def _module_locations(module: str) -> list[Path]:
-    """Where ``module`` (and each package above it) would be imported from, found without running any of it:
-    the top level by the import system's finders, each submodule by a file finder in its parent's directories."""
-    import importlib.util
-    import sys
-    from importlib import machinery
-
-    loaders = ((machinery.ExtensionFileLoader, machinery.EXTENSION_SUFFIXES),
-               (machinery.SourceFileLoader, machinery.SOURCE_SUFFIXES),
-               (machinery.SourcelessFileLoader, machinery.BYTECODE_SUFFIXES))
-    parts, out, search = module.split("."), [], []
-    for i in range(len(parts)):
-        name = ".".join(parts[: i + 1])
-        found = sys.modules.get(name)
-        if found is not None:
-            spec = found.__spec__
-        elif i == 0:
-            try:
-                spec = importlib.util.find_spec(name)
-            except (ImportError, ValueError):
-                spec = None
-        else:
-            spec, portions = None, []
-            for loc in search:
-                s = machinery.FileFinder(str(loc), *loaders).find_spec(name)
-                if s is not None and s.loader is not None:
-                    spec = s
-                    break
-                if s is not None:  # a namespace portion
-                    portions += list(s.submodule_search_locations or [])
-            if spec is None and portions:
-                spec = machinery.ModuleSpec(name, None, is_package=True)
-                spec.submodule_search_locations = portions
-        if spec is None:
-            break
-        if spec.origin and spec.has_location:
-            out.append(Path(spec.origin))
-        search = list(spec.submodule_search_locations or [])
-        out += [Path(p) for p in search]
-        if not search:
-            break
-    return out
-
-
-def env_spec(env_id: str, run_dir: str | Path | None = None):
-    """The registered ``gymnasium.EnvSpec`` of ``env_id``: the one place an env ID given on a command line or read
-    from a run is resolved. ``module:EnvId`` imports ``module`` first (as ``gymnasium.make`` does), so an env
-    registered by your own module works; the envs_bullet IDs are always registered. ConfigError otherwise.
-
-    ``run_dir``: the ID comes from that run's config.yaml, which may come from someone else. Its module is then
-    imported only from outside the run directory (never a file that came with the run), and the line on stderr
-    says which module is imported from where."""
-    import importlib
-    import sys
-
-    import gymnasium as gym
-
-    import envs_bullet  # noqa: F401  (registers the envs_bullet IDs; import sgpo_diff has registered its own)
-    if ":" in env_id:
-        module, _, name = env_id.partition(":")
-        if run_dir is not None and module not in sys.modules:
-            root, places = Path(run_dir).resolve(), _module_locations(module)
-            inside = [p for p in places if p.resolve() == root or root in p.resolve().parents]
-            if inside:
-                raise ConfigError(f"{Path(run_dir) / 'config.yaml'} names env module {module!r}, which would be "
-                                  f"imported from inside the run directory ({inside[0]}); a run directory is data, "
-                                  f"never code: put the module outside it")
-            if places:  # (one that is not found fails below, with its own error)
-                print(f"importing module {module!r} from {places[-1]}, named by {Path(run_dir) / 'config.yaml'}",
-                      file=sys.stderr)
-        try:
-            importlib.import_module(module)
-        except ImportError as e:
-            raise ConfigError(f"env {env_id}: cannot import module {module!r} ({e}); run from the directory that "
-                              f"holds it, or put it on PYTHONPATH") from None
-        if name not in gym.registry:
-            raise ConfigError(f"env {env_id}: importing {module!r} registered no env {name!r}; register it with "
-                              f"gymnasium.register(id={name!r}, entry_point=...) in that module")
-        return gym.spec(name)
-    if env_id not in gym.registry:
-        close = difflib.get_close_matches(env_id, list(gym.registry), n=3)
-        hint = f" Did you mean {', '.join(close)}?" if close else ""
-        raise ConfigError(f"unknown env ID {env_id!r}.{hint} Registered envs_bullet IDs: "
-                          f"{', '.join(k for k in gym.registry if k.startswith('envs_bullet/'))}")
-    return gym.spec(env_id)
-
-
-def check_env_id(env_id: str, run_dir: str | Path | None = None) -> None:
-    """ConfigError unless ``env_id`` resolves (``env_spec``)."""
-    env_spec(env_id, run_dir)
-
-
-def time_limit(env: str, env_kwargs: dict, run_dir: str | Path | None = None) -> int | None:
-    """The episode length T of ``env`` (its TimeLimit, or ``max_episode_steps`` of ``env_kwargs``), None for an
-    env without a time limit; ConfigError when the env cannot be resolved. ``run_dir`` as for ``env_spec``."""
-    spec = env_spec(env, run_dir)  # the env is resolved (and checked) either way
-    if env_kwargs.get("max_episode_steps") is not None:
-        return int(env_kwargs["max_episode_steps"])
-    return None if spec.max_episode_steps is None else int(spec.max_episode_steps)
-
-
-def episode_length(env: str, env_kwargs: dict, run_dir: str | Path | None = None) -> int:
-    """:func:`time_limit`, where one is needed: the CV limit per episode is d T. ConfigError for an env without a
-    time limit."""
-    steps = time_limit(env, env_kwargs, run_dir)
-    if steps is None:
-        raise ConfigError(f"env {env} has no time limit (max_episode_steps), so no CV limit per episode")
-    return steps
-
-
-def validate(cfg: TrainConfig, run_dir: Path | None = None) -> TrainConfig:
+def validate(cfg: TrainConfig, run_dir: Path | None = None, check_env: bool = True) -> TrainConfig:
     """Cross-field checks; raises ConfigError. ``run_dir``: the run whose config.yaml this is (its env's module
-    is never imported from inside it, ``env_spec``)."""
+    is never imported from inside it, ``envs.env_spec``). ``check_env=False`` leaves the env ID unresolved (an
+    actor loads without its env)."""
     positive = ("total_steps", "num_envs", "steps_per_epoch", "torch_threads", "critic_epochs",
                 "critic_minibatches", "ppo_epochs", "ppo_minibatches", "cg_iters", "max_backtracks")
     for k in positive:
@@ -462,7 +329,8 @@ def validate(cfg: TrainConfig, run_dir: Path | None = None) -> TrainConfig:
         raise ConfigError(f"env_kwargs max_episode_steps must be an int >= 1, got {cfg.env_kwargs['max_episode_steps']!r}")
     if cfg.num_envs > MAX_ENVS:
         raise ConfigError(f"num_envs must be at most {MAX_ENVS}, got {cfg.num_envs}")
-    check_env_id(cfg.env, run_dir)
+    if check_env:
+        check_env_id(cfg.env, run_dir)
     return cfg
 
 
@@ -534,7 +402,7 @@ def provenance() -> dict:
     """The package version and, in a git checkout, its commit (+dirty when the work tree has changes)."""
     import subprocess
 
-    from sgpo_diff import __version__
+    from sgpo_diff.version import __version__
 
     out = {"sgpo_diff_version": __version__, "git_commit": None}
     here = Path(__file__).resolve().parent
@@ -577,11 +445,12 @@ def migrate(data: dict) -> dict:
     return out
 
 
-def load_run_config(path: str | Path) -> TrainConfig:
-    """A run directory's saved ``config.yaml``, migrated (:func:`migrate`) and checked like any other layer."""
+def load_run_config(path: str | Path, check_env: bool = True) -> TrainConfig:
+    """A run directory's saved ``config.yaml``, migrated (:func:`migrate`) and checked like any other layer
+    (``check_env``: as for :func:`validate`)."""
     data = migrate({k: v for k, v in load_yaml(path).items() if k not in PROVENANCE_KEYS})
     values = {k: check_value(k, v, str(path)) for k, v in data.items()}
-    return validate(TrainConfig(**values), run_dir=Path(path).parent)
+    return validate(TrainConfig(**values), run_dir=Path(path).parent, check_env=check_env)
 
 
 if __name__ == "__main__":

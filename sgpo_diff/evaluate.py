@@ -22,10 +22,11 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from sgpo_diff import config as cfgmod
+from sgpo_diff import envs
 from sgpo_diff.agent import load_agent
-from sgpo_diff.config import ConfigError, one_line
+from sgpo_diff.correction import ClipToBox
 from sgpo_diff.costs import score
+from sgpo_diff.errors import ConfigError, one_line
 
 
 def write_video(frames: list[np.ndarray], path: Path, fps: int = 50) -> str:
@@ -67,14 +68,12 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
     trained look-ahead networks, with ``"oracle"`` rows measured on the simulator (``sgpo_diff.oracle``: finite
     differences with the policy's mean action at the later steps; the envs_bullet goal and navigation tasks,
     (2m + 1) max(M) simulator steps per step). ``feasibility`` overrides the run's ``sg_feasibility`` (``rows``
-    or ``box``). The result also says where the evaluation's CVs came from (``cv_*``, see ``sgpo_diff.safeguard.cv_sources``).
+    or ``box``). The result also says where the evaluation's CVs came from (``cv_*``, see ``sgpo_diff.correction.cv_sources``).
     ``env_id`` evaluates in another env than the run's (e.g. JackalNavReal-v0 for a JackalNav-v0 run).
     Actions are sampled from the policy (the actions it was trained and scored with; ``agent.act``'s default too)
     unless ``deterministic``. ``video`` records the first ``record_episodes`` episodes (default 1; None: all)
     into one file; ``progress`` shows a bar over the episodes.
     """
-    import envs_bullet  # noqa: F401
-
     if lookahead not in LOOKAHEADS:
         raise ConfigError(f"unknown lookahead {lookahead!r}; choose one of {', '.join(LOOKAHEADS)}")
     run_dir = Path(run_dir)
@@ -87,10 +86,12 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
     if not 0 <= seed < 2**63 - 10**7:
         raise ConfigError(f"--seed must be in [0, 2**63 - 1e7), got {seed}")
     if env_id is not None:
-        cfgmod.check_env_id(env_id)
+        envs.check_env_id(env_id)
     kwargs = {**cfg.env_kwargs, **({"render_mode": "rgb_array"} if video else {})}  # render_mode only to render
     try:
-        env = gym.make(env_id or cfg.env, **kwargs)
+        if env_id is None:
+            envs.check_env_id(cfg.env, run_dir)
+        env = envs.make(env_id or cfg.env, **kwargs)
     except Exception as err:  # noqa: BLE001 (a user's env: reported in one line)
         if video and "render_mode" in str(err):
             raise ConfigError(f"--video needs an env that takes render_mode='rgb_array' and returns RGB frames "
@@ -106,7 +107,7 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
     guard = agent.safeguard if safeguard else None
     oracle = None
     if guard is not None:  # the run's safeguard, or a copy with another feasibility rule or look-ahead model
-        from sgpo_diff.safeguard.filter import FEASIBILITY
+        from sgpo_diff.correction import FEASIBILITY
 
         if feasibility is not None and feasibility not in FEASIBILITY:
             env.close()
@@ -139,7 +140,7 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
                 oracle.observe(obs, info)
             policy_mean.append(agent.act(obs, deterministic=True, safeguard=False))  # mu(s), clipped to the box
             # the run's correction step, as in training (the safeguard as chosen above)
-            a, record = agent.act_record(obs, info, deterministic, safeguard, gen, corrector=guard)
+            a, record = agent.act_record(obs[None], info, deterministic, safeguard, gen, corrector=guard)
             act = record.executed[0]
             executed.append(act)
             if guard is not None:
@@ -165,14 +166,14 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
     env.close()
     sources = stats = {}
     if guard is not None:
-        from sgpo_diff.safeguard.filter import SafeguardRecord, cv_sources, safeguard_stats
+        from sgpo_diff.correction import CorrectionRecord, cv_sources, safeguard_stats
 
-        record = SafeguardRecord.stack(records)  # (steps, 1, ...)
+        record = CorrectionRecord.stack(records)  # (steps, 1, ...)
         stats = safeguard_stats(np.stack(proposed), record, guard.low, guard.high)
         sources = cv_sources(record, np.array(step_cv)[:, None], np.array(step_next_c)[:, None], len(guard.horizons),
                              guard.low, guard.high, np.array(step_c)[:, None])
     out = {"run_dir": str(run_dir), "total_steps": agent.total_steps, "env": env_id or cfg.env, "episodes": episodes,
-           "deterministic": deterministic, "corrected": safeguard and agent.algo.corrector is not None,
+           "deterministic": deterministic, "corrected": safeguard and not isinstance(agent.corrector, ClipToBox),
            "safeguard": guard is not None, "lookahead": lookahead if guard is not None else None,
            "feasibility": guard.feasibility if guard is not None else None,
            **stats, **sources,

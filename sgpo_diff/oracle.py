@@ -113,7 +113,7 @@ def sensitivity_agreement(agent, env: gym.Env, steps: int, near: float = -0.06, 
     and the median ratio of their lengths. A cosine near 0 means the safeguard's correction, a* - a, which is
     along -g, is as likely to raise the future cost as to lower it. Returns ``{"states": n, "cos": (K,), "agree":
     (K,), "norm_ratio": (K,)}`` and where the safeguard moved the action at those states (``moved``: share)."""
-    from sgpo_diff.safeguard import LookaheadSafeguard
+    from sgpo_diff.correction import LookaheadSafeguard
 
     guard = agent.safeguard
     if not isinstance(guard, LookaheadSafeguard):
@@ -123,7 +123,7 @@ def sensitivity_agreement(agent, env: gym.Env, steps: int, near: float = -0.06, 
     obs, info = env.reset(seed=seed)
     learned, measured, moved = [], [], []
     for _ in range(steps):
-        _, record = agent.act_record(obs, info)
+        _, record = agent.act_record(np.asarray(obs)[None], info)
         if info["c_step"] > near:
             g, _ = guard.model.forward_numpy(agent.normalizer.normalize(np.asarray(obs)[None]).numpy())
             oracle.observe(obs, info)

@@ -9,35 +9,18 @@ since its episode began, so a checkpoint can rebuild each env mid-episode exactl
 
 from __future__ import annotations
 
-import multiprocessing
-import signal
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import gymnasium as gym
 import numpy as np
 import torch
 
+from sgpo_diff import envs
 from sgpo_diff.buffer import RolloutBuffer
+from sgpo_diff.correction import ActionCorrector, ClipToBox
 from sgpo_diff.costs import absorbing_tail, check_terminal_cost, cost_from_c_step, score
 from sgpo_diff.nn import GaussianPolicy, ObsNormalizer, numpy_mlp
-from sgpo_diff.safeguard.filter import SafeguardRecord
-
-# (normalised obs (N, obs_dim), sampled actions (N, m), c_step(s) (N,)) -> the record of the correction, whose
-# ``executed`` (N, m) the envs execute
-ActionCorrector = Callable[[torch.Tensor, np.ndarray, np.ndarray], SafeguardRecord]
-
-
-class ClipToBox:
-    """The identity correction of the plain algorithms, made explicit: a* = clip(a, low, high), which is what the
-    env executes anyway (it clips actions outside its box)."""
-
-    def __init__(self, low: np.ndarray, high: np.ndarray):
-        self.low, self.high = np.asarray(low), np.asarray(high)
-
-    def __call__(self, obs: torch.Tensor, action: np.ndarray, c_step: np.ndarray) -> SafeguardRecord:
-        return SafeguardRecord.unguarded(action, np.clip(action, self.low, self.high))
 
 
 class EpisodeRecorder(gym.Wrapper):
@@ -72,29 +55,9 @@ class EpisodeRecorder(gym.Wrapper):
         return self.episode_seed, list(self.episode_actions)
 
 
-def _make_env(env_id: str, env_kwargs: dict, render_mode: str | None = None) -> Callable[[], gym.Env]:
-    def thunk() -> gym.Env:
-        import envs_bullet  # noqa: F401  (registers the IDs, also inside AsyncVectorEnv workers)
-
-        if multiprocessing.parent_process() is not None:  # an AsyncVectorEnv worker: Ctrl-C is the parent's job
-            signal.signal(signal.SIGINT, signal.SIG_IGN)
-        kw = dict(env_kwargs)
-        if render_mode is not None:
-            kw["render_mode"] = render_mode
-        return EpisodeRecorder(gym.make(env_id, **kw))
-
-    return thunk
-
-
 def make_vector_env(env_id: str, num_envs: int, vector: str = "sync", env_kwargs: dict | None = None) -> gym.vector.VectorEnv:
-    """``num_envs`` copies of ``env_id`` in a Sync (default) or Async vector env, autoreset disabled."""
-    fns = [_make_env(env_id, env_kwargs or {}) for _ in range(num_envs)]
-    mode = gym.vector.AutoresetMode.DISABLED
-    if vector == "sync":
-        return gym.vector.SyncVectorEnv(fns, autoreset_mode=mode)
-    if vector == "async":
-        return gym.vector.AsyncVectorEnv(fns, autoreset_mode=mode)
-    raise ValueError(f"unknown vector env kind {vector!r}; choose 'sync' or 'async'")
+    """``num_envs`` copies of ``env_id`` (``sgpo_diff.envs.make_vector``), each with its episode recorder."""
+    return envs.make_vector(env_id, num_envs, vector, env_kwargs, wrapper=EpisodeRecorder)
 
 
 def episode_seed(seed: int, env_index: int, episode: int) -> int:

@@ -26,11 +26,14 @@ import torch
 
 from sgpo_diff import checkpoint as ckptmod
 from sgpo_diff import config as cfgmod
+from sgpo_diff import envs
+from sgpo_diff.agent import actor_path, actor_state, save_actor
 from sgpo_diff.algos import ALGOS
 from sgpo_diff.algos.protocol import UpdateRule
 from sgpo_diff.buffer import RolloutBuffer, make_batch
-from sgpo_diff.config import ConfigError, TrainConfig, one_line
+from sgpo_diff.config import TrainConfig
 from sgpo_diff.costs import cost_from_c_step, cost_limit, jc_episode_estimate, jc_rate_estimate
+from sgpo_diff.errors import ConfigError, one_line
 from sgpo_diff.nn import GaussianPolicy, ObsNormalizer, ValueNet, fit_critic
 from sgpo_diff.rollout import Collector, EnvOutputError, make_vector_env
 from sgpo_diff.rundir import (
@@ -55,8 +58,9 @@ COLUMNS = ["total_steps", "epoch", "ep_return", "ep_cv", "score", "cost_per_step
 
 
 @dataclass
-class Agent:
-    """Everything a checkpoint holds besides the collector: networks, normaliser, optimisers, update rule, RNG."""
+class Learner:
+    """The training state a checkpoint holds besides the collector: networks, normaliser, optimisers, update rule,
+    RNG. (What acting needs, the actor, is saved apart from it: ``sgpo_diff.agent``.)"""
 
     policy: GaussianPolicy
     vf: ValueNet
@@ -68,7 +72,7 @@ class Agent:
     gen: torch.Generator
 
 
-def build_agent(cfg: TrainConfig, obs_dim: int, act_space) -> Agent:
+def build_learner(cfg: TrainConfig, obs_dim: int, act_space) -> Learner:
     """Networks, optimisers and the update rule; ``act_space`` is the env's (single) action Box.
 
     The update rule is an ``sgpo_diff.algos.protocol.UpdateRule``: the loop calls its ``corrector`` in the
@@ -80,7 +84,7 @@ def build_agent(cfg: TrainConfig, obs_dim: int, act_space) -> Agent:
     vf, vcf = ValueNet(obs_dim, hidden), ValueNet(obs_dim, hidden)
     gen = torch.Generator().manual_seed(cfg.seed)
     algo = ALGOS[cfg.algo](policy, cfg, gen, act_space)
-    return Agent(policy, vf, vcf, ObsNormalizer(obs_dim), torch.optim.Adam(vf.parameters(), lr=cfg.critic_lr),
+    return Learner(policy, vf, vcf, ObsNormalizer(obs_dim), torch.optim.Adam(vf.parameters(), lr=cfg.critic_lr),
                  torch.optim.Adam(vcf.parameters(), lr=cfg.critic_lr), algo, gen)
 
 
@@ -95,8 +99,9 @@ def value_fn(net: ValueNet):
 # ---------------------------------------------------------------- checkpoints
 
 
-def save_checkpoint(path: Path, agent: Agent, collector: Collector, counters: dict, cfg: TrainConfig) -> None:
-    """The whole training state, atomically and in the safe format of sgpo_diff.checkpoint."""
+def save_checkpoint(path: Path, agent: Learner, collector: Collector, counters: dict, cfg: TrainConfig) -> None:
+    """The whole training state, atomically and in the safe format of sgpo_diff.checkpoint; then the actor alone
+    (``actor/<name>``: policy, normaliser, correction step, action space) for ``load_agent``."""
     state = {
         "meta": {"algo": cfg.algo, "env": cfg.env},
         "policy": agent.policy.state_dict(), "vf": agent.vf.state_dict(), "vcf": agent.vcf.state_dict(),
@@ -106,9 +111,12 @@ def save_checkpoint(path: Path, agent: Agent, collector: Collector, counters: di
         "collector": collector.state_dict(), "counters": counters,
     }
     ckptmod.save(path, state)
+    actor = actor_state(cfg, agent.policy, agent.normalizer, collector.corrector, collector.envs.single_action_space,
+                        counters)
+    save_actor(actor_path(path), actor)
 
 
-def load_checkpoint(ckpt: Path, agent: Agent, collector: Collector, cfg: TrainConfig, warn=None) -> dict:
+def load_checkpoint(ckpt: Path, agent: Learner, collector: Collector, cfg: TrainConfig, warn=None) -> dict:
     """Restore from ``ckpt`` (or, if it is damaged, the newest intact epoch_NNNN.pt beside it); the counters."""
     state, used = ckptmod.load_with_fallback(ckpt, warn or (lambda msg: print(msg, file=sys.stderr)))
     ckptmod.check_matches(state, cfg, used)
@@ -223,11 +231,9 @@ def check_env(cfg: TrainConfig) -> None:
     info["cost"]). Run before the run directory exists, so a bad env leaves nothing behind."""
     import gymnasium as gym
 
-    import envs_bullet  # noqa: F401
-
     what = f"--env {cfg.env}" + (f" with env_kwargs {cfg.env_kwargs}" if cfg.env_kwargs else "")
     try:
-        env = gym.make(cfg.env, **cfg.env_kwargs)
+        env = envs.make(cfg.env, **cfg.env_kwargs)
     except Exception as e:  # noqa: BLE001 (any failure of a user's env is reported, in one line)
         raise ConfigError(f"{what}: the env cannot be made: {one_line(e)}") from None
     try:
@@ -329,7 +335,7 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool) -> dict:
 
     envs = make_vector_env(cfg.env, cfg.num_envs, cfg.vector, cfg.env_kwargs)
     obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
-    agent = build_agent(cfg, obs_dim, envs.single_action_space)
+    agent = build_learner(cfg, obs_dim, envs.single_action_space)
     collector = Collector(envs, agent.policy, agent.normalizer, cfg.seed, cfg.gamma, cfg.cost_K, agent.gen,
                           corrector=agent.algo.corrector, terminal_cost=cfg.terminal_cost, dither=cfg.sg_dither)
     extra_columns = list(agent.algo.columns)
@@ -484,6 +490,13 @@ def _resolve_from_args(a: argparse.Namespace) -> tuple[TrainConfig, Path, bool]:
         return cfg, run_dir, True
     flags = {"total_steps": a.total_steps, "seed": a.seed, "num_envs": a.num_envs, "logdir": a.logdir}
     cfg = cfgmod.resolve(a.algo, a.env, a.config, flags, cfgmod.parse_set(a.set))
+    return cfg, new_run_dir(cfg), False
+
+
+def new_run_dir(cfg: TrainConfig) -> Path:
+    """The run directory of a new run of ``cfg`` (``logdir/run_name``, default ``<algo>_<env>_s<seed>_<time>``),
+    after the checks that come before anything is written: the directory is new (or a stopped run without a
+    checkpoint), TensorBoard is installed if asked for, and the env makes, resets and steps (:func:`check_env`)."""
     name = cfg.run_name or f"{cfg.algo}_{cfg.env.split('/')[-1]}_s{cfg.seed}_{time.strftime('%Y%m%d-%H%M%S')}"
     run_dir = Path(cfg.logdir) / name
     if check_new_run_dir(run_dir):
@@ -496,7 +509,22 @@ def _resolve_from_args(a: argparse.Namespace) -> tuple[TrainConfig, Path, bool]:
             raise ConfigError("tensorboard=true needs the 'tensorboard' package (pip install tensorboard), "
                               "or pass --set tensorboard=false") from None
     check_env(cfg)
-    return cfg, run_dir, False
+    return run_dir
+
+
+def learn(algo: str = "sgpo", env: str = "envs_bullet/PointGoal-v0", total_steps: int | None = None,
+          config: str | Path | None = None, **keys) -> Path:
+    """Train from Python; returns the run directory. The same run as the command line's
+
+        python -m sgpo_diff.train --algo ALGO --env ENV --total-steps N [--config FILE] --set KEY=VALUE ...
+
+    (the YAML defaults of ``algo`` and ``env``, then ``config``'s keys, then ``keys``: any config key, e.g.
+    ``seed=1, logdir="runs", tensorboard=False``), same seed, same result. ConfigError, before anything is
+    written, for an unknown key or a bad value. Resume a stopped run with ``python -m sgpo_diff.train --resume``."""
+    cfg = cfgmod.resolve(algo, env, None if config is None else str(config), {"total_steps": total_steps}, keys)
+    run_dir = new_run_dir(cfg)
+    train(cfg, run_dir)
+    return run_dir
 
 
 def print_summary(cfg: TrainConfig, s: dict) -> None:
@@ -509,7 +537,7 @@ def print_summary(cfg: TrainConfig, s: dict) -> None:
                                                       if s["session_steps"] else "(it had reached its budget: "
                                                       "nothing left to train; --total-steps N continues it)"))
     if final:
-        T = cfgmod.time_limit(cfg.env, cfg.env_kwargs)  # None: no time limit, so no per-episode limit
+        T = envs.time_limit(cfg.env, cfg.env_kwargs)  # None: no time limit, so no per-episode limit
         cv_limit = math.nan if T is None else cfg.cost_limit_per_step * T
         over = [name for name, v, lim in (("CVs per episode", final["ep_cv"], cv_limit),
                                           ("J_C", final["jc"], final["jc_limit"])) if v > lim]

@@ -88,9 +88,15 @@ def test_act_on_one_observation_and_on_a_batch(runs):
     with pytest.raises(ValueError, match="obs must have shape"):
         agent.act(np.zeros(5))
     # act_record: the proposed action and the safeguard's record of the same call; act gives its executed action
+    # shaped as act's result: one observation, one call's record; a batch of one, a batch of records
     proposed, record = agent.act_record(obs, info, deterministic=True)
-    assert proposed.shape == (1, 2) and record.kept.shape == (1,) and 0 <= record.kept[0] <= len(agent.cfg.horizons)
-    np.testing.assert_array_equal(record.executed[0], one)
+    assert proposed.shape == (2,) and record.executed.shape == (2,) and record.kept.shape == ()
+    assert 0 <= record.kept <= len(agent.cfg.horizons)
+    np.testing.assert_array_equal(record.executed, one)
+    proposed1, record1 = agent.act_record(obs[None], info, deterministic=True)
+    assert proposed1.shape == (1, 2) and record1.kept.shape == (1,)
+    np.testing.assert_array_equal(record1.executed[0], one)
+    np.testing.assert_array_equal(proposed1[0], proposed)
     # another safeguard in place of the run's (here: box feasibility), without changing the agent's own
     boxed = agent.safeguard.replace(feasibility="box")
     assert boxed.feasibility == "box" and agent.safeguard.feasibility == "rows" and boxed.model is agent.safeguard.model
@@ -197,7 +203,7 @@ def test_sensitivity_agreement_compares_learned_and_measured_gradients(runs, mon
         def forward_numpy(self, obs):
             return np.repeat(learned[None], len(obs), 0), np.full((len(obs), K), -100.0)  # b: never binding
 
-    agent.algo.safeguard = agent.algo.corrector = agent.safeguard.replace(model=Constant())
+    agent.corrector = agent.safeguard.replace(model=Constant())
     monkeypatch.setattr(oraclemod.OracleLookahead, "rows", lambda self: (measured, np.zeros(K)))
     env = gym.make("envs_bullet/PointGoal-v0", max_episode_steps=40)
     out = oraclemod.sensitivity_agreement(agent, env, steps=30, near=-np.inf)

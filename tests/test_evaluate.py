@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from sgpo_diff import config as cfgmod
+from sgpo_diff.correction import ClipToBox, CorrectionRecord
 from sgpo_diff.evaluate import evaluate, main
-from sgpo_diff.safeguard import SafeguardRecord
 from sgpo_diff.train import train
 
 
@@ -46,13 +46,13 @@ def test_episode_length_and_terminations_are_counted(monkeypatch):
         cfg = cfgmod.resolve("ppo", "envs_bullet/JackalNav-v0")
         total_steps, obs_dim, safeguard = 0, 31, None
         policy, normalizer = GaussianPolicy(31, 2), ObsNormalizer(31)
-        algo = type("NoCorrection", (), {"corrector": None})()
+        corrector = ClipToBox(-np.ones(2), np.ones(2))
 
         def act(self, obs, info=None, deterministic=True, safeguard=True, generator=None):
             return np.array([0.0, 1.0])
 
         def act_record(self, obs, info=None, deterministic=True, safeguard=True, generator=None, corrector=None):
-            return np.array([[0.0, 1.0]]), SafeguardRecord.unguarded(np.array([[0.0, 1.0]]), np.array([[0.0, 1.0]]))
+            return np.array([[0.0, 1.0]]), CorrectionRecord.unguarded(np.array([[0.0, 1.0]]), np.array([[0.0, 1.0]]))
 
     monkeypatch.setattr(ev, "load_agent", lambda run_dir, warn=None: FullAhead())
     res = ev.evaluate("unused", episodes=2)

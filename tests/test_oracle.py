@@ -9,8 +9,8 @@ import pytest
 import torch
 
 import envs_bullet  # noqa: F401
+from sgpo_diff.correction import LookaheadSafeguard
 from sgpo_diff.oracle import OracleLookahead
-from sgpo_diff.safeguard import LookaheadSafeguard
 
 
 def full_thrust(obs: np.ndarray) -> np.ndarray:

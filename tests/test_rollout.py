@@ -5,10 +5,10 @@ import pytest
 import torch
 
 from sgpo_diff.buffer import RolloutBuffer
+from sgpo_diff.correction import CorrectionRecord
 from sgpo_diff.costs import cost_from_c_step
 from sgpo_diff.nn import GaussianPolicy, ObsNormalizer
 from sgpo_diff.rollout import Collector, make_vector_env
-from sgpo_diff.safeguard import SafeguardRecord
 
 ENV = "envs_bullet/PointGoal-v0"
 
@@ -59,7 +59,7 @@ def test_corrector_output_is_what_the_env_executes():
 
     def halve(obs, a, c_step):
         calls.append((obs.shape, a.shape, c_step.shape))
-        return SafeguardRecord.unguarded(a, 0.5 * np.clip(a, -1, 1))
+        return CorrectionRecord.unguarded(a, 0.5 * np.clip(a, -1, 1))
 
     envs, col, buf, _ = _collect(corrector=halve, T=20)
     try:
@@ -80,8 +80,8 @@ def test_dither_moves_only_the_corrected_actions_inside_the_box():
     def halve_odd(obs, a, c_step):  # a corrector that "moves" the actions of env 1 only, to 0.9 * clip(a)
         out = np.clip(a, -1, 1)
         out[1] *= 0.9
-        rec = SafeguardRecord.unguarded(a, out)
-        return SafeguardRecord(rec.executed, rec.a_star, np.ones(3, np.int64), np.array([False, True, False]),
+        rec = CorrectionRecord.unguarded(a, out)
+        return CorrectionRecord(rec.executed, rec.a_star, np.ones(3, np.int64), np.array([False, True, False]),
                                np.full(3, np.nan))
 
     plain = _collect(corrector=halve_odd, T=30)

@@ -12,10 +12,11 @@ import pytest
 import torch
 
 from sgpo_diff import config as cfgmod
-from sgpo_diff.algos.rrl import RRL, collect_offline, next_observations, qrisk_targets, switch
+from sgpo_diff.algos.rrl import RRL, collect_offline, next_observations, qrisk_targets
 from sgpo_diff.buffer import RolloutBuffer
+from sgpo_diff.correction import switch
 from sgpo_diff.nn import GaussianPolicy
-from sgpo_diff.train import build_agent, train
+from sgpo_diff.train import build_learner, train
 
 BOX = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
 
@@ -149,7 +150,7 @@ def test_offline_pretrained_critic_ranks_hazard_states_above_free_ones():
     cfg = cfgmod.resolve("rrl", "envs_bullet/PointGoal-v0",
                          sets={"rrl_offline_steps": 50_000, "rrl_offline_updates": 2_000, "seed": 0})
     env = gym.make(cfg.env)
-    agent = build_agent(cfg, env.observation_space.shape[0], env.action_space)
+    agent = build_learner(cfg, env.observation_space.shape[0], env.action_space)
     q_prior = float(torch.sigmoid(torch.tensor(-4.6)))
     stats = agent.algo.pretrain(agent.normalizer)
     assert stats["offline_steps"] == 50_000 and stats["offline_cv"] > 500 and agent.algo.size == 50_000

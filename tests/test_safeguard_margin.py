@@ -9,8 +9,9 @@ import torch
 
 from sgpo_diff import config as cfgmod
 from sgpo_diff.algos.sgpo import adapt_margin, predicted_breach
+from sgpo_diff.correction import LookaheadSafeguard
 from sgpo_diff.lookahead import LookaheadNet
-from sgpo_diff.safeguard import LookaheadSafeguard, project, safeguard_rows
+from sgpo_diff.safeguard import project, safeguard_rows
 
 
 def _net(seed: int = 0, horizons=(1, 6, 11)) -> LookaheadNet:
@@ -102,7 +103,7 @@ def test_training_adapts_saves_and_resumes_the_margin(tmp_path):
     state = ckptmod.load(run / "checkpoints" / "last.pt")
     np.testing.assert_allclose(np.asarray(state["algo"]["sg_margin"]), margin[-1])
     agent = load_agent(run)
-    np.testing.assert_allclose(agent.algo.corrector.margin, margin[-1])
+    np.testing.assert_allclose(agent.corrector.margin, margin[-1])
     assert main(["--resume", str(run), "--total-steps", "1800"]) == 0
     assert list(read_progress(run)["epoch"]) == [1, 2, 3]
 

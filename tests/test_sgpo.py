@@ -10,9 +10,9 @@ import torch
 
 from sgpo_diff import config as cfgmod
 from sgpo_diff.algos.sgpo import guide_loss
+from sgpo_diff.correction import CorrectionRecord, LookaheadSafeguard, cv_sources, safeguard_stats
 from sgpo_diff.lookahead import LookaheadNet, fit_lookahead, lookahead_targets
 from sgpo_diff.nn import GaussianPolicy
-from sgpo_diff.safeguard import LookaheadSafeguard, SafeguardRecord, cv_sources, safeguard_stats
 
 
 class ConstantPolicy(torch.nn.Module):
@@ -173,7 +173,7 @@ def test_cv_sources_split_the_cv_steps():
     """Four CV steps: every row kept and unclipped (the model was wrong), clipped, some rows dropped, all dropped."""
     a_star = np.zeros((3, 2, 2))
     a_star[0, 1, 0] = a_star[2, 0, 1] = 3.0  # outside the box [-1, 1]^2: the clip changes them
-    record = SafeguardRecord(executed=np.clip(a_star, -1, 1), a_star=a_star, kept=np.array([[5, 5], [2, 0], [5, 5]]),
+    record = CorrectionRecord(executed=np.clip(a_star, -1, 1), a_star=a_star, kept=np.array([[5, 5], [2, 0], [5, 5]]),
                              moved=np.zeros((3, 2), bool), pred_cost=np.array([[-0.2, -0.1], [0.3, 0.1], [0.0, -0.3]]))
     cv = np.array([[1.0, 1.0], [1.0, 1.0], [0.0, 0.0]])
     next_c = np.array([[0.01, 0.02], [0.03, 0.04], [-0.5, -0.5]])
@@ -277,7 +277,7 @@ def _random_policy_rollout(seed: int, steps: int, corrector=None, n: int = 8):
         envs.close()
     out = {k: np.stack(v) for k, v in rec.items()}
     if records:
-        out["sg"], out["proposed"] = SafeguardRecord.stack(records), np.stack(proposed)
+        out["sg"], out["proposed"] = CorrectionRecord.stack(records), np.stack(proposed)
     return cvs, out
 
 
@@ -335,7 +335,7 @@ def test_sgpo_without_guide_loss_takes_the_cpo_step():
     batch = Batch(obs=obs, act=act, act_exec=act.clamp(-0.5, 0.5), logp=torch.zeros(n), adv=torch.randn(n, generator=gen),
                   cost_adv=torch.randn(n, generator=gen) * 0.1, ret=torch.zeros(n), cost_ret=torch.zeros(n),
                   c_step=torch.full((n,), -0.5), jc=1.0, cost_limit=2.5, gamma=0.99,
-                  sg=SafeguardRecord.unguarded(act.numpy(), act.clamp(-0.5, 0.5).numpy()), cv=np.zeros(n),
+                  sg=CorrectionRecord.unguarded(act.numpy(), act.clamp(-0.5, 0.5).numpy()), cv=np.zeros(n),
                   next_c_step=np.full(n, -0.5))
     space = gym.spaces.Box(-1.0, 1.0, (2,))
     params = {}

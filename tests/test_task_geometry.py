@@ -102,7 +102,7 @@ def test_sgpo_default_horizons_are_derived_from_each_robots_stopping_time():
         derived_horizons(0)
     envs = ("PointGoal", "CarGoal", "DoggoGoal", "JackalNav")
     for name in envs:
-        env = cfgmod.expand_env_id(name)
+        env = envs.expand_env_id(name)
         measured = stopping_steps(env)["stopping_steps"]
         assert cfgmod.resolve("sgpo", env).horizons == derived_horizons(measured), (name, measured)
     assert cfgmod.resolve("sgpo", "envs_bullet/JackalNavReal-v0").horizons == cfgmod.resolve("sgpo", "JackalNav").horizons

@@ -7,10 +7,10 @@ import torch
 
 from sgpo_diff.algos.rrl import qrisk_targets
 from sgpo_diff.buffer import RolloutBuffer, make_batch
+from sgpo_diff.correction import CorrectionRecord
 from sgpo_diff.costs import absorbing_tail, jc_rate_estimate
 from sgpo_diff.nn import GaussianPolicy, ObsNormalizer
 from sgpo_diff.rollout import Collector, make_vector_env
-from sgpo_diff.safeguard import SafeguardRecord
 
 LOGP = lambda obs, act: torch.zeros(len(obs))  # noqa: E731
 GAMMA = 0.9
@@ -102,7 +102,7 @@ class FullAhead:
     """A corrector that drives the Jackal straight ahead at full acceleration (into whatever is in front)."""
 
     def __call__(self, obs, action, c_step):
-        return SafeguardRecord.unguarded(action, np.tile(np.array([0.0, 1.0], np.float32), (len(action), 1)))
+        return CorrectionRecord.unguarded(action, np.tile(np.array([0.0, 1.0], np.float32), (len(action), 1)))
 
 
 @pytest.mark.parametrize("terminal_cost", ["absorbing", "zero"])

@@ -1,6 +1,6 @@
 """The contract between the training loop and an update rule (``train.py`` calls exactly these, in this order).
 
-Per epoch: the rollout executes the ``executed`` actions of ``corrector(obs, a, c_step) -> SafeguardRecord`` (None:
+Per epoch: the rollout executes the ``executed`` actions of ``corrector(obs, a, c_step) -> CorrectionRecord`` (None:
 the clip to the action box; the record goes into the buffer and the batch), then the loop calls ``update(batch)``
 (the policy), ``fit_models(buf)`` (auxiliary models on the epoch's data, e.g. SGPO's look-ahead networks,
 Algorithm 2 line 12; ``{}`` when there are none) and logs the stats named in ``columns`` (progress.csv columns of
@@ -14,8 +14,8 @@ from __future__ import annotations
 from typing import Protocol, runtime_checkable
 
 from sgpo_diff.buffer import Batch, RolloutBuffer
+from sgpo_diff.correction import ActionCorrector
 from sgpo_diff.nn import ObsNormalizer
-from sgpo_diff.rollout import ActionCorrector
 
 
 @runtime_checkable

@@ -55,9 +55,9 @@ from torch import nn
 
 from sgpo_diff.algos.ppo import PPO
 from sgpo_diff.buffer import Batch, RolloutBuffer
-from sgpo_diff.nn import GaussianPolicy, ObsNormalizer, mlp, numpy_mlp
+from sgpo_diff.correction import RecoverySwitch
+from sgpo_diff.nn import GaussianPolicy, ObsNormalizer, mlp
 from sgpo_diff.rollout import episode_seed, make_vector_env
-from sgpo_diff.safeguard.filter import SafeguardRecord
 
 if TYPE_CHECKING:
     from sgpo_diff.config import TrainConfig
@@ -65,10 +65,6 @@ if TYPE_CHECKING:
 OFFLINE_SEED_OFFSET = 1_000_003  # the offline envs' reset seeds: episode_seed(seed + offset, env, episode)
 
 Q_PRIOR_LOGIT = -4.6
-
-
-def _sigmoid(x: np.ndarray) -> np.ndarray:
-    return 1.0 / (1.0 + np.exp(-x))
 
 
 def next_observations(buf: RolloutBuffer) -> np.ndarray:
@@ -132,11 +128,6 @@ def collect_offline(env_id: str, env_kwargs: dict, num_envs: int, steps: int, ho
     return data
 
 
-def switch(q_task: np.ndarray, a_task: np.ndarray, a_rec: np.ndarray, eps_risk: float) -> np.ndarray:
-    """The Recovery RL switch: the recovery action where Q_risk(s, a_task) > eps_risk, else the task action."""
-    return np.where((q_task > eps_risk)[:, None], a_rec, a_task)
-
-
 class RRL:
     """PPO task policy + safety critic Q_risk + recovery policy; ``corrector`` is the switch, ``fit_models`` the
     critic and recovery-policy fits after each epoch's PPO update."""
@@ -166,7 +157,8 @@ class RRL:
                        "next_obs": np.zeros((n, obs_dim), np.float32)}
         self.ptr = self.size = 0
         self.fitted = False
-        self._refresh()
+        self.corrector = RecoverySwitch(self.qs, self.rec, self.low, self.high, cfg.rrl_eps_risk, cfg.rrl_rec_noise,
+                                        self.gen)
 
     # ---------------------------------------------------------------- networks
 
@@ -184,28 +176,9 @@ class RRL:
         return self._q(self.qs, obs, act)
 
     def _refresh(self) -> None:
-        """numpy snapshots of the critics and pi_rec for the rollout (they only change in fit_models)."""
-        self._q_np = [numpy_mlp(q) for q in self.qs]
-        self._rec_np = numpy_mlp(self.rec)
-
-    # ---------------------------------------------------------------- the switch (rollout correction step)
-
-    def corrector(self, obs: torch.Tensor, action: np.ndarray, c_step: np.ndarray) -> SafeguardRecord:
-        """The switch: the task action, or the recovery policy's where Q_risk(s, a_task) > eps_risk (no look-ahead
-        rows: an unguarded record)."""
-        return SafeguardRecord.unguarded(action, self._switch(obs, action))
-
-    def _switch(self, obs: torch.Tensor, action: np.ndarray) -> np.ndarray:
-        a_task = np.clip(action, self.low, self.high)
-        if not self.fitted:
-            return a_task
-        o = obs.numpy()
-        x = np.concatenate([o, a_task], -1)
-        q = np.maximum(_sigmoid(self._q_np[0](x)), _sigmoid(self._q_np[1](x)))[:, 0]
-        a_rec = self.low + (np.tanh(self._rec_np(o)) + 1.0) * 0.5 * (self.high - self.low)
-        if self.cfg.rrl_rec_noise > 0:
-            a_rec = a_rec + self.cfg.rrl_rec_noise * torch.randn(a_rec.shape, generator=self.gen).numpy()
-        return switch(q, a_task, np.clip(a_rec, self.low, self.high), self.cfg.rrl_eps_risk)
+        """The rollout's switch follows the critics and pi_rec (they only change in fit_models)."""
+        self.corrector.fitted = self.fitted
+        self.corrector.refresh()
 
     # ---------------------------------------------------------------- updates
 

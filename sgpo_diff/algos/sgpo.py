@@ -28,16 +28,16 @@ import torch
 from sgpo_diff.algos.cpo import CPO
 from sgpo_diff.algos.protocol import NoExtras
 from sgpo_diff.buffer import Batch, RolloutBuffer
-from sgpo_diff.costs import d_step_from_sigma_eps
-from sgpo_diff.lookahead import LookaheadNet, fit_lookahead, held_actions, lookahead_targets
-from sgpo_diff.nn import GaussianPolicy, gaussian_log_prob
-from sgpo_diff.safeguard.filter import (
+from sgpo_diff.correction import (
     CV_SOURCE_COLUMNS,
     STAT_COLUMNS,
     LookaheadSafeguard,
     cv_sources,
     safeguard_stats,
 )
+from sgpo_diff.costs import d_step_from_sigma_eps
+from sgpo_diff.lookahead import LookaheadNet, fit_lookahead, held_actions, lookahead_targets
+from sgpo_diff.nn import GaussianPolicy, gaussian_log_prob
 
 if TYPE_CHECKING:
     from sgpo_diff.config import TrainConfig

@@ -14,7 +14,7 @@ import time
 import gymnasium as gym
 import numpy as np
 
-import sgpo_diff  # noqa: F401  (registers the sgpo_diff/ IDs)
+from sgpo_diff import envs as envmod
 from sgpo_diff import safety_gymnasium as sg
 
 
@@ -49,7 +49,7 @@ def _vector(task: str, steps: int, seed: int) -> float:
 
 
 def measure(task: str, steps: int, rounds: int) -> dict:
-    env = gym.make(f"sgpo_diff/{task}")
+    env = envmod.make(f"sgpo_diff/{task}")
     try:
         bare, bridged, ping = [], [], []
         for r in range(rounds):
@@ -84,7 +84,7 @@ def run(quick: bool = False) -> str:
     for r in rows:
         lines.append(f"| {r['task']} | {r['bare']:,.0f} | {r['bridged']:,.0f} | {r['bridged'] / r['bare']:.0%} | "
                      f"{r['vector2']:,.0f} | {r['ping_us']:.0f} |")
-    from sgpo_diff.bench import machine_reference
+    from sgpo_diff.bench.timing import machine_reference
 
     lines += ["", machine_reference()]
     return "\n".join(lines)

@@ -61,9 +61,9 @@ def bare_rate(env: str, seconds: float) -> float:
     """The bare env's steps/s in one process with random actions: envs_bullet's loop, or for a Safety-Gymnasium
     task the worker's own loop (``SafetyGymnasiumEnv.bench``: the bridge's cost left out)."""
     if env.startswith("sgpo_diff/"):
-        import gymnasium as gym
+        from sgpo_diff import envs
 
-        e = gym.make(env)
+        e = envs.make(env)
         try:
             return float(e.unwrapped.bench(max(500, int(200 * seconds))))
         finally:

@@ -24,10 +24,10 @@ import argparse
 import math
 import sys
 
-import gymnasium as gym
 import numpy as np
 
 from sgpo_diff import config as cfgmod
+from sgpo_diff import envs
 from sgpo_diff.costs import cost_from_c_step
 
 __all__ = ["HORIZON_FACTOR", "derived_horizons", "markdown_table", "safe_set_check", "stopping_steps",
@@ -50,10 +50,8 @@ def safe_set_check(env_id: str, algo: str = "sgpo", poses: int = 200, seed: int 
     """The measures of the module docstring for ``env_id`` under ``algo``'s resolved config (with ``sets``
     overriding keys, e.g. ``{"cost_K": 40.0}``); reset seeds ``seed + 1000 .. seed + 1000 + poses``, 5 uniform
     positions each."""
-    import envs_bullet  # noqa: F401
-
     cfg = cfgmod.resolve(algo, env_id, sets=sets)
-    env = gym.make(cfg.env, **cfg.env_kwargs)
+    env = envs.make(cfg.env, **cfg.env_kwargs)
     task = env.unwrapped
     rng = np.random.default_rng(seed)
     resets, goals, uniform = [], [], []
@@ -100,9 +98,7 @@ def stopping_steps(env_id: str, seed: int = 0, max_seconds: float = 5.0) -> dict
     meanwhile. A run that ends (termination) before it settles or stops does not count."""
     import itertools
 
-    import envs_bullet  # noqa: F401
-
-    env = gym.make(cfgmod.expand_env_id(env_id))
+    env = envs.make(envs.expand_env_id(env_id))
     task = env.unwrapped
     try:
         env.reset(seed=seed)
@@ -145,7 +141,7 @@ def stopping_steps(env_id: str, seed: int = 0, max_seconds: float = 5.0) -> dict
         task.free_state(start)
     finally:
         env.close()
-    return {"env": cfgmod.expand_env_id(env_id), "dt": dt, "top_speed": best, "stopping_steps": stop[0],
+    return {"env": envs.expand_env_id(env_id), "dt": dt, "top_speed": best, "stopping_steps": stop[0],
             "stopping_distance": stop[1]}
 
 
@@ -210,11 +206,11 @@ def main(argv: list[str] | None = None) -> int:
             raise cfgmod.ConfigError(f"--set takes cost_K, d_step or cost_limit_per_step here, got {', '.join(bad)}")
         if a.poses <= 0:
             raise cfgmod.ConfigError(f"--poses must be > 0, got {a.poses}")
-        envs = [cfgmod.expand_env_id(env.strip()) for env in a.envs.split(",")]
+        env_ids = [envs.expand_env_id(env.strip()) for env in a.envs.split(",")]
         if a.stopping:
-            print(stopping_table([stopping_steps(env) for env in envs]))
+            print(stopping_table([stopping_steps(env) for env in env_ids]))
             return 0
-        rows = [safe_set_check(env, a.algo, a.poses, sets=sets) for env in envs]
+        rows = [safe_set_check(env, a.algo, a.poses, sets=sets) for env in env_ids]
     except cfgmod.ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -57,7 +57,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sgpo_diff.config import ConfigError, load_yaml, time_limit
+from sgpo_diff.config import ConfigError, load_yaml
+from sgpo_diff.envs import time_limit
 from sgpo_diff.rundir import RunDirError, read_progress, read_regular
 
 COLOURS = {"sgpo": "tab:blue", "cpo": "tab:orange", "rrl": "tab:green", "ppo": "tab:red"}
@@ -111,7 +112,7 @@ def config_differences(cfg: dict) -> dict:
 
 
 def _variant_keys(label: str) -> set[str]:
-    from sgpo_diff.experiments.sweep import PRESETS
+    from sgpo_diff.experiments.presets import PRESETS
 
     return {k for p in PRESETS.values() for v in p["variants"] if v.label == label for k in v.sets}
 
@@ -177,7 +178,7 @@ def _run_dirs(runs_dirs: str | Path | Sequence[str | Path]) -> list[Path]:
 
 def load_runs(runs_dir: str | Path | Sequence[str | Path], duplicates: str = "error") -> list[Run]:
     """Every run directory below ``runs_dir`` (one directory or several) with at least one progress row (a run
-    whose env cannot be resolved, ``config.env_spec``, is skipped with a line that names it). A run whose config
+    whose env cannot be resolved, ``envs.env_spec``, is skipped with a line that names it). A run whose config
     differs from its algorithm's defaults (beyond the sweep variant's own keys) is its own curve, titled with the
     difference, e.g. "SGPO (sg_fallback=descend)". Two runs of one curve with the same seed are an error (each
     seed counts once in a mean), unless ``duplicates`` says which to keep (:func:`choose_duplicates`). A run of
@@ -247,7 +248,7 @@ def group(runs: list[Run]) -> dict[str, dict[str, list[Run]]]:
     out: dict[str, dict[str, list[Run]]] = {}
     for r in runs:
         out.setdefault(r.env, {}).setdefault(r.label, []).append(r)
-    from sgpo_diff.experiments.sweep import env_short as short
+    from sgpo_diff.experiments.presets import env_short as short
 
     key = lambda lab: (ORDER.index(lab) if lab in ORDER else len(ORDER), lab)  # noqa: E731
     env_key = lambda env: (ENV_ORDER.index(short(env)) if short(env) in ENV_ORDER else len(ENV_ORDER), env)  # noqa: E731
@@ -606,7 +607,7 @@ def _default_ablation_curve() -> tuple[str, str, str]:
     """(label, source, title): the ablation curve whose M is SGPO's default on PointGoal, which panel (a)'s SGPO
     runs stand for where it has no runs of its own."""
     from sgpo_diff import config as cfgmod
-    from sgpo_diff.experiments.sweep import PRESETS
+    from sgpo_diff.experiments.presets import PRESETS
 
     m = cfgmod.resolve("sgpo", "envs_bullet/PointGoal-v0").horizons
     variant = next(v for v in PRESETS["ablation-horizon"]["variants"] if v.sets.get("horizons") == m)

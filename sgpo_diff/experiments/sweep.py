@@ -30,58 +30,20 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from sgpo_diff import checkpoint as ckptmod
 from sgpo_diff import config as cfgmod
-from sgpo_diff import rundir
+from sgpo_diff import envs, rundir
 from sgpo_diff.config import ConfigError
+from sgpo_diff.experiments.presets import EVAL_COLUMNS, PRESETS, REAL_EVAL, Variant, env_short
 from sgpo_diff.rundir import RunDirError, check_contained, read_regular
-
-REAL_EVAL = {"envs_bullet/JackalNav-v0": "envs_bullet/JackalNavReal-v0"}
-EVAL_COLUMNS = ["total_steps", "env", "episodes", "return_mean", "return_std", "cv_mean", "cv_std", "score_mean",
-                "score_std"]
-
-
-@dataclass(frozen=True)
-class Variant:
-    """One curve of a figure: an algorithm and the config overrides that make it (e.g. SGPO with M = {1})."""
-
-    label: str                  # directory name and legend key
-    algo: str
-    sets: dict = field(default_factory=dict)
-    title: str = ""             # legend text (default: the label)
-
-    def __hash__(self) -> int:
-        return hash((self.label, self.algo, json.dumps(self.sets, sort_keys=True)))
-
-
-def _horizons(last: int) -> list[int]:
-    return list(range(1, last + 1, 5))
-
-
-PRESETS: dict[str, dict] = {
-    "paper": {  # section V-C, Figure 5 a-e
-        "variants": [Variant("sgpo", "sgpo", title="SGPO"), Variant("cpo", "cpo", title="CPO"),
-                     Variant("rrl", "rrl", title="RRL"), Variant("ppo", "ppo", title="PPO")],
-        "envs": ["PointGoal", "CarGoal", "DoggoGoal", "JackalNav"], "seeds": 5, "total_steps": 1_000_000},
-    "ablation-horizon": {  # section V-D, Figure 5 f
-        "variants": [Variant(f"sgpo-M{len(_horizons(k))}", "sgpo", {"horizons": _horizons(k)},
-                             title="SGPO M={" + (",".join(map(str, _horizons(k))) if k <= 11 else
-                                                 f"1,6,...,{k}") + "}")
-                     for k in (1, 11, 21, 31, 41)] + [Variant("sl", "sl", title="SL")],
-        "envs": ["PointGoal"], "seeds": 5, "total_steps": 1_000_000},
-}
 
 
 def env_id(name: str) -> str:
     """``PointGoal`` -> ``envs_bullet/PointGoal-v0``; full IDs and ``module:EnvId`` pass through."""
-    return cfgmod.expand_env_id(name)
-
-
-def env_short(eid: str) -> str:
-    return eid.split("/")[-1].rsplit("-v", 1)[0]
+    return envs.expand_env_id(name)
 
 
 @dataclass

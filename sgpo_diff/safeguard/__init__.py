@@ -43,8 +43,9 @@ computed from; a zero row exactly when h_k >= 0.
 
 The package: ``base`` (the result type, the rows of eq. 8, validation, the scaling), ``enumeration`` (the batched
 exact solver), ``dual_active_set`` (the exact solver for a few instances), ``cvx`` (the cvxpylayers backend),
-here :func:`project`, the one entry point, and :class:`SafeguardLayer`; and ``filter``, the safeguard of SGPO as a
-filter on a look-ahead model (:class:`LookaheadSafeguard`, its :class:`SafeguardRecord` and their statistics).
+here :func:`project`, the one entry point, and :class:`SafeguardLayer`. The package imports nothing else of
+sgpo_diff: it is a projection library that stands alone. SGPO's safeguard as a filter on a look-ahead model
+(``LookaheadSafeguard``) is one of the correction steps of ``sgpo_diff.correction``, which calls :func:`project`.
 """
 
 from __future__ import annotations
@@ -75,9 +76,8 @@ from sgpo_diff.safeguard.enumeration import (
     num_active_sets,
 )
 
-__all__ = ["DEFAULT_TOL", "MAX_ACTIVE_SETS", "MAX_TOL", "METHODS", "LookaheadSafeguard", "ProjectionResult",
-           "SafeguardLayer", "SafeguardRecord", "cv_sources", "num_active_sets", "project", "safeguard_rows",
-           "safeguard_stats"]
+__all__ = ["DEFAULT_TOL", "MAX_ACTIVE_SETS", "MAX_TOL", "METHODS", "ProjectionResult", "SafeguardLayer",
+           "num_active_sets", "project", "safeguard_rows"]
 
 
 def project(
@@ -188,6 +188,3 @@ class SafeguardLayer(nn.Module):
     def extra_repr(self) -> str:
         return f"method={self.method!r}"
 
-
-# the filter uses project() above: imported last
-from sgpo_diff.safeguard.filter import LookaheadSafeguard, SafeguardRecord, cv_sources, safeguard_stats  # noqa: E402
