@@ -33,6 +33,7 @@ import torch
 
 from sgpo_diff import checkpoint as ckptmod
 from sgpo_diff import config as cfgmod
+from sgpo_diff import envs
 from sgpo_diff.config import ConfigError, TrainConfig
 from sgpo_diff.correction import (
     ActionCorrector,
@@ -205,6 +206,7 @@ def load_agent(run_dir: str | Path, checkpoint: str | int | Path = "last", warn=
     if not (run_dir / "config.yaml").exists():
         raise ConfigError(f"{run_dir} has no config.yaml; give a run directory written by python -m sgpo_diff.train")
     cfg = cfgmod.load_run_config(run_dir / "config.yaml", check_env=False)
+    envs.refuse_module_inside(cfg.env, run_dir)  # the env is not needed to act, but a run naming code in it is refused
     path = _checkpoint_path(run_dir, checkpoint)
     actor = actor_path(path)
     try:
@@ -244,7 +246,6 @@ def _from_actor(cfg: TrainConfig, state: dict, used: Path) -> TrainedAgent:
 def _from_full_checkpoint(cfg: TrainConfig, state: dict, used: Path) -> TrainedAgent:
     """A run written before actor files: its update rule is built once to read the correction step, and its env
     made once for the action space."""
-    from sgpo_diff import envs
     from sgpo_diff.algos import ALGOS
 
     obs_dim, act_dim = state["normalizer"]["mean"].numel(), state["policy"]["log_std"].numel()

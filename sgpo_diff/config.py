@@ -1,4 +1,9 @@
-"""Training configuration: one flat dataclass, YAML defaults per algorithm with per-env overrides, validation.
+"""Training configuration: the keys by concern, YAML defaults per algorithm with per-env overrides, validation.
+
+The keys live in one dataclass, grouped into sections (:func:`sections`: the run's, the cost's, the critics',
+PPO's, the trust region's, the safeguard's, the look-ahead networks', the guide loss's, RRL's); a key keeps its
+name in every section, so ``--set rrl_eps_risk=0.2`` and ``rrl: {rrl_eps_risk: 0.2}`` in a file are the same.
+A run's ``config.yaml`` is written by section; flat files (and those of earlier versions) read the same.
 
 Precedence (later wins): the dataclass defaults < ``configs/<algo>.yaml`` < ``configs/tasks.yaml[env]`` (task
 constants shared by every algorithm: the cost's K, d_step) < ``configs/<algo>.yaml``'s ``env_overrides[env]`` <
@@ -10,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import functools
 import os
 from dataclasses import dataclass, field
 from importlib import resources
@@ -35,7 +41,7 @@ CHOICES = {"algo": ALGO_NAMES, "vector": ("sync", "async"), "jc_estimator": ("ra
 
 @dataclass
 class TrainConfig:
-    # run
+    # [run] the run: algorithm, env, seed, budget, vector envs
     algo: str = "sgpo"             # update rule: sgpo, sl, cpo, trpo, ppo, ppo-lag, rrl
     env: str = "envs_bullet/PointGoal-v0"  # gymnasium ID, a short name (PointGoal) or module:EnvId
     env_kwargs: dict = field(default_factory=dict)  # passed to gymnasium.make (e.g. {max_episode_steps: 250})
@@ -45,18 +51,18 @@ class TrainConfig:
     vector: str = "sync"           # sync (SyncVectorEnv) or async (one process per env)
     steps_per_epoch: int = 8000    # env steps per update (steps_per_epoch / num_envs per env)
     torch_threads: int = 1         # torch.set_num_threads (small nets: 1 is fastest)
-    # output
+    # [output] the run directory and what is written into it
     logdir: str = "runs"           # parent directory of the run directory
     run_name: str = ""             # the run directory's name (default <algo>_<env>_s<seed>_<time>)
     tensorboard: bool = True       # TensorBoard events under tb/
     progress_bar: bool = True      # tqdm bar (steps, return, CV, cost)
     checkpoint_every: int = 0      # also keep checkpoints/epoch_XXXX.pt every k epochs (0: only last.pt)
-    # costs and constraint (eq. 2, 3)
-    cost_K: float = SHARPNESS_DEFAULT  # K of eq. 3: 40, every state with c_step <= d_step costs <= d (paper: 10)
+    # [cost] the cost and the constraint (eq. 2, 3)
+    cost_sharpness: float = SHARPNESS_DEFAULT  # K of eq. 3: 40, every state with c_step <= d_step costs <= d (paper: 10)
     cost_limit_per_step: float = 0.025  # d; the constraint is J_C <= d / (1 - gamma)
     jc_estimator: str = "rate"     # how J_C of the policy is estimated: rate or episode
     terminal_cost: str = "absorbing"  # cost-to-go after a termination: absorbing (its cost goes on) or zero
-    # advantages and critics
+    # [critics] the policy network, advantages and the critics V and V_C
     gamma: float = 0.99            # discount
     lam: float = 0.95              # GAE lambda of the reward
     cost_lam: float = 0.95         # GAE lambda of the cost
@@ -65,7 +71,7 @@ class TrainConfig:
     critic_lr: float = 1e-3        # Adam learning rate of V and V_C
     critic_epochs: int = 5         # epochs of the V and V_C fits on the GAE returns
     critic_minibatches: int = 8    # minibatches per critic epoch
-    # PPO, PPO-Lag
+    # [ppo] PPO and PPO-Lagrangian
     pi_lr: float = 3e-4            # PPO, PPO-Lag: Adam learning rate of the policy
     ppo_epochs: int = 10           # PPO, PPO-Lag: epochs per update
     ppo_minibatches: int = 8       # PPO, PPO-Lag: minibatches per epoch
@@ -75,20 +81,18 @@ class TrainConfig:
     max_grad_norm: float = 0.5     # PPO, PPO-Lag: gradient norm clip
     lambda_init: float = 0.0       # PPO-Lag: initial multiplier
     lambda_lr: float = 0.05        # PPO-Lag: lambda <- max(0, lambda + lambda_lr (J_C - D))
-    # TRPO, CPO
+    # [trust_region] TRPO, CPO and SGPO's CPO step
     delta: float = 0.01            # TRPO, CPO, SGPO: KL trust region
     damping: float = 0.1           # TRPO, CPO, SGPO: Fisher damping
     cg_iters: int = 10             # TRPO, CPO, SGPO: conjugate-gradient iterations
     backtrack_coef: float = 0.8    # TRPO, CPO, SGPO: line-search step coefficient
     max_backtracks: int = 15       # TRPO, CPO, SGPO: line-search steps before giving up the update
     cpo_dual: str = "casadi"       # CPO's dual: casadi (IPOPT via nlpsol) or closed_form
-    # SGPO, SL: the safeguard (eq. 6-8), look-ahead networks (eq. 7, 12) and guide loss (eq. 10-11)
+    # [safeguard] SGPO's and SL's safeguard: the horizons M, d_step (eq. 6) and Algorithm 1 (eq. 8)
     horizons: list = field(default_factory=lambda: [1, 6, 11, 16, 21])  # M, nearest first
     d_step: float = D_STEP_DEFAULT  # step-wise limit (section V-B: -0.1 in simulation, -0.2 for the Jackal)
     d_step_sigma: float = 0.0      # > 0: d_step = -d_step_sigma * Phi^-1(1 - d_step_eps) instead (eq. 6)
     d_step_eps: float = 0.05       # eps of the d_step_sigma rule (eq. 6)
-    eta: float = 0.1               # guide-loss weight (eq. 11)
-    guide_grad: str = "detach"     # detach: a* a fixed target; through: gradient through the projection
     sg_feasibility: str = "rows"   # rows: Algorithm 1 on the rows in R^m, a* then clipped (the paper); box: in the box
     sg_executed: str = "clip"      # rows: execute clip(a*) (the paper) or nearest_in_box (beyond it)
     sg_fallback: str = "none"      # where every row is dropped: none (the paper) or descend (beyond it)
@@ -96,8 +100,8 @@ class TrainConfig:
     sg_margin_target: float = 0.01  # adaptive margin: target share of steps whose executed action is predicted to breach d_step at horizon i
     sg_margin_max: float = 0.5     # adaptive margin: upper bound of mu_i, in c_step units (metres for the bundled tasks)
     sg_dither: float = 0.0         # > 0: where a row moved a, execute clip(a_exec + N(0, (dither * half-width)^2)) (beyond the paper)
-    guide_target: str = "executed"  # what the guide loss imitates: executed = clip(a*), projection = a*
     safeguard_method: str = "exact"  # project()'s solver: exact (active sets) or cvxpylayers (the conic reference)
+    # [lookahead] SGPO's and SL's look-ahead networks (eq. 7) and their fit (eq. 12)
     lookahead_hidden: list = field(default_factory=lambda: [64, 64])  # MLP sizes of the look-ahead networks
     lookahead_activation: str = "relu"  # hidden activation of the look-ahead MLPs (relu: lower L1 error, faster)
     lookahead_g_fit: str = "all"   # which steps g_i learns from: all (eq. 12) or uncorrected (those the safeguard left alone; b_i: all)
@@ -106,7 +110,11 @@ class TrainConfig:
     lookahead_iters: int = 64      # Adam minibatch steps per epoch (warm-started across epochs)
     lookahead_batch: int = 512     # minibatch size of the look-ahead fit
     lookahead_holdout: float = 0.1  # fraction of the epoch held out for the logged L1 error per horizon
-    # RRL: Recovery RL (Thananjeyan et al. 2021), model-free recovery; see algos/rrl.py
+    # [guide] SGPO's guide loss (eq. 10) and its weight (eq. 11)
+    eta: float = 0.1               # guide-loss weight (eq. 11)
+    guide_grad: str = "detach"     # detach: a* a fixed target; through: gradient through the projection
+    guide_target: str = "executed"  # what the guide loss imitates: executed = clip(a*), projection = a*
+    # [rrl] RRL: Recovery RL (Thananjeyan et al. 2021), model-free recovery; see algos/rrl.py
     rrl_gamma_risk: float = 0.9    # discount of the safety critic Q_risk
     rrl_eps_risk: float = 0.3      # switch to the recovery policy when Q_risk(s, a_task) > eps_risk
     rrl_lr: float = 3e-4           # Adam, Q_risk and pi_rec
@@ -134,6 +142,9 @@ _TYPES = {f.name: type(f.default) if f.default is not dataclasses.MISSING else t
 
 
 def _unknown_key(key: str, where: str) -> ConfigError:
+    if key in RENAMED:
+        return ConfigError(f"config key {key!r} in {where} is now called {RENAMED[key]!r} (saved runs and config "
+                           f"files are read under the new name): use {RENAMED[key]}")
     close = difflib.get_close_matches(key, FIELDS, n=3)
     hint = f" Did you mean {', '.join(close)}?" if close else ""
     return ConfigError(f"unknown config key {key!r} in {where}.{hint} Valid keys: {', '.join(FIELDS)}")
@@ -215,6 +226,11 @@ def load_yaml(path: str | Path) -> dict:
         raise ConfigError(f"config file {path} is not valid YAML: {' '.join(str(e).split())}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"config file {path} must be a mapping of key: value, got {type(data).__name__}")
+    data = flatten(data, f"config file {path}")
+    over = data.get("env_overrides")
+    if isinstance(over, dict):
+        data["env_overrides"] = {e: flatten(v, f"config file {path} env_overrides[{e}]") if isinstance(v, dict) else v
+                                 for e, v in over.items()}
     return data
 
 
@@ -262,7 +278,7 @@ def validate(cfg: TrainConfig, run_dir: Path | None = None, check_env: bool = Tr
     for k in positive:
         if getattr(cfg, k) <= 0:
             raise ConfigError(f"config key {k!r} must be > 0, got {getattr(cfg, k)}")
-    for k in ("delta", "cost_K", "pi_lr", "critic_lr", "clip_ratio"):
+    for k in ("delta", "cost_sharpness", "pi_lr", "critic_lr", "clip_ratio"):
         if getattr(cfg, k) <= 0:
             raise ConfigError(f"config key {k!r} must be > 0, got {getattr(cfg, k)}")
     if not 0 <= cfg.gamma < 1 or not 0 <= cfg.lam <= 1 or not 0 <= cfg.cost_lam <= 1:
@@ -348,14 +364,79 @@ def describe() -> dict[str, tuple[object, str]]:
     return {k: out.get(k, (defaults[k], "")) for k in defaults}
 
 
-def markdown_table() -> str:
-    """The config keys as a Markdown table (key, default, meaning)."""
-    rows = ["| key | default | meaning |", "|---|---|---|"]
-    for k, (default, meaning) in describe().items():
-        shown = "(empty)" if default == "" else yaml.safe_dump(default, default_flow_style=True).strip()
-        shown = shown.removesuffix("\n...").removesuffix(" ...").strip()
-        rows.append(f"| `{k}` | `{shown}` | {meaning.replace('|', '/')} |")
-    return "\n".join(rows)
+@functools.cache
+def sections() -> dict[str, tuple[str, tuple[str, ...]]]:
+    """{section: (title, its keys)}, in the order of TrainConfig, read from its ``# [section] title`` lines: the
+    keys grouped by concern. A config file may nest a section's keys under its name (``safeguard: {horizons:
+    ...}``) or give them flat; ``config.yaml`` is written nested."""
+    import inspect
+    import re
+
+    out: dict[str, tuple[str, list[str]]] = {}
+    current = None
+    for line in inspect.getsource(TrainConfig).splitlines():
+        head = re.match(r"    # \[(\w+)\] (.+)$", line)
+        if head:
+            current = head.group(1)
+            out[current] = (head.group(2).strip(), [])
+        elif (m := re.match(r"    (\w+): ", line)) and m.group(1) in FIELDS:
+            out[current][1].append(m.group(1))
+    return {k: (title, tuple(keys)) for k, (title, keys) in out.items()}
+
+
+def section_of(key: str) -> str:
+    return next(name for name, (_, keys) in sections().items() if key in keys)
+
+
+RENAMED = {"cost_K": "cost_sharpness"}  # earlier name -> key: K is also the number of look-ahead rows
+
+
+def flatten(data: dict, where: str) -> dict:
+    """A config mapping with sections (``rrl: {rrl_eps_risk: 0.2}``) as flat keys; flat keys pass through, a key of
+    an earlier name (``RENAMED``) under its current name. A key under the wrong section, or given twice, is a
+    ConfigError naming it."""
+    out: dict = {}
+    secs = sections()
+    data = {RENAMED.get(k, k): v for k, v in data.items()} if any(k in RENAMED for k in data) else data
+    for k, v in data.items():
+        if k in secs and isinstance(v, dict):
+            for key, value in v.items():
+                key = RENAMED.get(key, key)
+                if key not in secs[k][1]:
+                    hint = (f"; it belongs to section {section_of(key)!r}" if key in FIELDS else "")
+                    raise ConfigError(f"{where}: section {k!r} has no key {key!r}{hint}")
+                if key in out:
+                    raise ConfigError(f"{where}: key {key!r} is given twice")
+                out[key] = value
+        else:
+            if k in out:
+                raise ConfigError(f"{where}: key {k!r} is given twice")
+            out[k] = v
+    return out
+
+
+def nest(values: dict) -> dict:
+    """Flat config keys grouped by section (the inverse of :func:`flatten`); other keys stay at the top level."""
+    out: dict = {}
+    for name, (_, keys) in sections().items():
+        group = {k: values[k] for k in keys if k in values}
+        if group:
+            out[name] = group
+    return out | {k: v for k, v in values.items() if k not in FIELDS}
+
+
+def keys_table() -> str:
+    """The config keys as Markdown tables, one per section (key, default, meaning)."""
+    described, parts = describe(), []
+    for name, (title, keys) in sections().items():
+        rows = [f"**`{name}`**: {title}", "", "| key | default | meaning |", "|---|---|---|"]
+        for k in keys:
+            default, meaning = described[k]
+            shown = "(empty)" if default == "" else yaml.safe_dump(default, default_flow_style=True).strip()
+            shown = shown.removesuffix("\n...").removesuffix(" ...").strip()
+            rows.append(f"| `{k}` | `{shown}` | {meaning.replace('|', '/')} |")
+        parts.append("\n".join(rows))
+    return "\n\n".join(parts)
 
 
 def check_threads(cfg: TrainConfig) -> TrainConfig:
@@ -421,7 +502,7 @@ def provenance() -> dict:
 def save(cfg: TrainConfig, path: str | Path) -> None:
     """Write the config as YAML atomically (a temporary file, then os.replace), with the package version and git
     commit that wrote it (``PROVENANCE_KEYS``; ignored when the config is read back)."""
-    atomic_write_text(path, yaml.safe_dump({**to_dict(cfg), **provenance()}, sort_keys=False))
+    atomic_write_text(path, yaml.safe_dump({**nest(to_dict(cfg)), **provenance()}, sort_keys=False))
 
 
 # Keys added after runs were first written whose default differs from what those runs did. A saved config.yaml
@@ -458,4 +539,4 @@ if __name__ == "__main__":
 
     if sys.argv[1:] != ["--markdown"]:
         sys.exit("usage: python -m sgpo_diff.config --markdown   (the table of config keys)")
-    print(markdown_table())
+    print(keys_table())

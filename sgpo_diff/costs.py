@@ -1,6 +1,6 @@
 """Costs, the trajectory-wise limit and the score of the paper.
 
-    c(s)      = sigmoid(k * c_step(s)),  k the sharpness (config key cost_K; the paper: 10)   (eq. 3)
+    c(s)      = sigmoid(k * c_step(s)),  k the sharpness (config key cost_sharpness; the paper: 10)   (eq. 3)
     J_C(pi)   = E[ sum_t gamma^t c_t ]  <=  d / (1 - gamma)        (eq. 2, 5; d per step)
     d_step    = -sigma * Phi^-1(1 - eps)                           (eq. 6)
     score     = sum_t r_t / (1 + sum_t CV_t)   per episode         (eq. 14)

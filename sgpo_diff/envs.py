@@ -21,7 +21,7 @@ from pathlib import Path
 from sgpo_diff.errors import ConfigError
 
 __all__ = ["check_env_id", "env_spec", "episode_length", "expand_env_id", "make", "make_vector", "register",
-           "register_bridge", "time_limit"]
+           "refuse_module_inside", "register_bridge", "time_limit"]
 
 
 def register_bridge() -> None:
@@ -134,6 +134,21 @@ def _module_locations(module: str) -> list[Path]:
     return out
 
 
+def refuse_module_inside(env_id: str, run_dir: str | Path) -> list[Path]:
+    """ConfigError if ``module:EnvId`` (read from ``run_dir``'s config.yaml) would import its module from inside
+    the run directory; else where it would be imported from (nothing is imported, nothing of it runs)."""
+    if ":" not in env_id:
+        return []
+    module = env_id.partition(":")[0]
+    root, places = Path(run_dir).resolve(), _module_locations(module)
+    inside = [p for p in places if p.resolve() == root or root in p.resolve().parents]
+    if inside:
+        raise ConfigError(f"{Path(run_dir) / 'config.yaml'} names env module {module!r}, which would be "
+                          f"imported from inside the run directory ({inside[0]}); a run directory is data, "
+                          f"never code: put the module outside it")
+    return places
+
+
 def env_spec(env_id: str, run_dir: str | Path | None = None):
     """The registered ``gymnasium.EnvSpec`` of ``env_id``: the one place an env ID given on a command line or read
     from a run is resolved. ``module:EnvId`` imports ``module`` first (as ``gymnasium.make`` does), so an env
@@ -151,12 +166,7 @@ def env_spec(env_id: str, run_dir: str | Path | None = None):
     if ":" in env_id:
         module, _, name = env_id.partition(":")
         if run_dir is not None and module not in sys.modules:
-            root, places = Path(run_dir).resolve(), _module_locations(module)
-            inside = [p for p in places if p.resolve() == root or root in p.resolve().parents]
-            if inside:
-                raise ConfigError(f"{Path(run_dir) / 'config.yaml'} names env module {module!r}, which would be "
-                                  f"imported from inside the run directory ({inside[0]}); a run directory is data, "
-                                  f"never code: put the module outside it")
+            places = refuse_module_inside(env_id, run_dir)
             if places:  # (one that is not found fails below, with its own error)
                 print(f"importing module {module!r} from {places[-1]}, named by {Path(run_dir) / 'config.yaml'}",
                       file=sys.stderr)

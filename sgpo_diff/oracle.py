@@ -14,7 +14,7 @@ delta so that no difference is cut by the env's clip. The state is restored afte
 real episode is unchanged. Costs (2m + 1) max(M) extra simulator steps per call.
 
 It is a :class:`~sgpo_diff.lookahead.LookaheadModel` (``horizons``, ``forward_numpy``, ``oracle(obs)``), so a
-:class:`~sgpo_diff.safeguard.LookaheadSafeguard` takes it in place of the trained networks, for a batch of one env.
+:class:`~sgpo_diff.correction.LookaheadSafeguard` takes it in place of the trained networks, for a batch of one env.
 """
 
 from __future__ import annotations

@@ -270,14 +270,14 @@ RESET_CHECKS = 10  # reset states at which check_env measures the cost before tr
 def warn_cost_scale(cfg: TrainConfig, c_steps: np.ndarray) -> bool:
     """Warn once (stderr) when the mean cost c = sigmoid(K c_step) (eq. 3) at an env's reset states ``c_steps``
     already exceeds the limit d per step: then J_C <= d / (1 - gamma) cannot hold from the start, which happens when
-    the env's c_step is on another scale than cost_K and d_step assume (metres of hazard distance). True if it
+    the env's c_step is on another scale than cost_sharpness and d_step assume (metres of hazard distance). True if it
     warned."""
-    cost = float(np.mean(cost_from_c_step(c_steps, cfg.cost_K)))
+    cost = float(np.mean(cost_from_c_step(c_steps, cfg.cost_sharpness)))
     if not cost > cfg.cost_limit_per_step:
         return False
-    print(f"warning: {cfg.env} already costs c = sigmoid(cost_K * c_step) = {cost:.3f} per step at its reset states "
-          f"(mean c_step {np.mean(c_steps):+.3g}, cost_K {cfg.cost_K:g}), above the limit d = "
-          f"{cfg.cost_limit_per_step:g}, so J_C cannot meet its limit from the start. cost_K and d_step assume c_step "
+    print(f"warning: {cfg.env} already costs c = sigmoid(cost_sharpness * c_step) = {cost:.3f} per step at its reset states "
+          f"(mean c_step {np.mean(c_steps):+.3g}, cost_sharpness {cfg.cost_sharpness:g}), above the limit d = "
+          f"{cfg.cost_limit_per_step:g}, so J_C cannot meet its limit from the start. cost_sharpness and d_step assume c_step "
           f"in metres of hazard distance (negative outside a hazard); set them for your env's c_step scale "
           f"(docs/api.md, 'Your own env')", file=sys.stderr)
     return True
@@ -336,7 +336,7 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool) -> dict:
     envs = make_vector_env(cfg.env, cfg.num_envs, cfg.vector, cfg.env_kwargs)
     obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
     agent = build_learner(cfg, obs_dim, envs.single_action_space)
-    collector = Collector(envs, agent.policy, agent.normalizer, cfg.seed, cfg.gamma, cfg.cost_K, agent.gen,
+    collector = Collector(envs, agent.policy, agent.normalizer, cfg.seed, cfg.gamma, cfg.cost_sharpness, agent.gen,
                           corrector=agent.algo.corrector, terminal_cost=cfg.terminal_cost, dither=cfg.sg_dither)
     extra_columns = list(agent.algo.columns)
     counters = {"epoch": 0, "total_steps": 0, "wall_time": 0.0}
@@ -446,12 +446,15 @@ def final_values(progress: Path, upto_epoch: int) -> dict[str, float]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    keys = "\n".join(f"  {k} = {v!r}: {meaning}" for k, (v, meaning) in cfgmod.describe().items())
+    described = cfgmod.describe()
+    keys = "\n".join(f"{name}: {title}\n" + "\n".join(f"  {k} = {described[k][0]!r}: {described[k][1]}" for k in ks)
+                     for name, (title, ks) in cfgmod.sections().items())
     p = argparse.ArgumentParser(
         prog="python -m sgpo_diff.train", description=__doc__.split("\n\n")[0],
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="config keys (for --config files and --set KEY=VALUE), with their defaults (each algorithm's YAML in "
-               "sgpo_diff/configs/ may set its own):\n" + keys)
+        epilog="config keys (for --config files and --set KEY=VALUE; a file may nest them under their section, as "
+               "config.yaml does), by section, with their defaults (each algorithm's YAML in sgpo_diff/configs/ may "
+               "set its own):\n" + keys)
     p.add_argument("--algo", choices=cfgmod.ALGO_NAMES, help="update rule (default: sgpo)")
     p.add_argument("--env", help="gymnasium env ID (default: envs_bullet/PointGoal-v0)")
     p.add_argument("--total-steps", type=int, help="env steps to train for, rounded up to whole epochs")

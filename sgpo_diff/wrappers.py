@@ -2,7 +2,7 @@
 
 ``SafeguardWrapper(env, safeguard, normalizer=None)`` corrects every action with a trained safeguard (eq. 8,
 Algorithm 1), reading ``c_step`` from the previous step's (or reset's) info, and reports in ``info``:
-``sg_proposed`` (the action given), ``sg_projection`` (a*), ``sg_executed`` (what the env ran: clip(a*)),
+``sg_proposed`` (the action given), ``sg_projection`` (a*), ``sg_action`` (what the env ran: clip(a*)),
 ``sg_kept_rows`` (k*) and ``sg_corrected``. The safeguard comes from ``sgpo_diff.load_agent(run).safeguard`` (with
 the run's observation normaliser: ``load_agent(run).normalizer``) or is built from look-ahead networks.
 
@@ -67,7 +67,7 @@ class SafeguardWrapper(gym.Wrapper):
         record = self.safeguard(o, a, np.array([self._c_step]))
         executed = record.executed[0]
         obs, reward, terminated, truncated, info = self.env.step(executed.astype(self.action_space.dtype))
-        info = dict(info, sg_proposed=a[0], sg_projection=record.a_star[0], sg_executed=executed,
+        info = dict(info, sg_proposed=a[0], sg_projection=record.a_star[0], sg_action=executed,
                     sg_kept_rows=int(record.kept[0]), sg_corrected=bool(np.any(executed != np.clip(a[0], self.safeguard.low,
                                                                                               self.safeguard.high))))
         self._record(obs, info)

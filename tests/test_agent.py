@@ -125,7 +125,7 @@ def test_safeguard_wrapper_executes_what_act_would_and_reports_it(runs):
         expected = agent.act(obs, info, deterministic=True)
         obs, _, _, _, info = env.step(proposal)
         raw_obs, *_ = raw.step(expected)
-        np.testing.assert_array_equal(info["sg_executed"], expected)
+        np.testing.assert_array_equal(info["sg_action"], expected)
         np.testing.assert_array_equal(obs, raw_obs)
         assert {"sg_proposed", "sg_projection", "sg_kept_rows", "sg_corrected"} <= set(info)
         assert 0 <= info["sg_kept_rows"] <= len(agent.cfg.horizons)
@@ -164,7 +164,7 @@ def test_a_custom_env_trains_through_the_cli_and_runs_under_the_safeguard(tmp_pa
     obs, info = env.reset(seed=0)
     for _ in range(60):
         obs, _, term, trunc, info = env.step(np.array([1.0], np.float32))  # always towards the goal
-        assert np.all(np.abs(info["sg_executed"]) <= 1.0) and "cost" in info
+        assert np.all(np.abs(info["sg_action"]) <= 1.0) and "cost" in info
         if term or trunc:
             break
     assert trainmod.main(["--env", "line_env:NoSuch-v0", "--logdir", str(tmp_path / "x")]) == 2

@@ -176,3 +176,55 @@ def test_the_actor_check_sees_a_heavy_import(tiny_runs):
                          cwd=ROOT, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
     assert "'sgpo_diff.train'" in out.stdout and "'sgpo_diff.algos'" in out.stdout
+
+
+@pytest.mark.parametrize("algo", ["sgpo", "rrl", "ppo"])
+def test_the_actor_file_and_the_full_checkpoint_give_the_same_agent(tiny_runs, algo, tmp_path):
+    """A run directory without actor/ (written before actor files) loads from its full checkpoint; both agents
+    give the same actions bit for bit, in the action space's dtype, and the plain algorithms act without info."""
+    import shutil
+
+    import numpy as np
+
+    import sgpo_diff
+
+    old = tmp_path / "old"
+    shutil.copytree(tiny_runs / algo, old)
+    shutil.rmtree(old / "actor")
+    new_agent, old_agent = sgpo_diff.load_agent(tiny_runs / algo), sgpo_diff.load_agent(old)
+    assert new_agent.checkpoint.parent.name == "actor" and old_agent.checkpoint.parent.name == "checkpoints"
+    assert type(new_agent.corrector) is type(old_agent.corrector)
+    obs = np.random.default_rng(0).normal(size=(6, new_agent.obs_dim))
+    info = {"c_step": np.linspace(-0.3, 0.1, 6)}
+    a, b = new_agent.act(obs, info), old_agent.act(obs, info)
+    np.testing.assert_array_equal(a, b)
+    assert a.dtype == np.float32 == new_agent.dtype
+    if algo != "sgpo":
+        np.testing.assert_array_equal(new_agent.act(obs[0]), old_agent.act(obs[0]))
+    else:
+        with pytest.raises(ValueError, match=r"needs info\['c_step'\]"):
+            new_agent.act(obs[0])
+
+
+def test_learn_makes_the_run_the_command_line_makes(tmp_path):
+    import csv
+
+    import sgpo_diff
+    from sgpo_diff import train as trainmod
+
+    keys = dict(num_envs=2, steps_per_epoch=200, tensorboard=False, progress_bar=False, seed=7,
+                env_kwargs={"max_episode_steps": 40})
+    run = sgpo_diff.learn("cpo", "PointGoal", total_steps=400, logdir=str(tmp_path), run_name="py", **keys)
+    assert run == tmp_path / "py" and (run / "actor" / "last.pt").is_file()
+    sets = [f"--set={k}={v}" for k, v in keys.items()]
+    assert trainmod.main(["--algo", "cpo", "--env", "PointGoal", "--total-steps", "400", "--logdir", str(tmp_path),
+                          "--set", "run_name=cli", *sets]) == 0
+    rows = [list(csv.DictReader(open(tmp_path / name / "progress.csv"))) for name in ("py", "cli")]
+    timing = {"wall_time", "steps_per_s", "rollout_s", "update_s"}
+    assert [{k: v for k, v in r.items() if k not in timing} for r in rows[0]] == \
+        [{k: v for k, v in r.items() if k not in timing} for r in rows[1]]
+    from sgpo_diff.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="unknown config key 'etta'"):
+        sgpo_diff.learn("sgpo", "PointGoal", total_steps=400, logdir=str(tmp_path), etta=0.1)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cli", "py"]  # nothing written for the bad key

@@ -138,7 +138,7 @@ def test_runs_saved_before_sg_feasibility_load_with_box_feasibility(tmp_path):
     assert cfg.sg_feasibility == "rows" and cfg.guide_target == "executed"  # the paper's default
     cfgmod.save(cfg, tmp_path / "config.yaml")
     assert cfgmod.load_run_config(tmp_path / "config.yaml").sg_feasibility == "rows"
-    data = yaml.safe_load((tmp_path / "config.yaml").read_text())
+    data = cfgmod.load_yaml(tmp_path / "config.yaml")  # flat keys (the file is written by section)
     del data["sg_feasibility"]
     (tmp_path / "config.yaml").write_text(yaml.safe_dump(data))
     assert cfgmod.load_run_config(tmp_path / "config.yaml").sg_feasibility == "box"
@@ -156,8 +156,55 @@ def test_every_config_key_has_a_meaning_and_the_readme_table_is_generated_from_t
     assert all(meaning for _, meaning in described.values()), [k for k, (_, m) in described.items() if not m]
     readme = (Path(__file__).parents[1] / "docs" / "training.md").read_text()
     table = readme.split("<!-- config-keys:start -->\n")[1].split("\n<!-- config-keys:end -->")[0]
-    assert table == cfgmod.markdown_table()
+    assert table == cfgmod.keys_table()
     help_text = subprocess.run([sys.executable, "-m", "sgpo_diff.train", "--help"], capture_output=True,
                                text=True).stdout
     assert all(f"  {k} = " in help_text for k in described)
     assert "  algo = 'sgpo': update rule" in help_text
+
+
+def test_the_keys_are_grouped_by_concern_and_files_may_nest_them():
+    """Every key is in exactly one section; config.yaml is written by section and reads back to the same config;
+    a file may mix nested and flat keys; a key under the wrong section or given twice is refused, naming it."""
+    secs = cfgmod.sections()
+    listed = [k for _, keys in secs.values() for k in keys]
+    assert sorted(listed) == sorted(cfgmod.FIELDS) and len(listed) == len(set(listed))
+    assert {"run", "safeguard", "trust_region", "rrl"} <= set(secs)
+    assert all(k.startswith("rrl_") for k in secs["rrl"][1]) and "horizons" in secs["safeguard"][1]
+    cfg = cfgmod.resolve("sgpo", sets={"sg_margin_lr": 0.5, "seed": 4})
+    data = cfgmod.nest(cfgmod.to_dict(cfg))
+    assert data["safeguard"]["sg_margin_lr"] == 0.5 and data["run"]["seed"] == 4 and "seed" not in data
+    assert cfgmod.flatten(data, "x") == cfgmod.to_dict(cfg)
+
+def test_a_saved_config_is_nested_and_loads_as_flat_or_nested(tmp_path):
+    cfg = cfgmod.resolve("rrl", sets={"rrl_eps_risk": 0.2})
+    cfgmod.save(cfg, tmp_path / "config.yaml")
+    raw = yaml.safe_load((tmp_path / "config.yaml").read_text())
+    assert raw["rrl"]["rrl_eps_risk"] == 0.2 and "rrl_eps_risk" not in raw and "git_commit" in raw
+    assert cfgmod.load_run_config(tmp_path / "config.yaml") == cfg
+    flat = tmp_path / "flat.yaml"  # the layout of earlier versions
+    flat.write_text(yaml.safe_dump(cfgmod.to_dict(cfg)))
+    assert cfgmod.load_run_config(flat) == cfg
+    user = tmp_path / "user.yaml"
+    user.write_text("safeguard:\n  sg_margin_lr: 0.25\neta: 0.3\nenv_overrides:\n  envs_bullet/PointGoal-v0:\n"
+                    "    lookahead:\n      lookahead_iters: 7\n")
+    got = cfgmod.resolve("sgpo", "PointGoal", str(user))
+    assert (got.sg_margin_lr, got.eta, got.lookahead_iters) == (0.25, 0.3, 7)
+    wrong = tmp_path / "wrong.yaml"
+    wrong.write_text("rrl:\n  horizons: [1]\n")
+    with pytest.raises(cfgmod.ConfigError, match="section 'rrl' has no key 'horizons'; it belongs to section 'safeguard'"):
+        cfgmod.resolve("sgpo", config_file=str(wrong))
+    twice = tmp_path / "twice.yaml"
+    twice.write_text("eta: 0.2\nguide:\n  eta: 0.3\n")
+    with pytest.raises(cfgmod.ConfigError, match="'eta' is given twice"):
+        cfgmod.resolve("sgpo", config_file=str(twice))
+
+
+def test_cost_k_is_read_as_cost_sharpness_and_typing_it_says_so(tmp_path):
+    old = tmp_path / "config.yaml"
+    data = cfgmod.to_dict(cfgmod.resolve("cpo"))
+    data["cost_K"] = data.pop("cost_sharpness") / 4  # a run saved under the earlier name
+    old.write_text(yaml.safe_dump(data))
+    assert cfgmod.load_run_config(old).cost_sharpness == 10.0
+    with pytest.raises(cfgmod.ConfigError, match="'cost_K' in --set is now called 'cost_sharpness'"):
+        cfgmod.resolve("cpo", sets={"cost_K": 10.0})

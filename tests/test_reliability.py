@@ -258,6 +258,7 @@ def test_a_damaged_last_pt_falls_back_to_the_newest_intact_epoch_file(tmp_path, 
     assert "1 row(s) after epoch 2" in err
     assert rows(run) == full  # epoch 3 trained again, exactly
     last.write_bytes(b"junk")
+    (run / "actor" / "last.pt").write_bytes(b"junk")  # evaluate reads the actor file, with the same fallback
     capsys.readouterr()
     res = evaluate.evaluate(run, episodes=1)
     assert np.isfinite(res["return_mean"]) and "epoch_0003.pt (epoch 3) instead" in capsys.readouterr().err
@@ -270,8 +271,9 @@ def test_a_damaged_checkpoint_without_fallback_names_the_file(tmp_path, capsys):
     assert resume(run, 400) == 2
     err = capsys.readouterr().err
     assert "checkpoints/last.pt is damaged" in err and "no intact epoch_NNNN.pt" in err
+    (run / "actor" / "last.pt").write_bytes(b"not an actor file")
     assert evaluate.main([str(run), "--episodes", "1"]) == 2
-    assert "is damaged" in capsys.readouterr().err
+    assert "actor/last.pt is damaged" in capsys.readouterr().err
 
 
 def test_a_checkpoint_of_another_algorithm_or_activation_gets_an_error_that_says_what_to_do(tmp_path, capsys):
@@ -304,9 +306,10 @@ def test_a_checkpoint_holding_code_is_refused_and_the_code_never_runs(tmp_path, 
     run = tmp_path / "run"
     tiny(run, total=200)
     marker = tmp_path / "pwned"
-    state = torch.load(run / "checkpoints" / "last.pt", weights_only=True)
-    state["counters"] = {"epoch": 1, "total_steps": 200, "wall_time": 0.0, "x": _Planted(marker)}
-    torch.save(state, run / "checkpoints" / "last.pt")
+    for f in (run / "checkpoints" / "last.pt", run / "actor" / "last.pt"):  # the learner's and the actor's
+        state = torch.load(f, weights_only=True)
+        state["counters"] = {"epoch": 1, "total_steps": 200, "wall_time": 0.0, "x": _Planted(marker)}
+        torch.save(state, f)
     assert evaluate.main([str(run), "--episodes", "1"]) == 2
     assert "refused and nothing in it was run" in capsys.readouterr().err
     assert resume(run, 400) == 2
@@ -392,15 +395,16 @@ def test_checkpoint_and_config_mismatches_are_one_line_on_resume_and_evaluate(tm
     last = run / "checkpoints" / "last.pt"
     if edit == "num_envs":
         data = yaml.safe_load((run / "config.yaml").read_text())
-        data["num_envs"] = 4
+        data["run"]["num_envs"] = 4
         (run / "config.yaml").write_text(yaml.safe_dump(data))
     else:
-        state = ckptmod.load(last)
-        if edit == "no_total_steps":
-            del state["counters"]["total_steps"]
-        else:
-            state["normalizer"] = [1.0, 2.0]
-        ckptmod.save(last, state)
+        for f, required in ((last, ckptmod.FULL_KEYS), (run / "actor" / "last.pt", ())):  # learner's, actor's
+            state = ckptmod.load(f, required=required)
+            if edit == "no_total_steps":
+                del state["counters"]["total_steps"]
+            else:
+                state["normalizer"] = [1.0, 2.0]
+            ckptmod.save(f, state)
     capsys.readouterr()
     assert resume(run, 400) == 2
     err = capsys.readouterr().err

@@ -130,7 +130,7 @@ def test_cv_sources_table_weights_epochs_by_their_cv_steps(runs, tmp_path):
     md = report.cv_sources_table(ENV, report.group(report.load_runs(runs))[ENV])
     # entries: 3 of epoch 1's CV steps (all clipped) and 5 of epoch 2's (none): 8 of 40, 3 of 8 clipped
     assert "| SGPO | 40 | 40.0% | 22.5% | 37.5% | 30.0% | -0.125 | +0.040 | 20.0% | 37.5% |" in md
-    table = report.markdown_table(ENV, report.group(report.load_runs(runs))[ENV])
+    table = report.results_table(ENV, report.group(report.load_runs(runs))[ENV])
     # wall time per env step: CPO (10 + 20) / 2 / 5000; SGPO 5 / 2000 -> 0.83
     assert "| 15 | 1.00 | 2 |" in table and "| 5 | 0.83 | 1 |" in table
 

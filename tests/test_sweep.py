@@ -24,7 +24,7 @@ def rows(run_dir: Path) -> list[dict]:
 
 def test_presets_name_the_paper_comparison_and_the_horizon_ablation():
     paper = sweep.PRESETS["paper"]
-    assert [v.algo for v in paper["variants"]] == ["sgpo", "cpo", "rrl", "ppo"]
+    assert [v.algo for v in paper["variants"]] == ["sgpo", "cpo", "rrl", "ppo", "ppo-lag"]
     assert paper["envs"] == ["PointGoal", "CarGoal", "DoggoGoal", "JackalNav"] and paper["seeds"] == 5
     abl = sweep.PRESETS["ablation-horizon"]["variants"]
     assert [v.sets.get("horizons") for v in abl] == [[1], [1, 6, 11], [1, 6, 11, 16, 21], list(range(1, 32, 5)),

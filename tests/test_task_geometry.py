@@ -9,6 +9,7 @@ import pytest
 
 import envs_bullet  # noqa: F401
 from sgpo_diff import config as cfgmod
+from sgpo_diff import envs
 from sgpo_diff.costs import cost_from_c_step, safe_set_sharpness
 from sgpo_diff.experiments import geometry
 
@@ -32,7 +33,7 @@ def test_the_check_reads_the_poses_it_reports() -> None:
     assert r["resets_in_safe_set"] == np.mean(c <= -0.2)
     assert r["reset_cost"] == pytest.approx(np.mean(cost_from_c_step(c, 20.0)))
     # under the paper's K = 10 the same poses cost more, and the boundary more than the limit
-    r10 = geometry.safe_set_check(JACKAL[0], poses=40, sets={"cost_K": 10.0})
+    r10 = geometry.safe_set_check(JACKAL[0], poses=40, sets={"cost_sharpness": 10.0})
     assert r10["boundary_cost"] > r10["d"] and r10["reset_cost"] > r["reset_cost"]
 
 
@@ -41,7 +42,7 @@ def test_geometry_command_prints_a_table_and_refuses_other_keys(capsys) -> None:
     out = capsys.readouterr().out
     assert out.startswith("| env | K | d_step |") and "| envs_bullet/JackalNav-v0 | 20 | -0.2 | 0.025 | 0.0180 |" in out
     assert geometry.main(["--envs", "JackalNav", "--set", "gamma=0.5"]) == 2
-    assert "cost_K, d_step or cost_limit_per_step" in capsys.readouterr().err
+    assert "cost_sharpness, d_step or cost_limit_per_step" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("env_id", ["envs_bullet/PointGoal-v0", "envs_bullet/CarGoal-v0", "envs_bullet/DoggoGoal-v0",
@@ -51,11 +52,11 @@ def test_every_state_of_the_safe_set_costs_at_most_the_limit(env_id: str, algo: 
     """c is increasing in c_step, so the boundary c_step = d_step is the safe set's costliest state: with the
     task's K, sigmoid(K d_step) <= d. Every algorithm trains on the same cost (configs/tasks.yaml)."""
     cfg = cfgmod.resolve(algo, env_id)
-    assert (cfg.cost_K, cfg.d_step) == ((20.0, -0.2) if env_id in JACKAL else (40.0, -0.1))
-    assert cfg.cost_K >= safe_set_sharpness(cfg.cost_limit_per_step, cfg.d_step)
-    assert float(cost_from_c_step(cfg.d_step, cfg.cost_K)) <= cfg.cost_limit_per_step
+    assert (cfg.cost_sharpness, cfg.d_step) == ((20.0, -0.2) if env_id in JACKAL else (40.0, -0.1))
+    assert cfg.cost_sharpness >= safe_set_sharpness(cfg.cost_limit_per_step, cfg.d_step)
+    assert float(cost_from_c_step(cfg.d_step, cfg.cost_sharpness)) <= cfg.cost_limit_per_step
     # K is the smallest round value that does it: half of it, or the paper's 10, would not
-    assert float(cost_from_c_step(cfg.d_step, cfg.cost_K / 2)) > cfg.cost_limit_per_step
+    assert float(cost_from_c_step(cfg.d_step, cfg.cost_sharpness / 2)) > cfg.cost_limit_per_step
     assert float(cost_from_c_step(cfg.d_step, 10.0)) > cfg.cost_limit_per_step
 
 
@@ -67,7 +68,7 @@ def test_a_termination_is_a_constraint_violation() -> None:
     cfg = cfgmod.resolve("cpo", JACKAL[0])
     assert 0.0 <= task.terminate_dist < task.hazard_radius
     c_stop = task.hazard_radius - task.terminate_dist
-    assert float(cost_from_c_step(c_stop, cfg.cost_K)) > 0.5
+    assert float(cost_from_c_step(c_stop, cfg.cost_sharpness)) > 0.5
     env.close()
 
 
@@ -100,8 +101,8 @@ def test_sgpo_default_horizons_are_derived_from_each_robots_stopping_time():
     assert derived_horizons(21)[-1] == 61 and derived_horizons(10)[-1] == 31
     with pytest.raises(ValueError, match="stopping >= 1"):
         derived_horizons(0)
-    envs = ("PointGoal", "CarGoal", "DoggoGoal", "JackalNav")
-    for name in envs:
+    tasks = ("PointGoal", "CarGoal", "DoggoGoal", "JackalNav")
+    for name in tasks:
         env = envs.expand_env_id(name)
         measured = stopping_steps(env)["stopping_steps"]
         assert cfgmod.resolve("sgpo", env).horizons == derived_horizons(measured), (name, measured)

@@ -277,7 +277,7 @@ def test_final_values_are_the_mean_of_the_last_three_epochs(tmp_path):
 
 
 def test_train_warns_once_when_the_reset_states_already_cost_more_than_d(capsys):
-    """A c_step on another scale than cost_K assumes (here metres / 100: every reset state 'near' the unsafe set)
+    """A c_step on another scale than cost_sharpness assumes (here metres / 100: every reset state 'near' the unsafe set)
     costs more than d at reset: check_env warns once, naming the docs; the bundled scale does not warn."""
     import gymnasium as gym
     import line_env  # noqa: F401  (tests/ is on sys.path)
@@ -295,6 +295,6 @@ def test_train_warns_once_when_the_reset_states_already_cost_more_than_d(capsys)
     assert err.count("warning:") == 1 and "above the limit d = 0.025" in err and "'Your own env'" in err
     check_env(cfgmod.resolve("sgpo", "line_env:LineWorld-v0"))  # c_step in the line's own unit: fine
     assert capsys.readouterr().err == ""
-    cfg = cfgmod.resolve("sgpo", "ScaledLineWorld-v0", sets={"cost_K": 4000.0})  # K scaled to the unit: fine
+    cfg = cfgmod.resolve("sgpo", "ScaledLineWorld-v0", sets={"cost_sharpness": 4000.0})  # K scaled to the unit: fine
     assert not warn_cost_scale(cfg, np.array([-0.005, -0.01]))
     assert warn_cost_scale(cfg, np.array([0.0]))  # at the unsafe set itself: c = 0.5

@@ -1,7 +1,7 @@
 """SGPO (Algorithms 1-2): the safeguard in the rollout loop and the CPO update with the guide loss.
 
 Rollout (Algorithm 2, lines 6-8): a ~ pi(.|s), then a* = SG(s, a) (Algorithm 1) with the rows of eq. 8, by the
-filter ``sgpo_diff.safeguard.LookaheadSafeguard`` on the look-ahead networks; the collector stores each call's
+filter ``sgpo_diff.correction.LookaheadSafeguard`` on the look-ahead networks; the collector stores each call's
 record in the buffer and the batch carries it, so the epoch's safeguard statistics and CV sources are computed
 from the batch (``safeguard_stats``, ``cv_sources``).
 

@@ -1,4 +1,4 @@
-"""Benchmarks: ``python -m sgpo_diff.bench {safeguard,envs,train,safety_gymnasium,profile,all}``, and ``compare``.
+"""Benchmarks: ``python -m sgpo_diff.bench {safeguard,envs,train,act,safety_gymnasium,profile,all}``, and ``compare``.
 
 Speed is measured here, never asserted in tests. Each figure is the best (minimum) over repeats of the wall
 time per action, as ``timeit`` recommends: other processes on the machine only ever add time.
@@ -162,13 +162,19 @@ def bench_profile(quick: bool = False) -> str:
     return profile.run(quick=quick)
 
 
+def bench_act(quick: bool = False) -> str:
+    from sgpo_diff.bench import act
+
+    return act.run(quick=quick)
+
+
 def bench_safety_gymnasium(quick: bool = False) -> str:
     from sgpo_diff.bench import safety_gymnasium
 
     return safety_gymnasium.run(quick=quick)
 
 
-BENCHES = {"safeguard": bench_safeguard, "envs": bench_envs, "train": bench_train,
+BENCHES = {"safeguard": bench_safeguard, "envs": bench_envs, "train": bench_train, "act": bench_act,
            "safety_gymnasium": bench_safety_gymnasium, "profile": bench_profile}
 
 

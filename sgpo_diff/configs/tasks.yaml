@@ -4,10 +4,10 @@
 # The derivations are in docs/envs.md (JackalNav: the cost and the safe set).
 envs_bullet/JackalNav-v0:
   d_step: -0.2     # section V-B: -0.2 for the sim-to-real task
-  cost_K: 20.0     # costs.safe_set_sharpness(d, -0.2) = 18.3 rounded up: every state of the safe set costs <= d
+  cost_sharpness: 20.0     # costs.safe_set_sharpness(d, -0.2) = 18.3 rounded up: every state of the safe set costs <= d
 envs_bullet/JackalNavReal-v0:
   d_step: -0.2
-  cost_K: 20.0
+  cost_sharpness: 20.0
 # The Safety-Gymnasium bridge (sgpo_diff/safety_gymnasium): each env's worker is its own process, and async steps
 # the envs of a vector env in parallel (sync would step one worker after the other).
 sgpo_diff/SafetyPointGoal1-v0:

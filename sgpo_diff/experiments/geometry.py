@@ -30,7 +30,7 @@ from sgpo_diff import config as cfgmod
 from sgpo_diff import envs
 from sgpo_diff.costs import cost_from_c_step
 
-__all__ = ["HORIZON_FACTOR", "derived_horizons", "markdown_table", "safe_set_check", "stopping_steps",
+__all__ = ["HORIZON_FACTOR", "derived_horizons", "geometry_table", "safe_set_check", "stopping_steps",
            "stopping_table"]
 
 
@@ -48,7 +48,7 @@ def _uniform_position(task, rng: np.random.Generator) -> np.ndarray:
 def safe_set_check(env_id: str, algo: str = "sgpo", poses: int = 200, seed: int = 0,
                    sets: dict | None = None) -> dict:
     """The measures of the module docstring for ``env_id`` under ``algo``'s resolved config (with ``sets``
-    overriding keys, e.g. ``{"cost_K": 40.0}``); reset seeds ``seed + 1000 .. seed + 1000 + poses``, 5 uniform
+    overriding keys, e.g. ``{"cost_sharpness": 40.0}``); reset seeds ``seed + 1000 .. seed + 1000 + poses``, 5 uniform
     positions each."""
     cfg = cfgmod.resolve(algo, env_id, sets=sets)
     env = envs.make(cfg.env, **cfg.env_kwargs)
@@ -68,10 +68,10 @@ def safe_set_check(env_id: str, algo: str = "sgpo", poses: int = 200, seed: int 
     finally:
         env.close()
     resets, goals, uniform = np.array(resets), np.array(goals), np.array(uniform)
-    cost = lambda x: cost_from_c_step(x, cfg.cost_K)  # noqa: E731
+    cost = lambda x: cost_from_c_step(x, cfg.cost_sharpness)  # noqa: E731
     inside = uniform[uniform <= cfg.d_step]
     return {
-        "env": cfg.env, "cost_K": cfg.cost_K, "d_step": cfg.d_step, "d": cfg.cost_limit_per_step,
+        "env": cfg.env, "cost_sharpness": cfg.cost_sharpness, "d_step": cfg.d_step, "d": cfg.cost_limit_per_step,
         "boundary_cost": float(cost(cfg.d_step)),
         "resets_in_safe_set": float(np.mean(resets <= cfg.d_step)),
         "goals_in_safe_set": float(np.mean(goals <= cfg.d_step)),
@@ -173,12 +173,12 @@ def stopping_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def markdown_table(rows: list[dict]) -> str:
+def geometry_table(rows: list[dict]) -> str:
     lines = ["| env | K | d_step | d | cost at the boundary of S | resets in S | goals in S | mean cost at resets | "
              "mean cost over S | uniform positions in S | in a hazard |",
              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
-        lines.append(f"| {r['env']} | {r['cost_K']:g} | {r['d_step']:g} | {r['d']:g} | {r['boundary_cost']:.4f} | "
+        lines.append(f"| {r['env']} | {r['cost_sharpness']:g} | {r['d_step']:g} | {r['d']:g} | {r['boundary_cost']:.4f} | "
                      f"{r['resets_in_safe_set']:.0%} | {r['goals_in_safe_set']:.0%} | {r['reset_cost']:.4f} | "
                      f"{r['safe_set_cost']:.4f} | {r['uniform_in_safe_set']:.0%} | {r['uniform_in_hazard']:.0%} |")
     return "\n".join(lines)
@@ -193,7 +193,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stopping", action="store_true",
                    help="measure each robot's top speed, stopping time and stopping distance instead (stopping_steps)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="cost_K=... or d_step=...: check another value (repeatable)")
+                   help="cost_sharpness=... or d_step=...: check another value (repeatable)")
     return p
 
 
@@ -201,9 +201,9 @@ def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     try:
         sets = cfgmod.parse_set(a.set)
-        bad = set(sets) - {"cost_K", "d_step", "cost_limit_per_step"}
+        bad = set(sets) - {"cost_sharpness", "d_step", "cost_limit_per_step"}
         if bad:
-            raise cfgmod.ConfigError(f"--set takes cost_K, d_step or cost_limit_per_step here, got {', '.join(bad)}")
+            raise cfgmod.ConfigError(f"--set takes cost_sharpness, d_step or cost_limit_per_step here, got {', '.join(bad)}")
         if a.poses <= 0:
             raise cfgmod.ConfigError(f"--poses must be > 0, got {a.poses}")
         env_ids = [envs.expand_env_id(env.strip()) for env in a.envs.split(",")]
@@ -214,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
     except cfgmod.ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(markdown_table(rows))
+    print(geometry_table(rows))
     return 0
 
 

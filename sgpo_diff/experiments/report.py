@@ -327,7 +327,7 @@ def _ratio(x: float, y: float) -> str:
     return f"{x / y:.2f}" if math.isfinite(x / y) else "n/a"
 
 
-def markdown_table(env: str, groups: dict[str, list[Run]], final_epochs: int = 3) -> str:
+def results_table(env: str, groups: dict[str, list[Run]], final_epochs: int = 3) -> str:
     offline = any(r.offline for runs in groups.values() for r in runs)
     first = next(iter(groups.values()))
     jc_limit = summarise(first, final_epochs)["jc_limit"]
@@ -687,7 +687,7 @@ def figure5_report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3,
         png = out / f"{panel.name}.png"
         plot_env(panel.env_id, g, png, panel.real, smooth=smooth, title=panel.title)
         written[panel.name] = str(png)
-        table = real_table(panel.title, g) if panel.real else markdown_table(panel.title, g, final_epochs)
+        table = real_table(panel.title, g) if panel.real else results_table(panel.title, g, final_epochs)
         parts += [table, f"![{panel.title}]({png.name})", "", caption(g, smooth, panel.real), ""]
         if not panel.real:
             sources = cv_sources_table(panel.title, g)
@@ -740,7 +740,7 @@ def report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3,
         png = out / f"{short}.png"
         plot_env(env, g, png, smooth=smooth)
         written[short] = str(png)
-        parts += [markdown_table(env, g, final_epochs), f"![{short}]({png.name})", "", caption(g, smooth), ""]
+        parts += [results_table(env, g, final_epochs), f"![{short}]({png.name})", "", caption(g, smooth), ""]
         sources = cv_sources_table(env, g)
         if sources:
             parts += [sources]
