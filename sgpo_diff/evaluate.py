@@ -138,7 +138,8 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
         while not done:
             if oracle is not None:
                 oracle.observe(obs, info)
-            policy_mean.append(agent.act(obs, deterministic=True, safeguard=False))  # mu(s), clipped to the box
+            # mu(s), clipped to the box (float64, before act's cast to the action space's dtype)
+            policy_mean.append(agent.act_record(obs, deterministic=True, safeguard=False)[1].executed)
             # the run's correction step, as in training (the safeguard as chosen above)
             a, record = agent.act_record(obs[None], info, deterministic, safeguard, gen, corrector=guard)
             act = record.executed[0]

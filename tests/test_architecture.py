@@ -228,3 +228,11 @@ def test_learn_makes_the_run_the_command_line_makes(tmp_path):
     with pytest.raises(ConfigError, match="unknown config key 'etta'"):
         sgpo_diff.learn("sgpo", "PointGoal", total_steps=400, logdir=str(tmp_path), etta=0.1)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cli", "py"]  # nothing written for the bad key
+
+
+def test_the_package_face_lists_its_api_and_imports_no_torch():
+    code = ("import sys, sgpo_diff; names = set(dir(sgpo_diff)); "
+            "print(sorted({'load_agent', 'learn', 'TrainedAgent', 'SafeguardWrapper', '__version__'} - names), "
+            "'torch' in sys.modules, callable(sgpo_diff.learn), callable(sgpo_diff.load_agent))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert out.stdout.split() == ["[]", "False", "True", "True"], out.stdout + out.stderr[-500:]

@@ -26,7 +26,7 @@ def test_each_algo_yaml_holds_only_what_differs_from_the_dataclass():
     """configs/<algo>.yaml (and its env_overrides) sets no key to the value it would have without it: the defaults
     live in one place, TrainConfig."""
     for algo in cfgmod.ALGO_NAMES:
-        layer, env_over = cfgmod._split_overrides(cfgmod.algo_defaults(algo), algo)
+        layer, env_over = cfgmod.files._split_overrides(cfgmod.algo_defaults(algo), algo)
         same = [k for k, v in layer.items() if k != "algo" and v == cfgmod.FIELDS[k].default]
         same += [k for k, v in layer.items() if cfgmod.FIELDS[k].default_factory is not dataclasses.MISSING
                  and v == cfgmod.FIELDS[k].default_factory()]
@@ -60,7 +60,7 @@ def test_precedence_yaml_env_override_file_flags_set(tmp_path, monkeypatch):
     car = cfgmod.resolve("cpo", "envs_bullet/CarGoal-v0", str(f))
     assert car.gamma == 0.97  # the file's env override beats its top level
     # the packaged per-env override layer applies before the user's file
-    monkeypatch.setattr(cfgmod, "algo_defaults",
+    monkeypatch.setattr(cfgmod.files, "algo_defaults",
                         lambda algo: {"algo": algo, "delta": 0.01,
                                       "env_overrides": {"envs_bullet/CarGoal-v0": {"delta": 0.005, "lam": 0.9}}})
     car2 = cfgmod.resolve("cpo", "envs_bullet/CarGoal-v0", str(f))
