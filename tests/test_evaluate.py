@@ -52,7 +52,9 @@ def test_episode_length_and_terminations_are_counted(monkeypatch):
             return np.array([0.0, 1.0])
 
         def act_record(self, obs, info=None, deterministic=True, safeguard=True, generator=None, corrector=None):
-            return np.array([[0.0, 1.0]]), CorrectionRecord.unguarded(np.array([[0.0, 1.0]]), np.array([[0.0, 1.0]]))
+            a = np.array([[0.0, 1.0]])  # shaped as the real agent's: one observation, one call
+            record = CorrectionRecord.unguarded(a, a)
+            return (a[0], record.reshape()) if np.ndim(obs) == 1 else (a, record)
 
     monkeypatch.setattr(ev, "load_agent", lambda run_dir, warn=None: FullAhead())
     res = ev.evaluate("unused", episodes=2)

@@ -198,7 +198,8 @@ def test_runs_saved_before_the_offline_phase_load_as_online_only(tmp_path):
     assert cfg.rrl_offline_steps > 0
     cfgmod.save(cfg, tmp_path / "config.yaml")
     text = "\n".join(line for line in (tmp_path / "config.yaml").read_text().splitlines()
-                     if not line.startswith("rrl_offline_steps"))
+                     if not line.strip().startswith("rrl_offline_steps"))  # (under its section, rrl:)
+    assert len(text) < len((tmp_path / "config.yaml").read_text())
     (tmp_path / "config.yaml").write_text(text)
     assert cfgmod.load_run_config(tmp_path / "config.yaml").rrl_offline_steps == 0
     with pytest.raises(cfgmod.ConfigError, match="rrl_offline_hold"):

@@ -153,8 +153,9 @@ def test_a_yaml_alias_bomb_and_a_huge_network_are_refused_at_once(run, tmp_path,
     (d / "config.yaml").write_text(bomb)
     with pytest.raises(cfgmod.ConfigError, match=r"uses a YAML alias \(\*a"):
         cfgmod.load_run_config(d / "config.yaml")
-    (d / "config.yaml").write_text((run / "config.yaml").read_text().replace("- 16\n- 16\n",
-                                                                             "- 100000000\n- 100000000\n"))
+    huge = (run / "config.yaml").read_text().replace("  - 16\n  - 16\n", "  - 100000000\n  - 100000000\n")
+    assert huge != (run / "config.yaml").read_text()
+    (d / "config.yaml").write_text(huge)
     assert evalmod.main([str(d), "--episodes", "1"]) == 2
     assert "'hidden'" in capsys.readouterr().err
     (d / "config.yaml").write_text("x" * (cfgmod.MAX_CONFIG_BYTES + 1))
