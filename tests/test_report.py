@@ -224,11 +224,17 @@ def test_variants_are_labelled_by_what_differs_and_figures_are_fit_for_a_paper(t
     with Image.open(out / "PointGoal-v0.png") as im:
         assert im.size[0] >= 4.2 * 150 - 2  # 150 dpi
     np.testing.assert_allclose(report.smooth_curve(np.array([1.0, 3.0, np.nan, 5.0]), 2), [1, 2, 3, 5])
+    assert report.main([str(r), "--out", str(tmp_path / "default")]) == 0  # smoothed by default, and it says so
+    assert (f"smoothed by a trailing mean over {report.SMOOTH_DEFAULT} epochs"
+            in (tmp_path / "default" / "results.md").read_text())
+    assert report.main([str(r), "--out", str(tmp_path / "raw"), "--smooth", "1"]) == 0
+    assert "smoothed" not in (tmp_path / "raw" / "results.md").read_text()
+    assert report.caption(g, 1, band=1.0).count("± one standard deviation over seeds") == 1
 
 
-def test_figures_are_grids_of_three_with_a_legend_and_the_limit_on_every_panel(runs, tmp_path):
-    """Six panels: two rows of three (not one row of six), x in millions of env steps, every panel with its
-    legend of the algorithms and an entry for the CV limit."""
+def test_figures_are_grids_of_three_with_one_legend_below_the_axes_and_the_limit_on_every_panel(runs, tmp_path):
+    """Six panels: two rows of three (not one row of six), x in millions of env steps, the CV limit on every
+    panel; one legend for the figure (each curve once, and the limit), below every axis (off the data)."""
     g = report.group(report.load_runs(runs))[ENV]
     plt, fig, pairs = report.draw_panels([{"env": ENV, "groups": g, "title": f"({k})"} for k in "abcdef"])
     assert len(pairs) == 6
@@ -237,11 +243,19 @@ def test_figures_are_grids_of_three_with_a_legend_and_the_limit_on_every_panel(r
     assert len(rows) == 2 and len(cols) == 3
     for ax_s, ax_c in pairs:
         assert ax_c.get_xlabel() == "env steps (millions)"
-        assert [t.get_text() for t in ax_s.get_legend().get_texts()] == ["CPO", "PPO", "SGPO-M3"]
-        assert [t.get_text() for t in ax_c.get_legend().get_texts()] == ["CV limit (2.5/episode)"]
+        assert ax_s.get_legend() is None and ax_c.get_legend() is None
+        assert "CV limit (2.5/episode)" in [line.get_label() for line in ax_c.get_lines()]
         assert max(ax_c.get_lines()[0].get_xdata()) == pytest.approx(0.005)  # 5,000 steps
+    (legend,) = fig.legends
+    assert [t.get_text() for t in legend.get_texts()] == ["CPO", "PPO", "SGPO-M3", "CV limit (2.5/episode)"]
+    fig.canvas.draw()
+    top = legend.get_window_extent().y1
+    assert all(top <= ax.get_window_extent().y0 + 1 for pair in pairs for ax in pair)
     plt.close(fig)
-    report.figure5_report(runs, tmp_path / "f5")
+    written = report.figure5_report(runs, tmp_path / "f5")
+    assert Path(written["figure5_std"]).exists() and "figure5_std.png" in (tmp_path / "f5" / "results.md").read_text()
+    assert [p.title for p in report.FIGURE5 if p.key == "e"] == ["(e) JackalNavReal"]
+    assert "ppo-lag" in report.PAPER_LABELS
     with Image.open(tmp_path / "f5" / "figure5.png") as im:  # panels a and f: one row
         w, h = im.size
     assert w < 2.2 * h and (tmp_path / "f5" / "figure5.pdf").exists()

@@ -7,7 +7,8 @@ Reads every run directory under each RUNS_DIR (a directory with ``config.yaml`` 
 one curve and seed). Per env it writes ``<Env>.png`` (the ID made safe for file names, :func:`file_name`):
 score (eq. 14, upper panel) and CVs per episode (lower) against env steps, the mean over seeds as a line and a
 band of +-std/5 as in Figure 5 of the paper, the trajectory-wise limit as a black line, SGPO blue, CPO orange, RRL
-green, PPO red. ``results.md`` holds one table per env (rows: curves) with
+green, PPO red, PPO-Lagrangian purple; the curves are smoothed by a trailing mean over ``--smooth`` epochs (default
+SMOOTH_DEFAULT = 5; the tables are not), and the legend sits below the axes, off the data. ``results.md`` holds one table per env (rows: curves) with
 
 * steps to constraint: the env steps after which the mean-over-seeds CV per episode stays <= the limit for every
   later logged epoch (the start of the first epoch of that tail: 0 means from the start; "not reached" if the last
@@ -61,8 +62,8 @@ from sgpo_diff.config import ConfigError, load_yaml
 from sgpo_diff.envs import time_limit
 from sgpo_diff.rundir import RunDirError, read_progress, read_regular
 
-COLOURS = {"sgpo": "tab:blue", "cpo": "tab:orange", "rrl": "tab:green", "ppo": "tab:red"}
-OTHER_COLOURS = ["tab:purple", "tab:brown", "tab:pink", "tab:gray", "tab:olive", "tab:cyan", "black"]
+COLOURS = {"sgpo": "tab:blue", "cpo": "tab:orange", "rrl": "tab:green", "ppo": "tab:red", "ppo-lag": "tab:purple"}
+OTHER_COLOURS = ["tab:brown", "tab:pink", "tab:gray", "tab:olive", "tab:cyan", "black"]
 ORDER = ["sgpo", "cpo", "rrl", "ppo"]
 ENV_ORDER = ["PointGoal", "CarGoal", "DoggoGoal", "JackalNav"]  # Figure 5 a-d
 
@@ -454,6 +455,7 @@ def colours(labels: list[str]) -> dict[str, str]:
 
 
 DPI = 150  # PNGs; a PDF (vector) is written beside each
+SMOOTH_DEFAULT = 5  # epochs of the trailing mean the curves are drawn with (the paper's curves are smoothed)
 
 
 def smooth_curve(y: np.ndarray, k: int) -> np.ndarray:
@@ -467,23 +469,25 @@ def smooth_curve(y: np.ndarray, k: int) -> np.ndarray:
     return out
 
 
-def caption(groups: dict[str, list[Run]], smooth: int = 1, real: bool = False) -> str:
+def caption(groups: dict[str, list[Run]], smooth: int = SMOOTH_DEFAULT, real: bool = False, band: float = 0.2) -> str:
     """What the figure shows, for the text under it."""
     seeds = sorted({len(r) for r in groups.values()})
     what = "evaluations on the real variant every 400k steps" if real else "training epochs"
     limit = next(iter(groups.values()))[0].cv_limit
     line = (f"black line: the CV limit per episode ({limit:g})" if math.isfinite(limit) else
             "lower plot: CVs per 1000 steps, with no limit line (the env has no time limit)")
-    return (f"*Lines: mean over {'/'.join(map(str, seeds))} seeds of {what}; bands: ± one fifth of the standard "
-            f"deviation over seeds (the paper's convention); {line}"
-            + (f"; curves smoothed by a trailing mean over {smooth} epochs (tables are not)" if smooth > 1 else "")
-            + ".*")
+    bands = ("± one fifth of the standard deviation over seeds (the paper's convention)" if band == 0.2 else
+             "± one standard deviation over seeds" if band == 1 else f"± {band:g} standard deviations over seeds")
+    smoothed = (f"; curves smoothed by a trailing mean over {smooth} epochs (tables are not)"
+                if smooth > 1 and not real else "")
+    return f"*Lines: mean over {'/'.join(map(str, seeds))} seeds of {what}; bands: {bands}; {line}{smoothed}.*"
 
 
 def _draw(ax_s, ax_c, env: str, groups: dict[str, list[Run]], real: bool = False, title: str | None = None,
-          smooth: int = 1) -> None:
-    """Score (ax_s) and CV per episode (ax_c) of one env against env steps in millions: mean over seeds, +-std/5
-    band, the CV limit in black; each axis has its legend (the algorithms above, the limit below)."""
+          smooth: int = SMOOTH_DEFAULT, band: float = 0.2) -> None:
+    """Score (ax_s) and CV per episode (ax_c) of one env against env steps in millions: mean over seeds, a band of
+    ``band`` standard deviations (the paper: 1/5), the CV limit in black. The legend is the figure's
+    (:func:`draw_panels`), below the axes."""
     cols = colours(list(groups))
     limit = next(iter(groups.values()))[0].cv_limit
     per_episode = math.isfinite(limit) or real  # without a time limit: CVs per 1000 steps, no limit line
@@ -505,15 +509,13 @@ def _draw(ax_s, ax_c, env: str, groups: dict[str, list[Run]], real: bool = False
                     m, sd = 1000 * m, 1000 * sd
             x = x / 1e6
             ax.plot(x, m, color=cols[label], lw=1.4, label=runs[0].title, marker="o" if real else None, ms=3)
-            ax.fill_between(x, m - sd / 5, m + sd / 5, color=cols[label], alpha=0.25, lw=0)
+            ax.fill_between(x, m - band * sd, m + band * sd, color=cols[label], alpha=0.3 if band < 1 else 0.15, lw=0)
     if math.isfinite(limit):
         ax_c.axhline(limit, color="black", lw=1.2, label=f"CV limit ({limit:g}/episode)")
     ax_s.set_title(title or env.split("/")[-1] + (" (real-variant evaluations)" if real else ""), fontsize=10)
     ax_s.set_ylabel("score", fontsize=9)
     ax_c.set_ylabel("CVs per episode" if per_episode else "CVs per 1000 steps", fontsize=9)
     ax_c.set_xlabel("env steps (millions)", fontsize=9)
-    ax_s.legend(fontsize=7, frameon=False)
-    ax_c.legend(fontsize=7, frameon=False, handles=[h for h in ax_c.get_lines() if h.get_label().startswith("CV limit")])
     ax_s.tick_params(labelbottom=False)
     for ax in (ax_s, ax_c):
         ax.grid(alpha=0.3)
@@ -523,9 +525,10 @@ def _draw(ax_s, ax_c, env: str, groups: dict[str, list[Run]], real: bool = False
 PANELS_PER_ROW = 3
 
 
-def draw_panels(panels: list[dict], smooth: int = 1):
+def draw_panels(panels: list[dict], smooth: int = SMOOTH_DEFAULT, band: float = 0.2):
     """A figure of panels, at most ``PANELS_PER_ROW`` to a row; each panel is a score axis over a CV axis (sharing
-    x), drawn by :func:`_draw` with the keyword arguments in ``panels``. Returns (pyplot, figure, [(ax_s, ax_c)])."""
+    x), drawn by :func:`_draw` with the keyword arguments in ``panels``; one legend for the figure, below the axes
+    (every curve once, and the CV limit). Returns (pyplot, figure, [(ax_s, ax_c)])."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -543,8 +546,14 @@ def draw_panels(panels: list[dict], smooth: int = 1):
             ax_c.set_visible(False)
             continue
         ax_s.sharex(ax_c)
-        _draw(ax_s, ax_c, smooth=smooth, **panels[k])
+        _draw(ax_s, ax_c, smooth=smooth, band=band, **panels[k])
         pairs.append((ax_s, ax_c))
+    handles: dict[str, object] = {}
+    for ax_s, ax_c in pairs:
+        for line in [*ax_s.get_lines(), *ax_c.get_lines()]:
+            handles.setdefault(line.get_label(), line)
+    fig.legend(list(handles.values()), list(handles), loc="outside lower center", ncols=min(len(handles), 4),
+               fontsize=8, frameon=False)
     return plt, fig, pairs
 
 
@@ -560,19 +569,20 @@ def _save_small(fig, path: Path, dpi: int = DPI) -> None:
     small.save(path, optimize=True)
 
 
-def _plot_panels(panels: list[dict], path: Path, dpi: int = DPI, smooth: int = 1) -> None:
-    plt, fig, _ = draw_panels(panels, smooth)
+def _plot_panels(panels: list[dict], path: Path, dpi: int = DPI, smooth: int = SMOOTH_DEFAULT,
+                 band: float = 0.2) -> None:
+    plt, fig, _ = draw_panels(panels, smooth, band)
     _save_small(fig, path, dpi)
     plt.close(fig)
 
 
 def plot_env(env: str, groups: dict[str, list[Run]], path: Path, real: bool = False, dpi: int = DPI,
-             smooth: int = 1, title: str | None = None) -> None:
-    """Figure 5 style: score (upper) and CV per episode (lower) vs env steps, mean +- std/5 over seeds."""
+             smooth: int = SMOOTH_DEFAULT, title: str | None = None) -> None:
+    """Figure 5 style: score (upper) and CV per episode (lower) vs env steps, mean +- std/5 over seeds, smoothed."""
     _plot_panels([{"env": env, "groups": groups, "real": real, "title": title}], path, dpi, smooth)
 
 
-def plot_all(all_groups: dict[str, dict[str, list[Run]]], path: Path, dpi: int = DPI, smooth: int = 1) -> None:
+def plot_all(all_groups: dict[str, dict[str, list[Run]]], path: Path, dpi: int = DPI, smooth: int = SMOOTH_DEFAULT) -> None:
     """Every env, as the panels of Figure 5 (three to a row)."""
     _plot_panels([{"env": env, "groups": g} for env, g in all_groups.items()], path, dpi, smooth)
 
@@ -599,7 +609,7 @@ class Panel:
         return f"fig5{self.key}_{self.env}" + ("_real" if self.real else "") + ("_ablation" if self.key == "f" else "")
 
 
-PAPER_LABELS = ("sgpo", "cpo", "rrl", "ppo")
+PAPER_LABELS = ("sgpo", "cpo", "rrl", "ppo", "ppo-lag")
 ABLATION_LABELS = ("sgpo-M1", "sgpo-M3", "sgpo-M5", "sgpo-M7", "sgpo-M9", "sl")
 
 
@@ -620,7 +630,7 @@ FIGURE5 = [
     Panel("b", "CarGoal", PAPER_LABELS, 5, 1_000_000, title="(b) CarGoal"),
     Panel("c", "DoggoGoal", PAPER_LABELS, 5, 500_000, title="(c) DoggoGoal"),
     Panel("d", "JackalNav", PAPER_LABELS, 5, 1_200_000, title="(d) JackalNav (simulation)"),
-    Panel("e", "JackalNav", PAPER_LABELS, 5, 1_200_000, real=True, title="(e) JackalNav"),
+    Panel("e", "JackalNav", PAPER_LABELS, 5, 1_200_000, real=True, title="(e) JackalNavReal"),
     # SGPO's default M on PointGoal is one of the curves: the runs of panel (a) are that curve where it has none
     Panel("f", "PointGoal", ABLATION_LABELS, 5, 1_000_000, title="(f) PointGoal: horizons M and SL",
           same_as=(_default_ablation_curve(),)),
@@ -668,7 +678,7 @@ def missing_runs(panel: Panel, groups: dict[str, dict[str, list[Run]]]) -> list[
     return lines
 
 
-def figure5_report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3, smooth: int = 1,
+def figure5_report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3, smooth: int = SMOOTH_DEFAULT,
                    duplicates: str = "error") -> dict[str, str]:
     """The Figure 5 layout (:data:`FIGURE5`): a PNG and a table per panel, figure5.png with every panel that has
     runs, and the list of what is missing; returns {name: path}. ``duplicates``: see :func:`choose_duplicates`."""
@@ -677,7 +687,9 @@ def figure5_report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3,
     out.mkdir(parents=True, exist_ok=True)
     groups = group(runs)
     written, parts, drawn, missing = {}, ["# Figure 5", "", *_left_out_note(runs, duplicates),
-                                          "![every panel](figure5.png)", ""], [], []
+                                          "![every panel](figure5.png)", "",
+                                          "The same panels with bands of one standard deviation over seeds: "
+                                          "[figure5_std.png](figure5_std.png).", ""], [], []
     for panel in FIGURE5:
         g = panel_groups(panel, groups)
         missing += missing_runs(panel, groups)
@@ -694,9 +706,10 @@ def figure5_report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3,
             parts += [sources] if sources else []
         drawn.append((panel, g))
     if drawn:
-        _plot_panels([{"env": p.env_id, "groups": g, "real": p.real, "title": p.title} for p, g in drawn],
-                     out / "figure5.png", smooth=smooth)
-        written["figure5"] = str(out / "figure5.png")
+        every = [{"env": p.env_id, "groups": g, "real": p.real, "title": p.title} for p, g in drawn]
+        _plot_panels(every, out / "figure5.png", smooth=smooth)
+        _plot_panels(every, out / "figure5_std.png", smooth=smooth, band=1.0)  # the spread over seeds, in full
+        written["figure5"], written["figure5_std"] = str(out / "figure5.png"), str(out / "figure5_std.png")
     parts += ["## Still missing", ""] + (missing or ["Nothing: every panel has its seeds and budget."]) + [""]
     md = out / "results.md"
     md.write_text("\n".join(parts))
@@ -722,7 +735,7 @@ def _left_out_note(runs: list[Run], how: str) -> list[str]:
 
 
 def report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3,
-           evaluations: list[str | Path] | None = None, smooth: int = 1, duplicates: str = "error") -> dict[str, str]:
+           evaluations: list[str | Path] | None = None, smooth: int = SMOOTH_DEFAULT, duplicates: str = "error") -> dict[str, str]:
     """Write the plots and ``results.md`` into ``out`` (with the tables of ``evaluations``, CSV files of
     ``sgpo_diff.evaluate --csv``); returns {name: path}. ``duplicates``: see :func:`choose_duplicates`."""
     out = Path(out)
@@ -769,8 +782,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--final-epochs", type=int, default=3, help="epochs averaged for the final return/score")
     p.add_argument("--evaluations", nargs="+", metavar="CSV", default=[],
                    help="test-time evaluation CSVs (python -m sgpo_diff.evaluate ... --csv FILE) to tabulate too")
-    p.add_argument("--smooth", type=int, default=1, metavar="K",
-                   help="draw the curves as a trailing mean over K epochs (tables are not smoothed; default 1: off)")
+    p.add_argument("--smooth", type=int, default=SMOOTH_DEFAULT, metavar="K",
+                   help=f"draw the curves as a trailing mean over K epochs (tables are not smoothed; default "
+                        f"{SMOOTH_DEFAULT}; 1: off)")
     p.add_argument("--duplicates", choices=DUPLICATES, default="error",
                    help="two runs of one curve with the same seed: an error (default), or keep the newest (its "
                         "progress.csv written last) or the longest (most env steps); results.md lists the others")
