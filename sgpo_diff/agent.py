@@ -220,7 +220,7 @@ def load_agent(run_dir: str | Path, checkpoint: str | int | Path = "last", warn=
         ckptmod.check_matches(state, cfg, used)
     except ckptmod.CheckpointError as e:
         raise ConfigError(str(e)) from None
-    return _from_full_checkpoint(cfg, state, used)
+    return _from_full_checkpoint(cfg, state, used, run_dir)
 
 
 ACTOR_KEYS = ("policy", "normalizer", "action_space", "corrector", "counters")
@@ -229,8 +229,15 @@ ACTOR_KEYS = ("policy", "normalizer", "action_space", "corrector", "counters")
 def _from_actor(cfg: TrainConfig, state: dict, used: Path) -> TrainedAgent:
     obs_dim, act_dim = state["normalizer"]["mean"].numel(), state["policy"]["log_std"].numel()
     space = state["action_space"]
-    low, high = np.asarray(space["low"], np.float64), np.asarray(space["high"], np.float64)
     try:
+        low, high = np.asarray(space["low"], np.float64), np.asarray(space["high"], np.float64)
+        dtype = np.dtype(space["dtype"])
+        if dtype.kind != "f" or low.shape != (act_dim,) or high.shape != (act_dim,):
+            raise ValueError(f"its action space ({space['dtype']}, low {low.shape}, high {high.shape}) is not a "
+                             f"float box of the policy's {act_dim} actions")
+        widths = {"hidden": state["hidden"], **{k: v for k, v in state["corrector"].items() if k.endswith("hidden")}}
+        for key, value in widths.items():  # a stranger's file: no network beyond what a config may ask for
+            cfgmod.check_widths(key, list(value), f"actor file {used}")
         policy = GaussianPolicy(obs_dim, act_dim, tuple(state["hidden"]), cfg.log_std_init)
         norm = ObsNormalizer(obs_dim)
         policy.load_state_dict(state["policy"])
@@ -239,18 +246,18 @@ def _from_actor(cfg: TrainConfig, state: dict, used: Path) -> TrainedAgent:
     except (KeyError, RuntimeError, ValueError, TypeError, AttributeError, IndexError) as e:
         raise ConfigError(f"actor file {used} is damaged or does not fit the run's config.yaml: {e}") from None
     policy.eval()
-    return TrainedAgent(cfg, policy, norm, corrector, low, high, np.dtype(space["dtype"]), used,
+    return TrainedAgent(cfg, policy, norm, corrector, low, high, dtype, used,
                         int(state["counters"]["total_steps"]), torch.Generator().manual_seed(int(state["seed"])))
 
 
-def _from_full_checkpoint(cfg: TrainConfig, state: dict, used: Path) -> TrainedAgent:
+def _from_full_checkpoint(cfg: TrainConfig, state: dict, used: Path, run_dir: Path) -> TrainedAgent:
     """A run written before actor files: its update rule is built once to read the correction step, and its env
     made once for the action space."""
     from sgpo_diff.algos import ALGOS
 
     obs_dim, act_dim = state["normalizer"]["mean"].numel(), state["policy"]["log_std"].numel()
     try:  # the action space is the env's: a missing Safety-Gymnasium worker or a user's env error is one line
-        envs.check_env_id(cfg.env, used.parent.parent)
+        envs.check_env_id(cfg.env, run_dir)
         env = envs.make(cfg.env, **cfg.env_kwargs)
     except ConfigError:
         raise

@@ -236,3 +236,33 @@ def test_the_package_face_lists_its_api_and_imports_no_torch():
             "'torch' in sys.modules, callable(sgpo_diff.learn), callable(sgpo_diff.load_agent))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert out.stdout.split() == ["[]", "False", "True", "True"], out.stdout + out.stderr[-500:]
+
+
+@pytest.mark.parametrize("edit,message", [
+    ("hidden", "must be a list of 1 to"),
+    ("dtype", "is not a float box"),
+    ("kind", "unknown correction step"),
+])
+def test_a_strangers_actor_file_is_checked_before_anything_is_built(tiny_runs, tmp_path, edit, message):
+    """An actor file is data: absurd layer widths, a non-float action dtype or an unknown correction step are one
+    ConfigError naming the file (no network of 10^8 units is ever allocated)."""
+    import shutil
+
+    import sgpo_diff
+    from sgpo_diff import checkpoint as ckptmod
+    from sgpo_diff.errors import ConfigError
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_runs / ("ppo" if edit == "kind" else "sgpo"), run)  # (an SGPO run must hold a safeguard)
+    f = run / "actor" / "last.pt"
+    state = ckptmod.load(f, required=())
+    if edit == "hidden":
+        state["corrector"]["hidden"] = [100_000_000, 100_000_000]
+    elif edit == "dtype":
+        state["action_space"]["dtype"] = "object"
+    else:
+        state["corrector"]["kind"] = "planted"
+    ckptmod.save(f, state)
+    with pytest.raises(ConfigError, match=message) as err:
+        sgpo_diff.load_agent(run)
+    assert "actor/last.pt" in str(err.value) and "\n" not in str(err.value)
