@@ -355,3 +355,13 @@ def test_a_module_env_gets_a_safe_figure_name_and_link(tmp_path):
     png = Path(written["line_env_LineWorld-v0"])
     assert png.is_file() and ":" not in png.name
     assert f"]({png.name})" in (tmp_path / "out" / "results.md").read_text()
+
+
+def test_a_run_without_a_title_gets_its_presets_title(tmp_path):
+    """PPO-Lagrangian runs of a sweep.json without a title (or with no sweep.json) read as the preset's curve."""
+    r = tmp_path / "r"
+    write_run(r / "a", "ppo-lag", 0, [1, 1], [1, 1], 0.0)
+    write_run(r / "b", "ppo", 0, [1, 1], [1, 1], 0.0)
+    (r / "a" / "sweep.json").write_text(json.dumps({"label": "ppo-lag", "title": ""}))
+    g = report.group(report.load_runs(r))[ENV]
+    assert {lab: runs[0].title for lab, runs in g.items()} == {"ppo-lag": "PPO-Lagrangian", "ppo": "PPO"}

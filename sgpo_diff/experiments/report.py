@@ -118,6 +118,13 @@ def _variant_keys(label: str) -> set[str]:
     return {k for p in PRESETS.values() for v in p["variants"] if v.label == label for k in v.sets}
 
 
+def _preset_title(label: str) -> str:
+    """The legend text the presets give ``label`` (e.g. ppo-lag: PPO-Lagrangian), "" for a label they lack."""
+    from sgpo_diff.experiments.presets import PRESETS
+
+    return next((v.title for p in PRESETS.values() for v in p["variants"] if v.label == label and v.title), "")
+
+
 def _printable(text: str) -> str:
     """``text`` with control characters (a newline in a folder name) written as escapes, so a heading stays one
     line."""
@@ -148,7 +155,7 @@ def _load_run(d: Path) -> tuple[Run | None, dict]:
     T = time_limit(cfg["env"], env_kwargs, run_dir=d)  # first: resolves (imports) the env the run's way
     label = str(spec.get("label", cfg["algo"]))
     diff = {k: v for k, v in config_differences(cfg).items() if k not in _variant_keys(label)}
-    title = str(spec.get("title") or label.upper())
+    title = str(spec.get("title") or _preset_title(label) or label.upper())
     real = _read_csv(d / "eval_real.csv") if (d / "eval_real.csv").exists() else []
     offline_rows = _read_csv(d / "offline.csv") if (d / "offline.csv").exists() else []
     if (d / "offline.csv").exists() and not offline_rows:
