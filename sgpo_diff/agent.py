@@ -46,7 +46,7 @@ from sgpo_diff.lookahead import LookaheadNet
 from sgpo_diff.nn import GaussianPolicy, ObsNormalizer, mlp
 
 ACTOR_DIR = "actor"  # beside checkpoints/ in a run directory
-ACTOR_FORMAT = 1
+ACTOR_KEYS = ("policy", "normalizer", "action_space", "corrector", "counters")  # the mappings an actor file holds
 
 
 @dataclass
@@ -164,7 +164,7 @@ def corrector_from_state(state: dict, obs_dim: int, low: np.ndarray, high: np.nd
 def actor_state(cfg: TrainConfig, policy: GaussianPolicy, normalizer: ObsNormalizer, corrector: ActionCorrector,
                 action_space, counters: dict) -> dict:
     """The actor of a training state: everything :func:`load_agent` needs, nothing of the learner."""
-    return {"actor_format": ACTOR_FORMAT, "meta": {"algo": cfg.algo, "env": cfg.env}, "seed": cfg.seed,
+    return {"meta": {"algo": cfg.algo, "env": cfg.env}, "seed": cfg.seed,
             "hidden": list(cfg.hidden), "policy": policy.state_dict(), "normalizer": normalizer.state_dict(),
             "action_space": {"low": np.asarray(action_space.low), "high": np.asarray(action_space.high),
                              "dtype": str(np.dtype(action_space.dtype))},
@@ -174,10 +174,6 @@ def actor_state(cfg: TrainConfig, policy: GaussianPolicy, normalizer: ObsNormali
 def actor_path(checkpoint: Path) -> Path:
     """The actor file written with ``checkpoint`` (run/checkpoints/NAME.pt -> run/actor/NAME.pt)."""
     return checkpoint.parent.parent / ACTOR_DIR / checkpoint.name
-
-
-def save_actor(path: Path, state: dict) -> None:
-    ckptmod.save(path, state)
 
 
 def _checkpoint_path(run_dir: Path, checkpoint: str | int | Path) -> Path:
@@ -209,21 +205,15 @@ def load_agent(run_dir: str | Path, checkpoint: str | int | Path = "last", warn=
     envs.refuse_module_inside(cfg.env, run_dir)  # the env is not needed to act, but a run naming code in it is refused
     path = _checkpoint_path(run_dir, checkpoint)
     actor = actor_path(path)
+    from_actor = actor.exists() or (checkpoint == "last" and actor.parent.is_dir())
+    f, required = (actor, ACTOR_KEYS) if from_actor else (path, ckptmod.FULL_KEYS)
     try:
-        if actor.exists() or (checkpoint == "last" and actor.parent.is_dir()):
-            state, used = (ckptmod.load_with_fallback(actor, warn, required=ACTOR_KEYS) if checkpoint == "last" else
-                           (ckptmod.load(actor, required=ACTOR_KEYS), actor))
-            ckptmod.check_matches(state, cfg, used)
-            return _from_actor(cfg, state, used)
-        state, used = (ckptmod.load_with_fallback(path, warn) if checkpoint == "last" else
-                       (ckptmod.load(path), path))
+        state, used = (ckptmod.load_with_fallback(f, warn, required=required) if checkpoint == "last" else
+                       (ckptmod.load(f, required=required), f))
         ckptmod.check_matches(state, cfg, used)
     except ckptmod.CheckpointError as e:
         raise ConfigError(str(e)) from None
-    return _from_full_checkpoint(cfg, state, used, run_dir)
-
-
-ACTOR_KEYS = ("policy", "normalizer", "action_space", "corrector", "counters")
+    return _from_actor(cfg, state, used) if from_actor else _from_full_checkpoint(cfg, state, used, run_dir)
 
 
 def _from_actor(cfg: TrainConfig, state: dict, used: Path) -> TrainedAgent:
@@ -256,11 +246,9 @@ def _from_full_checkpoint(cfg: TrainConfig, state: dict, used: Path, run_dir: Pa
     from sgpo_diff.algos import ALGOS
 
     obs_dim, act_dim = state["normalizer"]["mean"].numel(), state["policy"]["log_std"].numel()
+    envs.check_env_id(cfg.env, run_dir)
     try:  # the action space is the env's: a missing Safety-Gymnasium worker or a user's env error is one line
-        envs.check_env_id(cfg.env, run_dir)
         env = envs.make(cfg.env, **cfg.env_kwargs)
-    except ConfigError:
-        raise
     except Exception as e:  # noqa: BLE001 (any failure of the env's constructor)
         raise ConfigError(f"cannot make the run's env {cfg.env} to read its action space: "
                           f"{' '.join(str(e).split())[:300]}") from None

@@ -87,10 +87,10 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
         raise ConfigError(f"--seed must be in [0, 2**63 - 1e7), got {seed}")
     if env_id is not None:
         envs.check_env_id(env_id)
+    else:  # the run's own env: its module is never imported from inside the run directory
+        envs.check_env_id(cfg.env, run_dir)
     kwargs = {**cfg.env_kwargs, **({"render_mode": "rgb_array"} if video else {})}  # render_mode only to render
     try:
-        if env_id is None:
-            envs.check_env_id(cfg.env, run_dir)
         env = envs.make(env_id or cfg.env, **kwargs)
     except Exception as err:  # noqa: BLE001 (a user's env: reported in one line)
         if video and "render_mode" in str(err):

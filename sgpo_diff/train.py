@@ -27,7 +27,7 @@ import torch
 from sgpo_diff import checkpoint as ckptmod
 from sgpo_diff import config as cfgmod
 from sgpo_diff import envs
-from sgpo_diff.agent import actor_path, actor_state, save_actor
+from sgpo_diff.agent import actor_path, actor_state
 from sgpo_diff.algos import ALGOS
 from sgpo_diff.algos.protocol import UpdateRule
 from sgpo_diff.buffer import RolloutBuffer, make_batch
@@ -113,7 +113,7 @@ def save_checkpoint(path: Path, agent: Learner, collector: Collector, counters: 
     ckptmod.save(path, state)
     actor = actor_state(cfg, agent.policy, agent.normalizer, collector.corrector, collector.envs.single_action_space,
                         counters)
-    save_actor(actor_path(path), actor)
+    ckptmod.save(actor_path(path), actor)
 
 
 def load_checkpoint(ckpt: Path, agent: Learner, collector: Collector, cfg: TrainConfig, warn=None) -> dict:

@@ -208,3 +208,7 @@ def test_cost_k_is_read_as_cost_sharpness_and_typing_it_says_so(tmp_path):
     assert cfgmod.load_run_config(old).cost_sharpness == 10.0
     with pytest.raises(cfgmod.ConfigError, match="'cost_K' in --set is now called 'cost_sharpness'"):
         cfgmod.resolve("cpo", sets={"cost_K": 10.0})
+    both = tmp_path / "both.yaml"  # the earlier and the current name at once: the key is given twice
+    both.write_text("cost_K: 10.0\ncost_sharpness: 20.0\n")
+    with pytest.raises(cfgmod.ConfigError, match="'cost_sharpness' is given twice"):
+        cfgmod.resolve("cpo", config_file=str(both))

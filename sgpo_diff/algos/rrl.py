@@ -156,7 +156,7 @@ class RRL:
                        "cv": np.zeros(n, np.float32), "term": np.zeros(n, np.float32),
                        "next_obs": np.zeros((n, obs_dim), np.float32)}
         self.ptr = self.size = 0
-        self.fitted = False
+        # the switch holds whether the critic has been fitted yet (``corrector.fitted``): off until the first fit
         self.corrector = RecoverySwitch(self.qs, self.rec, self.low, self.high, cfg.rrl_eps_risk, cfg.rrl_rec_noise,
                                         self.gen)
 
@@ -175,11 +175,6 @@ class RRL:
     def q_risk(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         return self._q(self.qs, obs, act)
 
-    def _refresh(self) -> None:
-        """The rollout's switch follows the critics and pi_rec (they only change in fit_models)."""
-        self.corrector.fitted = self.fitted
-        self.corrector.refresh()
-
     # ---------------------------------------------------------------- updates
 
     def update(self, batch: Batch) -> dict[str, float]:
@@ -189,7 +184,7 @@ class RRL:
     def _composite_action(self, obs: torch.Tensor) -> torch.Tensor:
         """a' ~ pi_exec(.|s'): a task-policy sample, replaced by pi_rec(s') where the online critic flags it."""
         a_task = self.policy.sample(obs, self.gen).clamp(self._low_t, self._high_t)
-        if not self.fitted:
+        if not self.corrector.fitted:
             return a_task
         flag = self.q_risk(obs, a_task) > self.cfg.rrl_eps_risk
         return torch.where(flag[:, None], self.rec_action(obs), a_task)
@@ -239,8 +234,8 @@ class RRL:
                     pt.mul_(1.0 - cfg.rrl_tau).add_(cfg.rrl_tau * p)
             q_losses.append(float(q_loss.detach()))
             rec_qs.append(float(rec_q.detach()))
-        self.fitted = True
-        self._refresh()
+        self.corrector.fitted = True
+        self.corrector.refresh()  # the rollout's switch follows the critics and pi_rec (they change only here)
         return (float(np.mean(q_losses)) if q_losses else float("nan"),
                 float(np.mean(rec_qs)) if rec_qs else float("nan"))
 
@@ -279,14 +274,14 @@ class RRL:
         return {"task": self.task.state_dict(), "qs": self.qs.state_dict(), "qs_targ": self.qs_targ.state_dict(),
                 "rec": self.rec.state_dict(), "q_opt": self.q_opt.state_dict(), "rec_opt": self.rec_opt.state_dict(),
                 "gen": self.gen.get_state(), "replay": {k: v[: self.size].copy() for k, v in self.replay.items()},
-                "ptr": self.ptr, "size": self.size, "fitted": self.fitted}
+                "ptr": self.ptr, "size": self.size, "fitted": self.corrector.fitted}
 
     def load_state_dict(self, state: dict) -> None:
         self.task.load_state_dict(state["task"])
         for name in ("qs", "qs_targ", "rec", "q_opt", "rec_opt"):
             getattr(self, name).load_state_dict(state[name])
         self.gen.set_state(state["gen"])
-        self.ptr, self.size, self.fitted = int(state["ptr"]), int(state["size"]), bool(state["fitted"])
+        self.ptr, self.size, self.corrector.fitted = int(state["ptr"]), int(state["size"]), bool(state["fitted"])
         for k, v in state["replay"].items():
             self.replay[k][: self.size] = v
-        self._refresh()
+        self.corrector.refresh()

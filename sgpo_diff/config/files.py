@@ -108,7 +108,12 @@ def flatten(data: dict, where: str) -> dict:
     ConfigError naming it."""
     out: dict = {}
     secs = sections()
-    data = {RENAMED.get(k, k): v for k, v in data.items()} if any(k in RENAMED for k in data) else data
+
+    def add(key: str, value) -> None:
+        if key in out:
+            raise ConfigError(f"{where}: key {key!r} is given twice")
+        out[key] = value
+
     for k, v in data.items():
         if k in secs and isinstance(v, dict):
             for key, value in v.items():
@@ -116,13 +121,9 @@ def flatten(data: dict, where: str) -> dict:
                 if key not in secs[k][1]:
                     hint = (f"; it belongs to section {section_of(key)!r}" if key in FIELDS else "")
                     raise ConfigError(f"{where}: section {k!r} has no key {key!r}{hint}")
-                if key in out:
-                    raise ConfigError(f"{where}: key {key!r} is given twice")
-                out[key] = value
+                add(key, value)
         else:
-            if k in out:
-                raise ConfigError(f"{where}: key {k!r} is given twice")
-            out[k] = v
+            add(RENAMED.get(k, k), v)
     return out
 
 

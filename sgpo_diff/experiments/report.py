@@ -112,17 +112,20 @@ def config_differences(cfg: dict) -> dict:
     return {k: v for k, v in cfg.items() if k in default and k not in RUN_KEYS and v != default[k]}
 
 
-def _variant_keys(label: str) -> set[str]:
+def _preset_variants(label: str) -> list:
+    """The presets' curves (``presets.Variant``) of ``label``."""
     from sgpo_diff.experiments.presets import PRESETS
 
-    return {k for p in PRESETS.values() for v in p["variants"] if v.label == label for k in v.sets}
+    return [v for p in PRESETS.values() for v in p["variants"] if v.label == label]
+
+
+def _variant_keys(label: str) -> set[str]:
+    return {k for v in _preset_variants(label) for k in v.sets}
 
 
 def _preset_title(label: str) -> str:
     """The legend text the presets give ``label`` (e.g. ppo-lag: PPO-Lagrangian), "" for a label they lack."""
-    from sgpo_diff.experiments.presets import PRESETS
-
-    return next((v.title for p in PRESETS.values() for v in p["variants"] if v.label == label and v.title), "")
+    return next((v.title for v in _preset_variants(label) if v.title), "")
 
 
 def _printable(text: str) -> str:
