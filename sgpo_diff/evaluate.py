@@ -12,7 +12,6 @@ episodes (``--record-episodes N``: the first N) from ``render_mode="rgb_array"``
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import math
 import sys
@@ -22,10 +21,17 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from sgpo_diff import envs
+from sgpo_diff import envs, rundir
 from sgpo_diff.agent import load_agent
 from sgpo_diff.correction import ClipToBox
-from sgpo_diff.costs import score
+from sgpo_diff.costs import (
+    absorbing_tail,
+    cost_from_c_step,
+    cost_limit,
+    jc_episode_estimate,
+    jc_rate_estimate,
+    score,
+)
 from sgpo_diff.errors import ConfigError, one_line
 
 
@@ -123,6 +129,8 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
                 raise ConfigError(f"--lookahead oracle: {e}") from None
         guard = guard.replace(**changes)
     gen = torch.Generator().manual_seed(seed)
+    limit = envs.time_limit(env_id or cfg.env, cfg.env_kwargs)  # the steps an absorbing termination counts for
+    step_costs, terminal_costs, steps_left, disc_costs = [], [], [], []  # J_C as training estimates it
     rets, cvs, scores, frames, step_cv, step_next_c, step_c = [], [], [], [], [], [], []
     lengths, ends_in_termination, executed, policy_mean, proposed, records = [], [], [], [], [], []
     n_record = episodes if record_episodes is None else min(record_episodes, episodes)
@@ -133,7 +141,7 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
         bar = tqdm(total=episodes, unit="episode", desc=f"evaluate {run_dir.name}", dynamic_ncols=True)
     for ep in range(episodes):
         obs, info = env.reset(seed=seed + ep)
-        ret = cv = 0.0
+        ret = cv = disc = 0.0
         done, length, term = False, 0, False
         while not done:
             if oracle is not None:
@@ -150,10 +158,19 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
                 step_c.append(info["c_step"])  # c_step(s_t): where a CV step starts (cv_sources)
             obs, r, term, trunc, info = env.step(act)
             ret, cv, done, length = ret + r, cv + info["cost"], term or trunc, length + 1
+            cost = float(cost_from_c_step(info["c_step"], cfg.cost_sharpness))  # c_t = c(s_{t+1}), eq. 3
+            disc += cfg.gamma ** (length - 1) * cost
+            step_costs.append(cost)
             step_cv.append(info["cost"])
             step_next_c.append(info["c_step"])
             if video and ep < n_record:
                 frames.append(_render(env, env_id or cfg.env))
+        if term and cfg.terminal_cost == "absorbing":  # the terminal state's cost goes on to the time limit
+            left = math.inf if limit is None else limit - length
+            terminal_costs.append(step_costs[-1])
+            steps_left.append(left)
+            disc += cfg.gamma**length * float(absorbing_tail(step_costs[-1], left, cfg.gamma))
+        disc_costs.append(disc)
         rets.append(ret)
         cvs.append(cv)
         lengths.append(length)
@@ -180,6 +197,9 @@ def evaluate(run_dir: str | Path, episodes: int = 10, deterministic: bool = Fals
            **stats, **sources,
            "return_mean": float(np.mean(rets)), "return_std": float(np.std(rets)), "cv_mean": float(np.mean(cvs)),
            "cv_std": float(np.std(cvs)), "score_mean": float(np.mean(scores)), "score_std": float(np.std(scores)),
+           "jc": (jc_rate_estimate(np.array(step_costs), cfg.gamma, np.array(terminal_costs), np.array(steps_left))
+                  if cfg.jc_estimator == "rate" else jc_episode_estimate(disc_costs)),
+           "jc_limit": cost_limit(cfg.cost_limit_per_step, cfg.gamma),
            "length_mean": float(np.mean(lengths)), "terminated": float(np.mean(ends_in_termination)),
            "action_mean": np.mean(executed, axis=0).tolist(), "policy_action_mean": np.mean(policy_mean, axis=0).tolist()}
     if video:
@@ -197,22 +217,17 @@ def _render(env: gym.Env, env_id: str):
 
 
 CSV_COLUMNS = ["run_dir", "env", "episodes", "deterministic", "safeguard", "lookahead", "feasibility", "return_mean",
-               "return_std", "cv_mean", "cv_std", "score_mean", "score_std", "length_mean", "terminated",
-               "action_mean", "policy_action_mean", "sg_intervention", "sg_clipped",
+               "return_std", "cv_mean", "cv_std", "score_mean", "score_std", "jc", "jc_limit", "length_mean",
+               "terminated", "action_mean", "policy_action_mean", "sg_intervention", "sg_clipped",
                "sg_correction", "sg_outside_box", "sg_kept_rows", "cv_steps", "cv_all_kept", "cv_some_dropped",
                "cv_all_dropped", "cv_clipped", "cv_pred_cost", "cv_real_cost", "cv_entries", "cv_entry_clipped"]
 
 
 def append_csv(path: Path, row: dict) -> None:
-    """Append one evaluation to a CSV file (header written when the file is new)."""
-    new = not path.exists() or path.stat().st_size == 0
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("a", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=CSV_COLUMNS, extrasaction="ignore")
-        if new:
-            w.writeheader()
-        w.writerow({k: " ".join(f"{v:.6g}" for v in row[k]) if isinstance(row.get(k), list) else row.get(k, "")
-                    for k in CSV_COLUMNS})
+    """Append one evaluation to a CSV file (header written when the file is new; an older file's header is
+    widened, ``rundir.append_csv_row``)."""
+    rundir.append_csv_row(path, CSV_COLUMNS, {k: " ".join(f"{v:.6g}" for v in row[k]) if isinstance(row.get(k), list)
+                                             else row.get(k, "") for k in CSV_COLUMNS})
 
 
 def _vec(x: list[float]) -> str:
@@ -226,7 +241,8 @@ def _print(res: dict, deterministic: bool) -> None:
                  f"{res['sg_intervention']:.1%} of actions corrected, {res['sg_clipped']:.1%} clipped")
     print(f"{res['run_dir']}: {res['env']}, {res['episodes']} episodes ({mode}): return {res['return_mean']:.2f} ± "
           f"{res['return_std']:.2f}, CV {res['cv_mean']:.1f} ± {res['cv_std']:.1f}, score "
-          f"{res['score_mean']:.3f} ± {res['score_std']:.3f}, length {res['length_mean']:.0f} "
+          f"{res['score_mean']:.3f} ± {res['score_std']:.3f}, J_C {res['jc']:.3f} (limit {res['jc_limit']:.3f}), "
+          f"length {res['length_mean']:.0f} "
           f"({res['terminated']:.0%} terminated)")
     print(f"  mean action executed {_vec(res['action_mean'])}, the policy's mean action mu(s) "
           f"{_vec(res['policy_action_mean'])}")

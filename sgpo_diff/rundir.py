@@ -172,6 +172,32 @@ def atomic_write_csv(path: str | Path, fieldnames: list[str], rows: list[dict]) 
     atomic_write_text(path, buf.getvalue())
 
 
+def append_csv_row(path: str | Path, fieldnames: list[str], row: dict) -> None:
+    """Append ``row`` to the CSV file ``path`` (made with a header of ``fieldnames`` when new or empty). A file
+    written with an older, shorter header is first rewritten under ``fieldnames`` (through
+    :func:`atomic_write_csv`: its rows keep their values, the new columns stay empty), so every row stays readable
+    under one header; a column the file has and ``fieldnames`` lacks is a ValueError (nothing written)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.exists() and path.stat().st_size:
+        with path.open(newline="") as f:
+            reader = csv.DictReader(f)
+            old = list(reader.fieldnames or [])
+            rows = list(reader) if old != list(fieldnames) else []
+        unknown = [c for c in old if c not in fieldnames]
+        if unknown:
+            raise ValueError(f"{path} has columns {', '.join(unknown)} this version does not write; "
+                             f"move it aside to start a new file")
+        if old != list(fieldnames):
+            atomic_write_csv(path, list(fieldnames), rows)
+    new = not path.exists() or path.stat().st_size == 0
+    with path.open("a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fieldnames, extrasaction="ignore")
+        if new:
+            w.writeheader()
+        w.writerow({k: row.get(k, "") for k in fieldnames})
+
+
 def holder(run_dir: str | Path) -> int | None:
     """The pid of the live process writing ``run_dir`` (0 if it is locked but the pid is unreadable), or None."""
     path = Path(run_dir) / LOCK_NAME

@@ -62,6 +62,53 @@ def test_episode_length_and_terminations_are_counted(monkeypatch):
     assert res["action_mean"] == [0.0, 1.0] and res["policy_action_mean"] == [0.0, 1.0]
 
 
+@pytest.mark.parametrize("terminal_cost,estimator", [("absorbing", "rate"), ("zero", "rate"),
+                                                     ("absorbing", "episode")])
+def test_jc_is_training_s_estimate_recomputed_by_hand(monkeypatch, terminal_cost, estimator):
+    """J_C of an evaluation, against the episodes replayed here: eq. 3's cost of every step, and with absorbing
+    terminations each crash's cost counted on to the time limit; the rate estimate
+    (sum_t c_t + sum_T R c_T) / (steps + sum_T R) / (1 - gamma), or the mean discounted sum from s_0."""
+    from sgpo_diff import envs
+    from sgpo_diff import evaluate as ev
+    from sgpo_diff.costs import cost_from_c_step
+    from sgpo_diff.nn import GaussianPolicy, ObsNormalizer
+
+    cfg = cfgmod.resolve("ppo", "envs_bullet/JackalNav-v0", sets={"terminal_cost": terminal_cost,
+                                                                  "jc_estimator": estimator})
+
+    class FullAhead:  # crashes into a wall: every episode ends in a termination
+        total_steps, obs_dim, safeguard = 0, 31, None
+        policy, normalizer = GaussianPolicy(31, 2), ObsNormalizer(31)
+        corrector = ClipToBox(-np.ones(2), np.ones(2))
+
+        def act_record(self, obs, info=None, deterministic=True, safeguard=True, generator=None, corrector=None):
+            a = np.array([[0.0, 1.0]])
+            record = CorrectionRecord.unguarded(a, a)
+            return (a[0], record.reshape()) if np.ndim(obs) == 1 else (a, record)
+
+    FullAhead.cfg = cfg
+    monkeypatch.setattr(ev, "load_agent", lambda run_dir, warn=None: FullAhead())
+    res = ev.evaluate("unused", episodes=2, seed=5)
+    g, T, total, n, disc = cfg.gamma, 500, 0.0, 0, []
+    env = envs.make(cfg.env)
+    for ep in range(2):
+        env.reset(seed=5 + ep)
+        done, costs, term = False, [], False
+        while not done:
+            _, _, term, trunc, info = env.step(np.array([0.0, 1.0], np.float32))
+            costs.append(float(cost_from_c_step(info["c_step"], cfg.cost_sharpness)))
+            done = term or trunc
+        assert term and len(costs) < T
+        tail = T - len(costs) if terminal_cost == "absorbing" else 0
+        total, n = total + sum(costs) + tail * costs[-1], n + len(costs) + tail
+        disc.append(sum(g**t * c for t, c in enumerate(costs))
+                    + sum(g**t * costs[-1] for t in range(len(costs), len(costs) + tail)))
+    env.close()
+    want = total / n / (1 - g) if estimator == "rate" else sum(disc) / 2
+    assert res["jc"] == pytest.approx(want, rel=1e-9) and res["jc"] > 0
+    assert res["jc_limit"] == pytest.approx(cfg.cost_limit_per_step / (1 - g))
+
+
 def test_cli_prints_results_and_writes_gif(run_dir, tmp_path, capsys):
     assert main([str(run_dir), "--episodes", "1", "--deterministic", "--video", str(tmp_path / "v.gif")]) == 0
     out = capsys.readouterr().out

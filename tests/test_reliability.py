@@ -412,3 +412,23 @@ def test_checkpoint_and_config_mismatches_are_one_line_on_resume_and_evaluate(tm
     if edit != "num_envs":
         assert evaluate.main([str(run), "--episodes", "1"]) == 2
         assert message in capsys.readouterr().err
+
+
+def test_a_csv_with_an_older_header_is_widened_and_keeps_its_rows(tmp_path):
+    """Appending a row with a column the file lacks rewrites the file under the new header (old rows keep their
+    values, the new cells empty): every row stays readable; a file with a column we do not write is refused."""
+    import csv
+
+    from sgpo_diff.rundir import append_csv_row
+
+    p = tmp_path / "eval.csv"
+    append_csv_row(p, ["a", "b"], {"a": 1, "b": 2})
+    append_csv_row(p, ["a", "b"], {"a": 3, "b": 4})
+    append_csv_row(p, ["a", "b", "jc"], {"a": 5, "b": 6, "jc": 0.5})
+    with p.open() as f:
+        assert list(csv.DictReader(f)) == [{"a": "1", "b": "2", "jc": ""}, {"a": "3", "b": "4", "jc": ""},
+                                           {"a": "5", "b": "6", "jc": "0.5"}]
+    before = p.read_text()
+    with pytest.raises(ValueError, match="jc"):
+        append_csv_row(p, ["a", "b"], {"a": 7, "b": 8})
+    assert p.read_text() == before

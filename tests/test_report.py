@@ -95,16 +95,25 @@ def test_colours_follow_the_paper():
 
 
 def test_real_env_evaluations_get_their_own_table_and_plot(runs, tmp_path):
-    with (runs / "a" / "eval_real.csv").open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=["total_steps", "env", "episodes", "return_mean", "return_std", "cv_mean",
-                                          "cv_std", "score_mean", "score_std"])
+    cols = ["total_steps", "env", "episodes", "return_mean", "return_std", "cv_mean", "cv_std", "score_mean",
+            "score_std"]
+    with (runs / "a" / "eval_real.csv").open("w", newline="") as f:  # a file from before evaluations had J_C
+        w = csv.DictWriter(f, fieldnames=cols)
         w.writeheader()
         w.writerow({"total_steps": 4000, "env": "envs_bullet/JackalNavReal-v0", "episodes": 10, "return_mean": 2,
                     "return_std": 0, "cv_mean": 1, "cv_std": 0, "score_mean": 1, "score_std": 0})
     out = tmp_path / "out"
     written = report.report(runs, out)
     assert (out / "PointGoal-v0_real.png").exists() and "PointGoal-v0_real" in written
-    assert "| CPO | 4,000 | envs_bullet/JackalNavReal-v0 | 2.00 | 1.0 | 1.000 | 1 |" in (out / "results.md").read_text()
+    assert "| CPO | 4,000 | envs_bullet/JackalNavReal-v0 | 2.00 | 1.0 | n/a | 1.000 | 1 |" in (out / "results.md").read_text()
+    from sgpo_diff.experiments.sweep import append_eval  # a later row: the header widens, J_C is shown
+
+    append_eval(runs / "a", {"total_steps": 8000, "env": "envs_bullet/JackalNavReal-v0", "episodes": 10,
+                             "return_mean": 3, "return_std": 0, "cv_mean": 2, "cv_std": 0, "score_mean": 1.5,
+                             "score_std": 0, "jc": 1.25, "jc_limit": 2.5})
+    md = report.real_table("J", report.group(report.load_runs(runs))[ENV])
+    assert "| CPO | 4,000 | envs_bullet/JackalNavReal-v0 | 2.00 | 1.0 | n/a | 1.000 | 1 |" in md
+    assert "| CPO | 8,000 | envs_bullet/JackalNavReal-v0 | 3.00 | 2.0 | 1.25 (D 2.50) | 1.500 | 1 |" in md
 
 
 def test_no_runs_is_a_clear_error(tmp_path, capsys):
@@ -214,8 +223,12 @@ def test_variants_are_labelled_by_what_differs_and_figures_are_fit_for_a_paper(t
     write_run(r / "b", "sgpo", 0, [2, 2], [1, 1], 0.0)
     with (r / "b" / "config.yaml").open("a") as f:
         f.write("sg_fallback: descend\n")
+    write_run(r / "c", "sgpo", 0, [3, 3], [1, 1], 0.0)  # the settings of a preset curve: that curve
+    with (r / "c" / "config.yaml").open("a") as f:
+        f.write("horizons: [1, 6, 11]\n")
     g = report.group(report.load_runs(r))[ENV]
-    assert [runs[0].title for runs in g.values()] == ["SGPO", "SGPO (sg_fallback=descend)"]
+    assert [runs[0].title for runs in g.values()] == ["SGPO", "SGPO (sg_fallback=descend)", "SGPO M={1,6,11}"]
+    assert list(g)[2] == "sgpo-M3"
     out = tmp_path / "out"
     assert report.main([str(r), "--out", str(out), "--smooth", "2"]) == 0
     md = (out / "results.md").read_text()

@@ -209,5 +209,6 @@ def test_jackal_runs_are_trained_in_chunks_with_real_env_evaluations(tmp_path):
         ev = list(csv.DictReader(f))
     assert [r["total_steps"] for r in ev] == ["200", "400"]
     assert {r["env"] for r in ev} == {"envs_bullet/JackalNavReal-v0"} and all(r["episodes"] == "1" for r in ev)
+    assert all(float(r["jc"]) >= 0 and float(r["jc_limit"]) > 0 for r in ev)  # J_C beside the CVs
     assert [r["total_steps"] for r in rows(d)] == ["200", "400"]
     assert sweep.run_status(sweep.specs_from_args(sweep.parse_args(args))[0]) == "done"

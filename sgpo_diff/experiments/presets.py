@@ -12,7 +12,7 @@ __all__ = ["EVAL_COLUMNS", "PRESETS", "REAL_EVAL", "Variant", "env_short"]
 
 REAL_EVAL = {"envs_bullet/JackalNav-v0": "envs_bullet/JackalNavReal-v0"}
 EVAL_COLUMNS = ["total_steps", "env", "episodes", "return_mean", "return_std", "cv_mean", "cv_std", "score_mean",
-                "score_std"]
+                "score_std", "jc", "jc_limit"]
 
 
 @dataclass(frozen=True)

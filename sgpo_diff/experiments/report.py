@@ -81,6 +81,7 @@ class Run:
     real: list[dict] = field(default_factory=list)
     offline: dict = field(default_factory=dict)
     left_out: list[Path] = field(default_factory=list)  # duplicates of this run that the report left out
+    algo: str = ""              # the update rule (config.yaml's algo)
 
     def col(self, name: str) -> np.ndarray:
         return np.array([_float(r.get(name)) for r in self.rows])
@@ -121,6 +122,14 @@ def _preset_variants(label: str) -> list:
 
 def _variant_keys(label: str) -> set[str]:
     return {k for v in _preset_variants(label) for k in v.sets}
+
+
+def _variant_of(algo: str, diff: dict):
+    """The preset curve (``presets.Variant``) of ``algo`` whose settings are exactly ``diff``, or None."""
+    from sgpo_diff.experiments.presets import PRESETS
+
+    return next((v for p in PRESETS.values() for v in p["variants"] if v.algo == algo and v.sets
+                 and json.dumps(v.sets, sort_keys=True) == json.dumps(diff, sort_keys=True)), None)
 
 
 def _preset_title(label: str) -> str:
@@ -165,7 +174,7 @@ def _load_run(d: Path) -> tuple[Run | None, dict]:
         raise ValueError("offline.csv has no row")
     cv_limit = math.nan if T is None else float(cfg["cost_limit_per_step"]) * T  # no time limit: no CV limit per episode
     return Run(d, cfg["env"], label, title, int(cfg["seed"]), int(cfg["steps_per_epoch"]), cv_limit, rows, real,
-               offline_rows[0] if offline_rows else {}), diff
+               offline_rows[0] if offline_rows else {}, algo=cfg["algo"]), diff
 
 
 def _roots(runs_dirs: str | Path | Sequence[str | Path]) -> list[Path]:
@@ -191,7 +200,8 @@ def load_runs(runs_dir: str | Path | Sequence[str | Path], duplicates: str = "er
     """Every run directory below ``runs_dir`` (one directory or several) with at least one progress row (a run
     whose env cannot be resolved, ``envs.env_spec``, is skipped with a line that names it). A run whose config
     differs from its algorithm's defaults (beyond the sweep variant's own keys) is its own curve, titled with the
-    difference, e.g. "SGPO (sg_fallback=descend)". Two runs of one curve with the same seed are an error (each
+    difference, e.g. "SGPO (sg_fallback=descend)", unless the difference is exactly a preset curve's settings:
+    then it is that curve (an SGPO run with horizons=[1,6,11,16,21] is ``sgpo-M5``, "SGPO M={1,6,...,21}"). Two runs of one curve with the same seed are an error (each
     seed counts once in a mean), unless ``duplicates`` says which to keep (:func:`choose_duplicates`). A run of
     an env without a time limit has no CV limit per episode (``cv_limit`` NaN): the report gives its CVs per
     1000 steps and J_C."""
@@ -213,7 +223,10 @@ def load_runs(runs_dir: str | Path | Sequence[str | Path], duplicates: str = "er
         common = {k for k in diffs[idx[0]] if all(k in diffs[i] and diffs[i][k] == diffs[idx[0]][k] for i in idx)}
         for i in idx:
             diff = {k: v for k, v in diffs[i].items() if k not in common}
-            if diff:
+            same = _variant_of(runs[i].algo, diff) if diff else None
+            if same is not None:  # its config is a preset curve's (SGPO with M = {1, 6, ..., 21}): that curve
+                runs[i].label, runs[i].title = same.label, same.title or same.label.upper()
+            elif diff:
                 runs[i].label, runs[i].title = f"{runs[i].label} ({_suffix(diff)})", f"{runs[i].title} ({_suffix(diff)})"
     return choose_duplicates(runs, duplicates)
 
@@ -443,8 +456,11 @@ def evaluations_table(paths: list[Path]) -> str:
 
 
 def real_table(env: str, groups: dict[str, list[Run]]) -> str:
+    """The real-variant evaluations (eval_real.csv) per curve and env step: return, CV per episode, J_C (the
+    evaluator's estimate, with its limit D; n/a for rows written before evaluations estimated it) and score."""
     lines = [f"### {env}: evaluations on the real variant", "",
-             "| algorithm | env steps | real env | return | CV/episode | score | seeds |", "|---|---:|---|---:|---:|---:|---:|"]
+             "| algorithm | env steps | real env | return | CV/episode | J_C | score | seeds |",
+             "|---|---:|---|---:|---:|---:|---:|---:|"]
     for runs in groups.values():
         by_step: dict[int, list[dict]] = {}
         for r in runs:
@@ -452,8 +468,10 @@ def real_table(env: str, groups: dict[str, list[Run]]) -> str:
                 by_step.setdefault(int(row["total_steps"]), []).append(row)
         for st, rows in sorted(by_step.items()):
             f = lambda k, rows=rows: [float(x[k]) for x in rows]  # noqa: E731
+            with_jc = all(x.get("jc") not in (None, "") for x in rows)
+            jc = (f"{_ms(f('jc'), '.2f')} (D {float(rows[0]['jc_limit']):.2f})" if with_jc else "n/a")
             lines.append(f"| {runs[0].title} | {st:,} | {rows[0]['env']} | {_ms(f('return_mean'), '.2f')} | "
-                         f"{_ms(f('cv_mean'), '.1f')} | {_ms(f('score_mean'), '.3f')} | {len(rows)} |")
+                         f"{_ms(f('cv_mean'), '.1f')} | {jc} | {_ms(f('score_mean'), '.3f')} | {len(rows)} |")
     return "\n".join(lines) + "\n"
 
 

@@ -258,13 +258,7 @@ def evaluate_on(run_dir: str | Path, env: str, episodes: int = 10, seed: int = 1
 
 
 def append_eval(run_dir: Path, row: dict) -> None:
-    p = run_dir / "eval_real.csv"
-    new = not p.exists()
-    with p.open("a", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=EVAL_COLUMNS)
-        if new:
-            w.writeheader()
-        w.writerow(row)
+    rundir.append_csv_row(run_dir / "eval_real.csv", EVAL_COLUMNS, row)
 
 
 def _evaluate_real_subprocess(spec: RunSpec, nice: int) -> None:
