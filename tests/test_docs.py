@@ -144,3 +144,26 @@ def test_the_command_check_catches_what_it_should(tmp_path, capsys):
     assert check_command("python -m sgpo_diff.bench {safeguard,envs} [--quick]", tmp_path) is None
     assert commands("a\nsgpo-train --seed 1 \\\n    --num-envs 2   # note\nfor s in 1 2; do sgpo-evaluate r\n") == [
         "sgpo-train --seed 1 --num-envs 2", "sgpo-evaluate r"]
+
+
+LINK = re.compile(r"\]\(([^)\s]+)\)")
+
+
+def broken_links(paths: list[Path]) -> list[str]:
+    """Relative Markdown links (``[text](path#anchor)``) of ``paths`` whose file does not exist."""
+    out = []
+    for path in paths:
+        for m in LINK.finditer(path.read_text()):
+            target = m.group(1).split("#", 1)[0]
+            if not target or re.match(r"[a-z]+:", target):  # an anchor in the same file, or a URL
+                continue
+            if not (path.parent / target).exists():
+                out.append(f"{path.relative_to(ROOT) if path.is_relative_to(ROOT) else path}: {m.group(1)}")
+    return out
+
+
+def test_every_relative_link_leads_to_a_file(tmp_path):
+    assert broken_links([ROOT / "README.md", ROOT / "CHANGELOG.md", *sorted((ROOT / "docs").rglob("*.md"))]) == []
+    page = tmp_path / "a.md"
+    page.write_text("[ok](a.md) [anchor](#x) [url](https://example.org) [gone](missing/README.md#y)")
+    assert broken_links([page]) == [f"{page}: missing/README.md#y"]

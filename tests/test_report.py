@@ -81,7 +81,7 @@ def test_report_writes_the_markdown_and_the_plots(runs, tmp_path, capsys):
     assert "J_C limit: 2.5;" in md
     assert "| CPO | 4,000 | 2,000 | 75 ± 25 | 4.50 ± 0.50 | 1.550 ± 0.050 | 2.2 ± 0.2 | 15.0 ± 5.0 | 2.00 ± 0.33 |" in md
     assert "| PPO | not reached | not reached | 500 | 9.00 |" in md
-    assert "| SGPO-M3 | 0 | 0 |" in md and "![PointGoal-v0](PointGoal-v0.png)" in md
+    assert "| SGPO M={1,6,11} | 0 | 0 |" in md and "![PointGoal-v0](PointGoal-v0.png)" in md
     with Image.open(out / "PointGoal-v0.png") as im:
         assert im.size[0] > 200 and im.size[1] > 200
     assert (out / "PointGoal-v0.png").stat().st_size < 150_000
@@ -174,10 +174,10 @@ def test_figure5_layout_has_a_panel_per_paper_panel_and_lists_what_is_missing(ru
     assert (out / "fig5a_PointGoal.png").exists() and (out / "figure5.png").exists()
     assert (out / "fig5f_PointGoal_ablation.png").exists() and not (out / "fig5b_CarGoal.png").exists()
     a = md[md.index("### (a) PointGoal"):md.index("### (b)")]
-    assert "| CPO |" in a and "| PPO |" in a and "SGPO-M3" not in a
+    assert "| CPO |" in a and "| PPO |" in a and "SGPO M={1,6,11}" not in a
     assert "| RRL |" in a and "150,000 (7,000) |" in a and "offline steps (CVs)" in a
     f = md[md.index("### (f)"):md.index("## Still missing")]
-    assert "SGPO-M3" in f and "| CPO |" not in f
+    assert "SGPO M={1,6,11}" in f and "| CPO |" not in f
     assert "### (b) CarGoal\n\nNo runs yet." in md
     missing = md[md.index("## Still missing"):]
     assert "- (a) PointGoal sgpo: no run for seeds 0, 1, 2, 3, 4" in missing
@@ -260,7 +260,7 @@ def test_figures_are_grids_of_three_with_one_legend_below_the_axes_and_the_limit
         assert "CV limit (2.5/episode)" in [line.get_label() for line in ax_c.get_lines()]
         assert max(ax_c.get_lines()[0].get_xdata()) == pytest.approx(0.005)  # 5,000 steps
     (legend,) = fig.legends
-    assert [t.get_text() for t in legend.get_texts()] == ["CPO", "PPO", "SGPO-M3", "CV limit (2.5/episode)"]
+    assert [t.get_text() for t in legend.get_texts()] == ["CPO", "PPO", "SGPO M={1,6,11}", "CV limit (2.5/episode)"]
     fig.canvas.draw()
     top = legend.get_window_extent().y1
     assert all(top <= ax.get_window_extent().y0 + 1 for pair in pairs for ax in pair)
@@ -376,5 +376,10 @@ def test_a_run_without_a_title_gets_its_presets_title(tmp_path):
     write_run(r / "a", "ppo-lag", 0, [1, 1], [1, 1], 0.0)
     write_run(r / "b", "ppo", 0, [1, 1], [1, 1], 0.0)
     (r / "a" / "sweep.json").write_text(json.dumps({"label": "ppo-lag", "title": ""}))
+    write_run(r / "c", "sgpo", 0, [1, 1], [1, 1], 0.0, label="sgpo")
+    (r / "c" / "sweep.json").write_text(json.dumps({"label": "sgpo", "title": "SGPO, ours"}))  # a title of its own
     g = report.group(report.load_runs(r))[ENV]
-    assert {lab: runs[0].title for lab, runs in g.items()} == {"ppo-lag": "PPO-Lagrangian", "ppo": "PPO"}
+    assert {lab: runs[0].title for lab, runs in g.items()} == {"ppo-lag": "PPO-Lagrangian", "ppo": "PPO",
+                                                               "sgpo": "SGPO, ours"}
+    (r / "a" / "sweep.json").write_text(json.dumps({"label": "ppo-lag", "title": "PPO-LAG"}))  # the sweep's default
+    assert report.group(report.load_runs(r))[ENV]["ppo-lag"][0].title == "PPO-Lagrangian"

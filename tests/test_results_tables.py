@@ -13,15 +13,13 @@ import pytest
 from sgpo_diff.experiments import report
 
 RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
-# results folder -> the run directories its results.md was made from (its README's remake command)
+# results folder -> the run directories its results.md was made from (its README's remake command); figure5's
+# tables are the report's Figure 5 layout (``report --figure5``: one table per panel)
 FOLDERS = {
-    "goal_1m": ["goal_1m/runs"],
-    "doggo_500k": ["doggo_500k/runs"],
-    "jackal": ["jackal/runs"],
-    "ablation_1m": ["ablation_1m/runs", "goal_1m/runs/PointGoal/sgpo"],
+    "figure5": ["figure5/runs"],
     "safety_gymnasium": ["safety_gymnasium/runs"],
-    "derived_horizons_1m": ["derived_horizons_1m/runs", "goal_1m/runs"],
-    "derived_horizons_jackal": ["derived_horizons_jackal/runs", "jackal/runs"],
+    "earlier/paper_horizons": ["earlier/paper_horizons/runs"],
+    "earlier/safety_gymnasium_k10": ["earlier/safety_gymnasium_k10/runs"],
 }
 KEYS = ("steps to constraint", "training CVs", "final score")
 
@@ -54,7 +52,12 @@ def test_table_rows_are_read_by_header():
 def test_every_table_row_is_recomputed_from_the_committed_runs(folder):
     with contextlib.redirect_stderr(io.StringIO()):
         runs = report.load_runs([RESULTS / d for d in FOLDERS[folder]])
-    tables = [report.results_table(env, g, 3) for env, g in report.group(runs).items()]
+    groups = report.group(runs)
+    if folder == "figure5":
+        tables = [report.results_table(p.title, report.panel_groups(p, groups), 3) for p in report.FIGURE5
+                  if not p.real and report.panel_groups(p, groups)]
+    else:
+        tables = [report.results_table(env, g, 3) for env, g in groups.items()]
     recomputed = key_values([r for t in tables for r in table_rows(t)])
     committed = key_values(table_rows((RESULTS / folder / "results.md").read_text()))
     assert recomputed and committed == recomputed, (folder, committed, recomputed)
@@ -62,7 +65,7 @@ def test_every_table_row_is_recomputed_from_the_committed_runs(folder):
 
 def test_the_check_fails_on_a_changed_number(tmp_path):
     """A table whose training CVs differ by one is caught."""
-    md = (RESULTS / "goal_1m" / "results.md").read_text()
+    md = (RESULTS / "figure5" / "results.md").read_text()
     rows = key_values(table_rows(md))
     cvs = rows[0][1]
     changed = md.replace(f"| {cvs} |", f"| {cvs}0 |", 1)

@@ -212,3 +212,9 @@ def test_jackal_runs_are_trained_in_chunks_with_real_env_evaluations(tmp_path):
     assert all(float(r["jc"]) >= 0 and float(r["jc_limit"]) > 0 for r in ev)  # J_C beside the CVs
     assert [r["total_steps"] for r in rows(d)] == ["200", "400"]
     assert sweep.run_status(sweep.specs_from_args(sweep.parse_args(args))[0]) == "done"
+
+
+def test_plain_algorithms_get_the_legend_text_of_the_paper_preset():
+    specs = sweep.specs_from_args(sweep.parse_args(["--algos", "ppo-lag,sgpo,trpo", "--envs", "PointGoal",
+                                                    "--out", "unused", "--seeds", "1"]))
+    assert [s.title for s in specs] == ["PPO-Lagrangian", "SGPO", "TRPO"]

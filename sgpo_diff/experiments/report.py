@@ -63,7 +63,7 @@ from sgpo_diff.envs import time_limit
 from sgpo_diff.rundir import RunDirError, read_progress, read_regular
 
 COLOURS = {"sgpo": "tab:blue", "cpo": "tab:orange", "rrl": "tab:green", "ppo": "tab:red", "ppo-lag": "tab:purple"}
-OTHER_COLOURS = ["tab:brown", "tab:pink", "tab:gray", "tab:olive", "tab:cyan", "black"]
+OTHER_COLOURS = ["tab:brown", "tab:pink", "tab:gray", "tab:olive", "tab:cyan", "darkgoldenrod"]  # black: the limit
 ORDER = ["sgpo", "cpo", "rrl", "ppo"]
 ENV_ORDER = ["PointGoal", "CarGoal", "DoggoGoal", "JackalNav"]  # Figure 5 a-d
 
@@ -167,7 +167,9 @@ def _load_run(d: Path) -> tuple[Run | None, dict]:
     T = time_limit(cfg["env"], env_kwargs, run_dir=d)  # first: resolves (imports) the env the run's way
     label = str(spec.get("label", cfg["algo"]))
     diff = {k: v for k, v in config_differences(cfg).items() if k not in _variant_keys(label)}
-    title = str(spec.get("title") or _preset_title(label) or label.upper())
+    title = str(spec.get("title") or "")
+    if not title or title == label.upper():  # the sweep's default for a curve without a title: its preset's
+        title = _preset_title(label) or label.upper()
     real = _read_csv(d / "eval_real.csv") if (d / "eval_real.csv").exists() else []
     offline_rows = _read_csv(d / "offline.csv") if (d / "offline.csv").exists() else []
     if (d / "offline.csv").exists() and not offline_rows:

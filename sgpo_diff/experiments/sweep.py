@@ -403,7 +403,8 @@ def specs_from_args(a: argparse.Namespace) -> list[RunSpec]:
             if x not in cfgmod.ALGO_NAMES and x not in own:
                 names = ", ".join([*own, *(n for n in cfgmod.ALGO_NAMES if n not in own)])
                 raise ConfigError(f"--algos: unknown algorithm {x!r}; choose from {names}")
-        variants = [own[x] if x in own else Variant(x, x, title=x.upper()) for x in algos]
+        paper = {v.label: v.title for v in PRESETS["paper"]["variants"]}  # the algorithms' legend texts
+        variants = [own[x] if x in own else Variant(x, x, title=paper.get(x, x.upper())) for x in algos]
     elif preset:
         variants = preset["variants"]
     else:
