@@ -383,3 +383,31 @@ def test_a_run_without_a_title_gets_its_presets_title(tmp_path):
                                                                "sgpo": "SGPO, ours"}
     (r / "a" / "sweep.json").write_text(json.dumps({"label": "ppo-lag", "title": "PPO-LAG"}))  # the sweep's default
     assert report.group(report.load_runs(r))[ENV]["ppo-lag"][0].title == "PPO-Lagrangian"
+
+
+def test_the_same_runs_give_the_same_files_byte_for_byte(runs, tmp_path):
+    import time
+
+    report.report(runs, tmp_path / "one")
+    time.sleep(1.1)  # a timestamp in a file would now differ
+    report.report(runs, tmp_path / "two")
+    names = sorted(p.name for p in (tmp_path / "one").iterdir())
+    assert "PointGoal-v0.pdf" in names and names == sorted(p.name for p in (tmp_path / "two").iterdir())
+    for name in names:
+        assert (tmp_path / "one" / name).read_bytes() == (tmp_path / "two" / name).read_bytes(), name
+
+
+def test_the_legend_of_a_one_panel_figure_fits_inside_it(tmp_path):
+    r = tmp_path / "r"
+    for k, m in enumerate(["[1]", "[1, 6, 11]", "[1, 6, 11, 16, 21]", "[1, 6, 11, 16, 21, 26, 31]"]):
+        write_run(r / f"m{k}", "sgpo", 0, [1, 1], [1, 1], 0.0)
+        with (r / f"m{k}" / "config.yaml").open("a") as f:
+            f.write(f"horizons: {m}\n")
+    write_run(r / "sl", "sl", 0, [1, 1], [1, 1], 0.0)
+    g = report.group(report.load_runs(r))[ENV]
+    plt, fig, _ = report.draw_panels([{"env": ENV, "groups": g, "title": "(f)"}])
+    fig.canvas.draw()
+    (legend,) = fig.legends
+    box, page = legend.get_window_extent(), fig.bbox
+    assert page.x0 <= box.x0 and box.x1 <= page.x1 and page.y0 <= box.y0, (box, page)
+    plt.close(fig)

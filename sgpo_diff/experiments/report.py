@@ -582,8 +582,8 @@ def draw_panels(panels: list[dict], smooth: int = SMOOTH_DEFAULT, band: float = 
     for ax_s, ax_c in pairs:
         for line in [*ax_s.get_lines(), *ax_c.get_lines()]:
             handles.setdefault(line.get_label(), line)
-    fig.legend(list(handles.values()), list(handles), loc="outside lower center", ncols=min(len(handles), 4),
-               fontsize=8, frameon=False)
+    fig.legend(list(handles.values()), list(handles), loc="outside lower center", fontsize=8, frameon=False,
+               ncols=min(len(handles), 2 if ncols == 1 else 4))  # a one-panel figure is narrow: two columns
     return plt, fig, pairs
 
 
@@ -592,7 +592,7 @@ def _save_small(fig, path: Path, dpi: int = DPI) -> None:
     plots have few colours)."""
     from PIL import Image
 
-    fig.savefig(path.with_suffix(".pdf"))
+    fig.savefig(path.with_suffix(".pdf"), metadata={"CreationDate": None})  # the same runs, the same bytes
     fig.savefig(path, dpi=dpi)
     with Image.open(path) as im:
         small = im.convert("RGB").quantize(colors=128)
