@@ -1,4 +1,5 @@
 """bench profile: every part of the loop it names is found in a real profile (a renamed function would read 0)."""
+import pytest
 
 from sgpo_diff.bench import profile
 
@@ -35,3 +36,35 @@ def test_per_task_train_bench_gives_a_row_per_task(monkeypatch):
     assert "| PointGoal-v0 | 1,000 | 600 | 500 | 0.50 | 1.20x |" in md and "| JackalNav-v0 |" in md
     assert calls == [("cpo", "envs_bullet/PointGoal-v0", 8), ("sgpo", "envs_bullet/PointGoal-v0", 8),
                      ("cpo", "envs_bullet/JackalNav-v0", 8), ("sgpo", "envs_bullet/JackalNav-v0", 8)]
+
+
+def test_lanes_bench_runs_its_commands_at_once_and_reads_their_rates(tmp_path, monkeypatch):
+    """bench lanes: its train command is one train accepts (every key resolves), the runs of a lane start
+    together and each rate is read from its own progress.csv; the table reports the lower lane against the rate
+    alone (the trainings themselves are stubbed: the real one is a benchmark, never a test)."""
+    import sys
+
+    from sgpo_diff import train
+    from sgpo_diff.bench import lanes
+
+    cmd = lanes.command("sgpo", "envs_bullet/CarGoal-v0", 1, 3, 8000, tmp_path, {"vector": "sync"})
+    cfg, run_dir, resume = train._resolve_from_args(train.parse_args(cmd[3:]))
+    assert (cfg.seed, cfg.total_steps, cfg.steps_per_epoch, cfg.vector, cfg.tensorboard) == (1, 24000, 8000, "sync",
+                                                                                           False)
+    assert run_dir == tmp_path / "s1" and not resume
+    rows = [{"wall_time": "2.0", "rollout_s": "1.5", "update_s": "0.5"},
+            {"wall_time": "4.0", "rollout_s": "1.5", "update_s": "0.5"}]
+    assert lanes.rate(rows, 1000) == 2000 / 4.0  # the first row's own epoch counts: from 0 s to 4 s
+    writer = ("import csv, sys, time; from pathlib import Path; d = Path(sys.argv[1]); d.mkdir(); w = csv.writer("
+              "(d / 'progress.csv').open('w')); w.writerow(['wall_time', 'rollout_s', 'update_s']); "
+              "[w.writerow([t, 0.5, 0.5]) for t in (1.0, 2.0, float(sys.argv[2]))]")
+    dirs = [tmp_path / "a", tmp_path / "b"]
+    got = lanes.run_together([[sys.executable, "-c", writer, str(dirs[0]), "3.0"],
+                              [sys.executable, "-c", writer, str(dirs[1]), "5.0"]], dirs, 100)
+    assert got == [200 / 2.0, 200 / 4.0]
+    with pytest.raises(RuntimeError, match="failed"):
+        lanes.run_together([[sys.executable, "-c", "raise SystemExit(3)"]], dirs[:1], 100)
+    monkeypatch.setattr(lanes, "lanes", lambda env, sets, epochs, steps_per_epoch: {
+        "alone": 1000.0, "lanes": [900.0, 700.0], "kept": 0.7})
+    md = lanes.run(tasks=(("envs_bullet/PointGoal-v0", {}),))
+    assert "| PointGoal-v0 | default | 1,000 | 900 | 700 | 0.70 |" in md and "target: each lane >= 0.8" in md

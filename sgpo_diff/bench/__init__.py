@@ -1,4 +1,4 @@
-"""Benchmarks: ``python -m sgpo_diff.bench {safeguard,envs,train,act,safety_gymnasium,profile,all}``, and ``compare``.
+"""Benchmarks: ``python -m sgpo_diff.bench {safeguard,envs,train,act,safety_gymnasium,profile,lanes,all}``, and ``compare``.
 
 Speed is measured here, never asserted in tests. Each figure is the best (minimum) over repeats of the wall
 time per action, as ``timeit`` recommends: other processes on the machine only ever add time.
@@ -174,8 +174,14 @@ def bench_safety_gymnasium(quick: bool = False) -> str:
     return safety_gymnasium.run(quick=quick)
 
 
+def bench_lanes(quick: bool = False) -> str:
+    from sgpo_diff.bench import lanes
+
+    return lanes.run(quick=quick)
+
+
 BENCHES = {"safeguard": bench_safeguard, "envs": bench_envs, "train": bench_train, "act": bench_act,
-           "safety_gymnasium": bench_safety_gymnasium, "profile": bench_profile}
+           "safety_gymnasium": bench_safety_gymnasium, "profile": bench_profile, "lanes": bench_lanes}
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,4 +1,4 @@
-"""``python -m sgpo_diff.bench {safeguard,envs,train,safety_gymnasium,profile,all,compare}``."""
+"""``python -m sgpo_diff.bench {safeguard,envs,train,act,safety_gymnasium,profile,lanes,all,compare}``."""
 
 import sys
 

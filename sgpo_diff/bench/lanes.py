@@ -1,0 +1,87 @@
+"""``bench lanes``: do two trainings side by side each keep their one-process rate?
+
+Per task, SGPO trains alone (one ``python -m sgpo_diff.train`` process), then two trainings start at once (seeds 0
+and 1: two lanes, as a sweep with ``--jobs 2`` or two sweeps side by side run them). A run's rate is its env
+steps over its epochs' wall time, the first epoch (warm-up) left out, as in ``bench train``. The target on the
+2-core machine: each lane keeps at least 0.8 of the rate alone. Safety-Gymnasium's tasks run with their default
+``vector: async`` (8 worker processes per training) and with ``vector: sync``.
+"""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+TASKS: tuple[tuple[str, dict], ...] = (
+    ("envs_bullet/PointGoal-v0", {}), ("envs_bullet/CarGoal-v0", {}), ("envs_bullet/JackalNav-v0", {}),
+    ("envs_bullet/DoggoGoal-v0", {}), ("sgpo_diff/SafetyPointGoal1-v0", {}),
+    ("sgpo_diff/SafetyPointGoal1-v0", {"vector": "sync"}))
+TARGET = 0.8
+
+
+def rate(rows: list[dict], steps_per_epoch: int) -> float:
+    """Env steps per second over ``rows`` (progress.csv rows, the warm-up epoch already left out): their steps
+    over the wall time from the start of the first to the end of the last."""
+    first = rows[0]
+    wall = float(rows[-1]["wall_time"]) - float(first["wall_time"]) + float(first["rollout_s"]) + float(first["update_s"])
+    return len(rows) * steps_per_epoch / wall
+
+
+def command(algo: str, env: str, seed: int, epochs: int, steps_per_epoch: int, logdir: Path, sets: dict) -> list[str]:
+    keys = {"steps_per_epoch": steps_per_epoch, "tensorboard": "false", "progress_bar": "false",
+            "run_name": f"s{seed}", **sets}
+    return [sys.executable, "-m", "sgpo_diff.train", "--algo", algo, "--env", env, "--seed", str(seed),
+            "--total-steps", str(epochs * steps_per_epoch), "--logdir", str(logdir),
+            *(x for k, v in keys.items() for x in ("--set", f"{k}={v}"))]
+
+
+def run_together(commands: list[list[str]], run_dirs: list[Path], steps_per_epoch: int) -> list[float]:
+    """Start every command at once, wait for all; the rate of each run (RuntimeError naming a failed one)."""
+    procs = [subprocess.Popen(c, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True) for c in commands]
+    errors = [p.communicate()[1] for p in procs]
+    for p, err, c in zip(procs, errors, commands):
+        if p.returncode != 0:
+            raise RuntimeError(f"{' '.join(c[2:])} failed: {(err or '').strip().splitlines()[-1:]}")
+    out = []
+    for d in run_dirs:
+        with (d / "progress.csv").open() as f:
+            out.append(rate(list(csv.DictReader(f))[1:], steps_per_epoch))
+    return out
+
+
+def lanes(env: str, sets: dict, algo: str = "sgpo", epochs: int = 3, steps_per_epoch: int = 8000) -> dict:
+    """SGPO on ``env`` alone, then two at once: {"alone": steps/s, "lanes": [steps/s, steps/s], "kept": min
+    lane / alone}."""
+    with tempfile.TemporaryDirectory() as tmp:
+        alone_dir, two_dir = Path(tmp) / "alone", Path(tmp) / "two"
+        (alone,) = run_together([command(algo, env, 0, epochs, steps_per_epoch, alone_dir, sets)],
+                                [alone_dir / "s0"], steps_per_epoch)
+        both = run_together([command(algo, env, s, epochs, steps_per_epoch, two_dir, sets) for s in (0, 1)],
+                            [two_dir / "s0", two_dir / "s1"], steps_per_epoch)
+    return {"alone": alone, "lanes": both, "kept": min(both) / alone}
+
+
+def run(quick: bool = False, tasks: tuple[tuple[str, dict], ...] = TASKS) -> str:
+    """The Markdown table of :func:`lanes` per task (quick: PointGoal only, 2 epochs of 2000 steps); a
+    Safety-Gymnasium task without its worker is skipped with a line."""
+    from sgpo_diff import safety_gymnasium as sg
+
+    epochs, spe = (2, 2000) if quick else (3, 8000)
+    lines = ["| task | vector | alone (steps/s) | lane 1 | lane 2 | each lane / alone (the lower) |",
+             "|---|---|---:|---:|---:|---:|"]
+    for env, sets in tasks[:1] if quick else tasks:
+        if env.startswith("sgpo_diff/"):
+            try:
+                sg.worker_python()
+            except sg.WorkerError as e:
+                lines.append(f"| {env.split('/')[-1]} | {sets.get('vector', 'default')} | skipped: {e} | | | |")
+                continue
+        r = lanes(env, sets, epochs=epochs, steps_per_epoch=spe)
+        lines.append(f"| {env.split('/')[-1]} | {sets.get('vector', 'default')} | {r['alone']:,.0f} | "
+                     f"{r['lanes'][0]:,.0f} | {r['lanes'][1]:,.0f} | {r['kept']:.2f} |")
+    lines.append(f"\nSGPO, {epochs} epochs of {spe} steps per run, the first left out; two lanes: seeds 0 and 1 "
+                 f"started at once; target: each lane >= {TARGET} of the rate alone.")
+    return "\n".join(lines)
