@@ -68,3 +68,28 @@ def test_lanes_bench_runs_its_commands_at_once_and_reads_their_rates(tmp_path, m
         "alone": 1000.0, "lanes": [900.0, 700.0], "kept": 0.7})
     md = lanes.run(tasks=(("envs_bullet/PointGoal-v0", {}),))
     assert "| PointGoal-v0 | default | 1,000 | 900 | 700 | 0.70 |" in md and "target: each lane >= 0.8" in md
+
+
+def test_floor_sums_the_runs_steps_and_time_against_the_bare_rate(tmp_path, monkeypatch, capsys):
+    """bench floor on two committed-style runs and an RRL run with its offline phase: the env steps and seconds
+    summed per task (offline included), the floor their steps over the bare rate; a missing folder is one line."""
+    from sgpo_diff.bench import floor
+    from sgpo_diff.bench import train as bench_train
+    from sgpo_diff.bench.__init__ import main
+
+    for name, algo, wall in (("a", "cpo", 100.0), ("b", "rrl", 300.0)):
+        d = tmp_path / "runs" / name
+        d.mkdir(parents=True)
+        (d / "config.yaml").write_text(f"algo: {algo}\nenv: envs_bullet/PointGoal-v0\nseed: 0\n"
+                                       "steps_per_epoch: 1000\ncost_limit_per_step: 0.025\n")
+        (d / "progress.csv").write_text("total_steps,epoch,ep_cv,ep_return,wall_time\n"
+                                        f"1000,1,1,1,{wall / 2}\n2000,2,1,1,{wall}\n")
+    (tmp_path / "runs" / "b" / "offline.csv").write_text("offline_steps,offline_cv,offline_s\n1000,5,50.0\n")
+    sums = floor.totals([tmp_path / "runs"])
+    assert sums == {"envs_bullet/PointGoal-v0": {"runs": 2, "steps": 5000, "seconds": 450.0}}
+    md = floor.table(sums, {"envs_bullet/PointGoal-v0": 10.0})  # floor 500 s: 0.14 h; run time 450 s
+    assert "| PointGoal-v0 | 2 | 5,000 | 10 | 0.14 | 0.12 | 0.90x |" in md and "| all | 2 | 5,000 |" in md
+    monkeypatch.setattr(bench_train, "bare_rate", lambda env, seconds: 10.0)
+    assert main(["floor", "--runs", str(tmp_path / "runs")]) == 0 and "0.90x" in capsys.readouterr().out
+    assert main(["floor"]) == 2 and "floor needs --runs" in capsys.readouterr().err
+    assert main(["floor", "--runs", str(tmp_path / "none")]) == 2 and "not a directory" in capsys.readouterr().err

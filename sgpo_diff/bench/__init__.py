@@ -1,4 +1,4 @@
-"""Benchmarks: ``python -m sgpo_diff.bench {safeguard,envs,train,act,safety_gymnasium,profile,lanes,all}``, and ``compare``.
+"""Benchmarks: ``python -m sgpo_diff.bench {safeguard,envs,train,act,safety_gymnasium,profile,lanes,all}``, ``compare`` and ``floor``.
 
 Speed is measured here, never asserted in tests. Each figure is the best (minimum) over repeats of the wall
 time per action, as ``timeit`` recommends: other processes on the machine only ever add time.
@@ -186,12 +186,14 @@ BENCHES = {"safeguard": bench_safeguard, "envs": bench_envs, "train": bench_trai
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m sgpo_diff.bench", description=__doc__.splitlines()[0])
-    parser.add_argument("which", choices=[*BENCHES, "all", "compare"],
-                        help="what to benchmark (compare: the safeguard rows against another checkout's code)")
+    parser.add_argument("which", choices=[*BENCHES, "all", "compare", "floor"],
+                        help="what to benchmark (compare: the safeguard rows against another checkout's code; "
+                             "floor: --runs' training time against the bare envs' time for their env steps)")
     parser.add_argument("--quick", action="store_true", help="shorter timings (noisier), for smoke runs")
     parser.add_argument("--other", type=Path, help="compare: the root of the other checkout (e.g. a git worktree)")
     parser.add_argument("--rounds", type=int, default=5, help="compare: alternating rounds per row (default 5)")
     parser.add_argument("--threads", type=int, default=1, help="compare: torch threads in each worker (default 1)")
+    parser.add_argument("--runs", type=Path, nargs="+", help="floor: run directories (e.g. docs/results/figure5/runs)")
     return parser
 
 
@@ -206,6 +208,18 @@ def main(argv: list[str] | None = None) -> int:
         try:
             print(compare(args.other, args.rounds, args.threads, quick=args.quick))
         except (ValueError, RuntimeError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        return 0
+    if args.which == "floor":
+        from sgpo_diff.bench.floor import run as floor
+
+        if not args.runs:
+            print("error: floor needs --runs DIR [DIR ...], the run directories to measure", file=sys.stderr)
+            return 2
+        try:
+            print(floor(args.runs, 1.0 if args.quick else 2.0))
+        except (FileNotFoundError, ValueError) as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
         return 0
