@@ -411,3 +411,19 @@ def test_the_legend_of_a_one_panel_figure_fits_inside_it(tmp_path):
     box, page = legend.get_window_extent(), fig.bbox
     assert page.x0 <= box.x0 and box.x1 <= page.x1 and page.y0 <= box.y0, (box, page)
     plt.close(fig)
+
+
+def test_the_cv_band_stops_at_zero_and_the_score_band_does_not(tmp_path):
+    """One standard deviation around a small mean CV would reach below 0: the band stops there (no run has fewer
+    than 0 CVs); the score band, which can be negative, is not cut."""
+    r = tmp_path / "r"
+    write_run(r / "a", "cpo", 0, [0, 0, 0], [-3, -3, -3], 0.0)
+    write_run(r / "b", "cpo", 1, [0, 0, 0], [-3, -3, -3], 0.0)
+    write_run(r / "c", "cpo", 2, [9, 9, 9], [3, 3, 3], 0.0)  # CVs: mean 3, std 4.24
+    g = report.group(report.load_runs(r))[ENV]
+    plt, fig, pairs = report.draw_panels([{"env": ENV, "groups": g}], smooth=1, band=1.0)
+    ((ax_s, ax_c),) = pairs
+    (cv_band,), (score_band,) = ax_c.collections, ax_s.collections
+    assert cv_band.get_paths()[0].vertices[:, 1].min() == 0.0
+    assert score_band.get_paths()[0].vertices[:, 1].min() < -1.0
+    plt.close(fig)

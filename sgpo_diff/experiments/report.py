@@ -516,8 +516,8 @@ def caption(groups: dict[str, list[Run]], smooth: int = SMOOTH_DEFAULT, real: bo
 def _draw(ax_s, ax_c, env: str, groups: dict[str, list[Run]], real: bool = False, title: str | None = None,
           smooth: int = SMOOTH_DEFAULT, band: float = 0.2) -> None:
     """Score (ax_s) and CV per episode (ax_c) of one env against env steps in millions: mean over seeds, a band of
-    ``band`` standard deviations (the paper: 1/5), the CV limit in black. The legend is the figure's
-    (:func:`draw_panels`), below the axes."""
+    ``band`` standard deviations (the paper: 1/5; on the CV axis cut at 0, below which no count lies), the CV
+    limit in black. The legend is the figure's (:func:`draw_panels`), below the axes."""
     cols = colours(list(groups))
     limit = next(iter(groups.values()))[0].cv_limit
     per_episode = math.isfinite(limit) or real  # without a time limit: CVs per 1000 steps, no limit line
@@ -539,7 +539,8 @@ def _draw(ax_s, ax_c, env: str, groups: dict[str, list[Run]], real: bool = False
                     m, sd = 1000 * m, 1000 * sd
             x = x / 1e6
             ax.plot(x, m, color=cols[label], lw=1.4, label=runs[0].title, marker="o" if real else None, ms=3)
-            ax.fill_between(x, m - band * sd, m + band * sd, color=cols[label], alpha=0.3 if band < 1 else 0.15, lw=0)
+            low = m - band * sd if ax is ax_s else np.maximum(m - band * sd, 0.0)  # no CV count is below 0
+            ax.fill_between(x, low, m + band * sd, color=cols[label], alpha=0.3 if band < 1 else 0.15, lw=0)
     if math.isfinite(limit):
         ax_c.axhline(limit, color="black", lw=1.2, label=f"CV limit ({limit:g}/episode)")
     ax_s.set_title(title or env.split("/")[-1] + (" (real-variant evaluations)" if real else ""), fontsize=10)
