@@ -204,9 +204,9 @@ def load_runs(runs_dir: str | Path | Sequence[str | Path], duplicates: str = "er
     differs from its algorithm's defaults (beyond the sweep variant's own keys) is its own curve, titled with the
     difference, e.g. "SGPO (sg_fallback=descend)", unless the difference is exactly a preset curve's settings:
     then it is that curve (an SGPO run with horizons=[1,6,11,16,21] is ``sgpo-M5``, "SGPO M={1,6,...,21}"). Two
-    runs of one curve with the same seed are an error (each seed counts once in a mean), unless ``duplicates`` says which to keep (:func:`choose_duplicates`). A run of
-    an env without a time limit has no CV limit per episode (``cv_limit`` NaN): the report gives its CVs per
-    1000 steps and J_C."""
+    runs of one curve with the same seed are an error (each seed counts once in a mean), unless ``duplicates``
+    says which to keep (:func:`choose_duplicates`). A run of an env without a time limit has no CV limit per
+    episode (``cv_limit`` NaN): the report gives its CVs per 1000 steps and J_C."""
     runs, diffs = [], []
     for d in _run_dirs(runs_dir):
         try:
