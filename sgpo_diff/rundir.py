@@ -183,12 +183,13 @@ def append_csv_row(path: str | Path, fieldnames: list[str], row: dict) -> None:
         with path.open(newline="") as f:
             reader = csv.DictReader(f)
             old = list(reader.fieldnames or [])
-            rows = list(reader) if old != list(fieldnames) else []
+            stale = old != list(fieldnames)
+            rows = list(reader) if stale else []  # read only where the header must be rewritten
         unknown = [c for c in old if c not in fieldnames]
         if unknown:
             raise ValueError(f"{path} has columns {', '.join(unknown)} this version does not write; "
                              f"move it aside to start a new file")
-        if old != list(fieldnames):
+        if stale:
             atomic_write_csv(path, list(fieldnames), rows)
     new = not path.exists() or path.stat().st_size == 0
     with path.open("a", newline="") as f:

@@ -15,19 +15,13 @@ import sys
 import tempfile
 from pathlib import Path
 
+from sgpo_diff.bench.train import rate
+
 TASKS: tuple[tuple[str, dict], ...] = (
     ("envs_bullet/PointGoal-v0", {}), ("envs_bullet/CarGoal-v0", {}), ("envs_bullet/JackalNav-v0", {}),
     ("envs_bullet/DoggoGoal-v0", {}), ("sgpo_diff/SafetyPointGoal1-v0", {}),
     ("sgpo_diff/SafetyPointGoal1-v0", {"vector": "sync"}))
 TARGET = 0.8
-
-
-def rate(rows: list[dict], steps_per_epoch: int) -> float:
-    """Env steps per second over ``rows`` (progress.csv rows, the warm-up epoch already left out): their steps
-    over the wall time from the start of the first to the end of the last."""
-    first = rows[0]
-    wall = float(rows[-1]["wall_time"]) - float(first["wall_time"]) + float(first["rollout_s"]) + float(first["update_s"])
-    return len(rows) * steps_per_epoch / wall
 
 
 def command(algo: str, env: str, seed: int, epochs: int, steps_per_epoch: int, logdir: Path, sets: dict) -> list[str]:

@@ -21,6 +21,14 @@ from sgpo_diff.train import train
 BARE_ENV = "envs_bullet/PointGoal-v0"
 
 
+def rate(rows: list[dict], steps_per_epoch: int) -> float:
+    """Env steps per second over ``rows`` (progress.csv rows, the warm-up epoch already left out): their steps
+    over the wall time from the start of the first to the end of the last."""
+    first = rows[0]
+    wall = float(rows[-1]["wall_time"]) - float(first["wall_time"]) + float(first["rollout_s"]) + float(first["update_s"])
+    return len(rows) * steps_per_epoch / wall
+
+
 def measure(num_envs: int, epochs: int, steps_per_epoch: int, algo: str = "cpo",
             env: str = "envs_bullet/PointGoal-v0", sets: dict | None = None) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
@@ -34,9 +42,8 @@ def measure(num_envs: int, epochs: int, steps_per_epoch: int, algo: str = "cpo",
             rows = list(csv.DictReader(f))[1:]
     roll = sum(float(r["rollout_s"]) for r in rows)
     upd = sum(float(r["update_s"]) for r in rows)
-    wall = float(rows[-1]["wall_time"]) - float(rows[0]["wall_time"]) + float(rows[0]["rollout_s"]) + float(rows[0]["update_s"])
     steps = len(rows) * steps_per_epoch
-    return {"num_envs": num_envs, "steps": steps, "end_to_end": steps / wall, "rollout": steps / roll,
+    return {"num_envs": num_envs, "steps": steps, "end_to_end": rate(rows, steps_per_epoch), "rollout": steps / roll,
             "update_s_per_epoch": upd / len(rows), "total_s": total,
             "epoch_s": [float(r["rollout_s"]) + float(r["update_s"]) for r in rows]}
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 
-__all__ = ["EVAL_COLUMNS", "PRESETS", "REAL_EVAL", "Variant", "env_short"]
+__all__ = ["EVAL_COLUMNS", "PRESETS", "REAL_EVAL", "Variant", "curves", "env_short", "preset_title"]
 
 REAL_EVAL = {"envs_bullet/JackalNav-v0": "envs_bullet/JackalNavReal-v0"}
 EVAL_COLUMNS = ["total_steps", "env", "episodes", "return_mean", "return_std", "cv_mean", "cv_std", "score_mean",
@@ -45,6 +45,16 @@ PRESETS: dict[str, dict] = {
                      for k in (1, 11, 21, 31, 41)] + [Variant("sl", "sl", title="SL")],
         "envs": ["PointGoal"], "seeds": 5, "total_steps": 1_000_000},
 }
+
+
+def curves(label: str | None = None) -> list[Variant]:
+    """Every preset's curves, or those of ``label``."""
+    return [v for p in PRESETS.values() for v in p["variants"] if label is None or v.label == label]
+
+
+def preset_title(label: str) -> str:
+    """The legend text the presets give ``label`` (e.g. ppo-lag: PPO-Lagrangian), "" for a label they lack."""
+    return next((v.title for v in curves(label) if v.title), "")
 
 
 def env_short(eid: str) -> str:

@@ -60,6 +60,7 @@ import numpy as np
 
 from sgpo_diff.config import ConfigError, load_yaml
 from sgpo_diff.envs import time_limit
+from sgpo_diff.experiments.presets import curves, preset_title
 from sgpo_diff.rundir import RunDirError, read_progress, read_regular
 
 COLOURS = {"sgpo": "tab:blue", "cpo": "tab:orange", "rrl": "tab:green", "ppo": "tab:red", "ppo-lag": "tab:purple"}
@@ -113,28 +114,14 @@ def config_differences(cfg: dict) -> dict:
     return {k: v for k, v in cfg.items() if k in default and k not in RUN_KEYS and v != default[k]}
 
 
-def _preset_variants(label: str) -> list:
-    """The presets' curves (``presets.Variant``) of ``label``."""
-    from sgpo_diff.experiments.presets import PRESETS
-
-    return [v for p in PRESETS.values() for v in p["variants"] if v.label == label]
-
-
 def _variant_keys(label: str) -> set[str]:
-    return {k for v in _preset_variants(label) for k in v.sets}
+    return {k for v in curves(label) for k in v.sets}
 
 
 def _variant_of(algo: str, diff: dict):
     """The preset curve (``presets.Variant``) of ``algo`` whose settings are exactly ``diff``, or None."""
-    from sgpo_diff.experiments.presets import PRESETS
-
-    return next((v for p in PRESETS.values() for v in p["variants"] if v.algo == algo and v.sets
+    return next((v for v in curves() if v.algo == algo and v.sets
                  and json.dumps(v.sets, sort_keys=True) == json.dumps(diff, sort_keys=True)), None)
-
-
-def _preset_title(label: str) -> str:
-    """The legend text the presets give ``label`` (e.g. ppo-lag: PPO-Lagrangian), "" for a label they lack."""
-    return next((v.title for v in _preset_variants(label) if v.title), "")
 
 
 def _printable(text: str) -> str:
@@ -169,7 +156,7 @@ def _load_run(d: Path) -> tuple[Run | None, dict]:
     diff = {k: v for k, v in config_differences(cfg).items() if k not in _variant_keys(label)}
     title = str(spec.get("title") or "")
     if not title or title == label.upper():  # the sweep's default for a curve without a title: its preset's
-        title = _preset_title(label) or label.upper()
+        title = preset_title(label) or label.upper()
     real = _read_csv(d / "eval_real.csv") if (d / "eval_real.csv").exists() else []
     offline_rows = _read_csv(d / "offline.csv") if (d / "offline.csv").exists() else []
     if (d / "offline.csv").exists() and not offline_rows:

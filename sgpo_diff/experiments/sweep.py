@@ -37,7 +37,7 @@ from sgpo_diff import checkpoint as ckptmod
 from sgpo_diff import config as cfgmod
 from sgpo_diff import envs, rundir
 from sgpo_diff.config import ConfigError
-from sgpo_diff.experiments.presets import EVAL_COLUMNS, PRESETS, REAL_EVAL, Variant, env_short
+from sgpo_diff.experiments.presets import EVAL_COLUMNS, PRESETS, REAL_EVAL, Variant, env_short, preset_title
 from sgpo_diff.rundir import RunDirError, check_contained, read_regular
 
 
@@ -403,8 +403,7 @@ def specs_from_args(a: argparse.Namespace) -> list[RunSpec]:
             if x not in cfgmod.ALGO_NAMES and x not in own:
                 names = ", ".join([*own, *(n for n in cfgmod.ALGO_NAMES if n not in own)])
                 raise ConfigError(f"--algos: unknown algorithm {x!r}; choose from {names}")
-        paper = {v.label: v.title for v in PRESETS["paper"]["variants"]}  # the algorithms' legend texts
-        variants = [own[x] if x in own else Variant(x, x, title=paper.get(x, x.upper())) for x in algos]
+        variants = [own[x] if x in own else Variant(x, x, title=preset_title(x) or x.upper()) for x in algos]
     elif preset:
         variants = preset["variants"]
     else:
