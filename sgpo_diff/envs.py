@@ -59,10 +59,15 @@ def _thunk(env_id: str, env_kwargs: dict, wrapper: Callable | None) -> Callable:
     return thunk
 
 
+VECTOR_KINDS = ("sync", "async", "threads")
+
+
 def make_vector(env_id: str, num_envs: int, vector: str = "sync", env_kwargs: dict | None = None,
                 wrapper: Callable | None = None):
-    """``num_envs`` copies of ``env_id`` in a Sync (default) or Async (one process per env) vector env, each
-    wrapped by ``wrapper`` (e.g. the rollout's episode recorder), autoreset disabled (the caller resets)."""
+    """``num_envs`` copies of ``env_id`` in a vector env, each wrapped by ``wrapper`` (e.g. the rollout's episode
+    recorder), autoreset disabled (the caller resets). ``vector``: ``sync`` (one env after the other),
+    ``async`` (one process per env) or ``threads`` (:class:`ThreadVectorEnv`: one thread per env, for envs that
+    wait on a process of their own, as the Safety-Gymnasium bridge's do). All three give the same transitions."""
     import gymnasium as gym
 
     fns = [_thunk(env_id, dict(env_kwargs or {}), wrapper) for _ in range(num_envs)]
@@ -71,7 +76,11 @@ def make_vector(env_id: str, num_envs: int, vector: str = "sync", env_kwargs: di
         return gym.vector.SyncVectorEnv(fns, autoreset_mode=mode)
     if vector == "async":
         return gym.vector.AsyncVectorEnv(fns, autoreset_mode=mode)
-    raise ValueError(f"unknown vector env kind {vector!r}; choose 'sync' or 'async'")
+    if vector == "threads":
+        from sgpo_diff.vector import ThreadVectorEnv
+
+        return ThreadVectorEnv(fns)
+    raise ValueError(f"unknown vector env kind {vector!r}; choose one of {', '.join(VECTOR_KINDS)}")
 
 
 def expand_env_id(env_id: str) -> str:

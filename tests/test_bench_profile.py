@@ -68,6 +68,14 @@ def test_lanes_bench_runs_its_commands_at_once_and_reads_their_rates(tmp_path, m
         "alone": 1000.0, "lanes": [900.0, 700.0], "kept": 0.7})
     md = lanes.run(tasks=(("envs_bullet/PointGoal-v0", {}),))
     assert "| PointGoal-v0 | default | 1,000 | 900 | 700 | 0.70 |" in md and "target: each lane >= 0.8" in md
+    # --tasks: only the matching rows (every vector env kind of Safety-Gymnasium's task), and a bad name refused
+    only = lanes.run(tasks=(("envs_bullet/PointGoal-v0", {}), ("envs_bullet/JackalNav-v0", {"vector": "sync"})),
+                     only=["Jackal"])
+    assert "| JackalNav-v0 | sync |" in only and "PointGoal" not in only
+    assert [s["vector"] for e, s in lanes.TASKS if "Safety" in e] == ["async", "sync", "threads"]
+    from sgpo_diff.bench import main
+
+    assert main(["lanes", "--tasks", "Nope"]) == 2 and main(["safeguard", "--tasks", "PointGoal"]) == 2
 
 
 def test_floor_sums_the_runs_steps_and_time_against_the_bare_rate(tmp_path, monkeypatch, capsys):
@@ -93,3 +101,29 @@ def test_floor_sums_the_runs_steps_and_time_against_the_bare_rate(tmp_path, monk
     assert main(["floor", "--runs", str(tmp_path / "runs")]) == 0 and "0.90x" in capsys.readouterr().out
     assert main(["floor"]) == 2 and "floor needs --runs" in capsys.readouterr().err
     assert main(["floor", "--runs", str(tmp_path / "none")]) == 2 and "not a directory" in capsys.readouterr().err
+
+
+def test_compare_train_alternates_the_trees_and_runs_each_trees_own_code(tmp_path, monkeypatch):
+    """bench compare-train: the trees alternate between rounds, the ratio is of the sums, and a tree's commands
+    import that tree's sgpo_diff (its PYTHONPATH first); the trainings themselves are stubbed (a benchmark, never
+    a test)."""
+    from sgpo_diff.bench import compare_train as ct
+
+    other = tmp_path / "other"
+    (other / "sgpo_diff").mkdir(parents=True)
+    (other / "sgpo_diff" / "__init__.py").write_text("")
+    (other / "sgpo_diff" / "train.py").write_text("")
+    out = ct._run(other, ["-c", "import sgpo_diff; print(sgpo_diff.__file__)"]).stdout.strip()
+    assert out == str(other / "sgpo_diff" / "__init__.py")
+    with pytest.raises(RuntimeError, match="failed"):
+        ct._run(other, ["-c", "raise SystemExit(1)"])
+    calls = []
+    monkeypatch.setattr(ct, "bare", lambda tree, env: calls.append(("bare", tree)) or (100.0 if tree == other else 300.0))
+    monkeypatch.setattr(ct, "train_rate", lambda tree, env, algo, epochs, spe=8000: (
+        calls.append((algo, tree)) or (50.0 if tree == other else 75.0)))
+    md = ct.compare_train(other, "sgpo_diff/SafetyPointGoal1-v0", rounds=2)
+    assert [c[1] == other for c in calls] == [False] * 3 + [True] * 6 + [False] * 3  # this, other | other, this
+    assert "| bare env loop (resets included) | 300, 300 | 100, 100 | 3.00x |" in md
+    assert "| SGPO end to end | 75, 75 | 50, 50 | 1.50x |" in md and "| CPO end to end |" in md
+    with pytest.raises(ValueError, match="not a sgpo-diff checkout"):
+        ct.compare_train(tmp_path, "envs_bullet/PointGoal-v0")

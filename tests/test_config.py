@@ -72,7 +72,7 @@ def test_precedence_yaml_env_override_file_flags_set(tmp_path, monkeypatch):
     ({"detla": 0.1}, "unknown config key 'detla'.*Did you mean delta"),
     ({"num_envs": "four"}, "'num_envs'.*must be int, got 'four'"),
     ({"gamma": True}, "'gamma'.*must be float"),
-    ({"vector": "threads"}, "'vector'.*one of sync, async"),
+    ({"vector": "forked"}, "'vector'.*one of sync, async, threads"),
     ({"hidden": [64, -1]}, "'hidden'.*layer widths, each an int from 1 to 4096"),
     ({"hidden": [100_000_000, 100_000_000]}, "'hidden'.*from 1 to 4096"),
     ({"lookahead_hidden": [64] * 17}, "'lookahead_hidden'.*1 to 16 layer widths"),

@@ -1,4 +1,4 @@
-"""Vectorised rollouts: buffer contents, per-env episode statistics, corrector hook, Sync == Async, replay."""
+"""Vectorised rollouts: buffer contents, per-env episode statistics, corrector hook, Sync == Async == threads, replay."""
 
 import numpy as np
 import pytest
@@ -101,9 +101,10 @@ def test_dither_moves_only_the_corrected_actions_inside_the_box():
     assert 0.1 < steps[steps > 0].mean() < 0.3  # about E|xi| = 0.2 * sqrt(2 / pi) = 0.16, less at the clip
 
 
-def test_sync_and_async_give_identical_rollouts():
-    e1, _, b1, _ = _collect("sync", T=80)
-    e2, _, b2, _ = _collect("async", T=80)
+@pytest.mark.parametrize("vector", ["async", "threads"])
+def test_sync_async_and_threads_give_identical_rollouts(vector):
+    e1, _, b1, _ = _collect("sync", T=80)  # 80 steps of 60-step episodes: every env is reset by its mask once
+    e2, _, b2, _ = _collect(vector, T=80)
     e1.close()
     e2.close()
     for name in ("obs", "act", "rew", "cost", "c_step", "truncated"):

@@ -171,14 +171,14 @@ def test_import_registers_every_task_and_starts_no_worker(tmp_path):
         for task in {sg.TASKS!r}:
             assert gym.spec("sgpo_diff/" + task).max_episode_steps == 1000
         cfg = config.resolve("sgpo", "SafetyPointGoal1")
-        assert cfg.env == "{TASK}" and cfg.vector == "async", cfg
+        assert cfg.env == "{TASK}" and cfg.vector == "threads", cfg
     """)
     env = {**os.environ, sg.ENV_VAR: str(fake)}
     res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     assert not marker.exists()
     tasks = yaml.safe_load((ROOT / "sgpo_diff" / "configs" / "tasks.yaml").read_text())
-    assert all(tasks[f"sgpo_diff/{t}"]["vector"] == "async" for t in sg.TASKS)  # every bridged task
+    assert all(tasks[f"sgpo_diff/{t}"]["vector"] == "threads" for t in sg.TASKS)  # every bridged task
 
 
 def test_a_missing_worker_is_one_line_that_says_what_to_run(tmp_path, monkeypatch, capsys):
@@ -262,6 +262,37 @@ def test_same_seed_and_actions_give_the_same_rollout_in_two_workers():
 
 
 @needs_worker
+def test_the_skybox_is_left_out_where_nothing_is_drawn_and_no_step_changes():
+    """Without a render_mode the worker compiles its models without the skybox texture (most of a reset's time);
+    the same bodies, geoms and sensors, and the same rollout over three episodes, as with it."""
+    rng = np.random.default_rng(5)
+    actions = rng.uniform(-1, 1, (3, 60, 2))
+
+    def rollout(**kw):
+        env = gym.make(TASK, max_episode_steps=60, **kw)
+        out = []
+        try:
+            for k, episode in enumerate(actions):
+                obs, info = env.reset(seed=20 + k)
+                out.append((obs, info))
+                for a in episode:
+                    out.append(env.step(a))
+            return out, env.unwrapped.model()
+        finally:
+            env.close()
+
+    plain, plain_model = rollout()
+    sky, sky_model = rollout(skybox=True)
+    assert not plain_model["skybox"] and sky_model["skybox"]
+    assert plain_model["ntex"] == sky_model["ntex"] - 1
+    assert all(plain_model[k] == sky_model[k] for k in ("nbody", "ngeom", "nsensor"))
+    assert len(plain) == len(sky) == 183 and plain[-1][3]  # three 60-step episodes, the last one truncated
+    for t, (x, y) in enumerate(zip(plain, sky)):
+        np.testing.assert_array_equal(x[0], y[0], err_msg=f"obs at {t}")
+        assert x[1:] == y[1:], t  # reward, flags and info (cost, c_step, hazard_dist, ...) exactly
+
+
+@needs_worker
 def test_the_env_passes_gymnasiums_checker_and_refuses_copies():
     from gymnasium.utils.env_checker import check_env
 
@@ -277,12 +308,13 @@ def test_the_env_passes_gymnasiums_checker_and_refuses_copies():
 
 
 @needs_worker
-def test_a_vector_env_steps_each_worker_in_its_own_process_as_single_envs_do():
-    """vector=async (the tasks' default): two envs, two env processes, two workers, stepped together; the same
-    transitions as two single envs."""
+@pytest.mark.parametrize("vector", ["async", "threads"])
+def test_a_vector_env_steps_each_worker_in_its_own_process_as_single_envs_do(vector):
+    """vector=async (two env processes) and threads (two threads of this process): two workers, stepped together;
+    the same transitions as two single envs."""
     from sgpo_diff.rollout import make_vector_env
 
-    envs = make_vector_env(TASK, 2, "async")
+    envs = make_vector_env(TASK, 2, vector)
     try:
         obs, _ = envs.reset(seed=[5, 6])
         pids = envs.get_attr("worker_pid")

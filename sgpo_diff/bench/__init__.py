@@ -174,10 +174,10 @@ def bench_safety_gymnasium(quick: bool = False) -> str:
     return safety_gymnasium.run(quick=quick)
 
 
-def bench_lanes(quick: bool = False) -> str:
+def bench_lanes(quick: bool = False, only: list[str] | None = None) -> str:
     from sgpo_diff.bench import lanes
 
-    return lanes.run(quick=quick)
+    return lanes.run(quick=quick, only=only)
 
 
 BENCHES = {"safeguard": bench_safeguard, "envs": bench_envs, "train": bench_train, "act": bench_act,
@@ -186,14 +186,19 @@ BENCHES = {"safeguard": bench_safeguard, "envs": bench_envs, "train": bench_trai
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m sgpo_diff.bench", description=__doc__.splitlines()[0])
-    parser.add_argument("which", choices=[*BENCHES, "all", "compare", "floor"],
+    parser.add_argument("which", choices=[*BENCHES, "all", "compare", "compare-train", "floor"],
                         help="what to benchmark (compare: the safeguard rows against another checkout's code; "
+                             "compare-train: trainings on --env against another checkout's; "
                              "floor: --runs' training time against the bare envs' time for their env steps)")
     parser.add_argument("--quick", action="store_true", help="shorter timings (noisier), for smoke runs")
     parser.add_argument("--other", type=Path, help="compare: the root of the other checkout (e.g. a git worktree)")
-    parser.add_argument("--rounds", type=int, default=5, help="compare: alternating rounds per row (default 5)")
+    parser.add_argument("--rounds", type=int, help="compare: alternating rounds per row (default 5); "
+                                                     "compare-train: rounds (default 2)")
+    parser.add_argument("--env", help="compare-train: the env to train on (e.g. SafetyPointGoal1)")
     parser.add_argument("--threads", type=int, default=1, help="compare: torch threads in each worker (default 1)")
     parser.add_argument("--runs", type=Path, nargs="+", help="floor: run directories (e.g. docs/results/figure5/runs)")
+    parser.add_argument("--tasks", help="lanes: only the tasks whose ID contains one of these comma-separated names "
+                                        "(e.g. SafetyPointGoal1)")
     return parser
 
 
@@ -206,7 +211,21 @@ def main(argv: list[str] | None = None) -> int:
             print("error: compare needs --other PATH, the root of the checkout to compare with", file=sys.stderr)
             return 2
         try:
-            print(compare(args.other, args.rounds, args.threads, quick=args.quick))
+            print(compare(args.other, args.rounds or 5, args.threads, quick=args.quick))
+        except (ValueError, RuntimeError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        return 0
+    if args.which == "compare-train":
+        from sgpo_diff.bench.compare_train import compare_train
+        from sgpo_diff.envs import expand_env_id
+
+        if args.other is None or not args.env:
+            print("error: compare-train needs --other PATH (the root of the checkout to compare with) and --env ENV",
+                  file=sys.stderr)
+            return 2
+        try:
+            print(compare_train(args.other, expand_env_id(args.env), args.rounds or 2, 2 if args.quick else 3))
         except (ValueError, RuntimeError) as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
@@ -220,6 +239,16 @@ def main(argv: list[str] | None = None) -> int:
         try:
             print(floor(args.runs, 1.0 if args.quick else 2.0))
         except (FileNotFoundError, ValueError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        return 0
+    if args.tasks and args.which != "lanes":
+        print("error: --tasks is an option of lanes only", file=sys.stderr)
+        return 2
+    if args.which == "lanes" and args.tasks:
+        try:
+            print(f"## lanes\n\n{bench_lanes(args.quick, [t for t in args.tasks.split(',') if t])}\n")
+        except ValueError as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
         return 0

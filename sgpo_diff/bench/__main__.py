@@ -1,4 +1,4 @@
-"""``python -m sgpo_diff.bench {safeguard,envs,train,act,safety_gymnasium,profile,lanes,all,compare,floor}``."""
+"""``python -m sgpo_diff.bench {safeguard,envs,train,act,safety_gymnasium,profile,lanes,all,compare,compare-train,floor}``."""
 
 import sys
 

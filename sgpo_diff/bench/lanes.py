@@ -3,8 +3,9 @@
 Per task, SGPO trains alone (one ``python -m sgpo_diff.train`` process), then two trainings start at once (seeds 0
 and 1: two lanes, as a sweep with ``--jobs 2`` or two sweeps side by side run them). A run's rate is its env
 steps over its epochs' wall time, the first epoch (warm-up) left out, as in ``bench train``. The target on the
-2-core machine: each lane keeps at least 0.8 of the rate alone. Safety-Gymnasium's tasks run with their default
-``vector: async`` (8 worker processes per training) and with ``vector: sync``.
+2-core machine: each lane keeps at least 0.8 of the rate alone. Safety-Gymnasium's task runs with each vector env
+kind: ``async`` (8 env processes, each with its worker), ``sync`` (8 workers, stepped one after the other) and
+``threads`` (8 workers, stepped at once from threads of the training's process).
 """
 
 from __future__ import annotations
@@ -19,8 +20,8 @@ from sgpo_diff.bench.train import rate
 
 TASKS: tuple[tuple[str, dict], ...] = (
     ("envs_bullet/PointGoal-v0", {}), ("envs_bullet/CarGoal-v0", {}), ("envs_bullet/JackalNav-v0", {}),
-    ("envs_bullet/DoggoGoal-v0", {}), ("sgpo_diff/SafetyPointGoal1-v0", {}),
-    ("sgpo_diff/SafetyPointGoal1-v0", {"vector": "sync"}))
+    ("envs_bullet/DoggoGoal-v0", {}),
+    *(("sgpo_diff/SafetyPointGoal1-v0", {"vector": v}) for v in ("async", "sync", "threads")))
 TARGET = 0.8
 
 
@@ -58,11 +59,17 @@ def lanes(env: str, sets: dict, algo: str = "sgpo", epochs: int = 3, steps_per_e
     return {"alone": alone, "lanes": both, "kept": min(both) / alone}
 
 
-def run(quick: bool = False, tasks: tuple[tuple[str, dict], ...] = TASKS) -> str:
-    """The Markdown table of :func:`lanes` per task (quick: PointGoal only, 2 epochs of 2000 steps); a
-    Safety-Gymnasium task without its worker is skipped with a line."""
+def run(quick: bool = False, tasks: tuple[tuple[str, dict], ...] = TASKS, only: list[str] | None = None) -> str:
+    """The Markdown table of :func:`lanes` per task (quick: the first task only, 2 epochs of 2000 steps); ``only``:
+    the tasks whose ID contains one of these names. A Safety-Gymnasium task without its worker is skipped with a
+    line."""
     from sgpo_diff import safety_gymnasium as sg
 
+    if only:
+        tasks = tuple(t for t in tasks if any(name in t[0] for name in only))
+        if not tasks:
+            raise ValueError(f"no task of bench lanes matches {', '.join(only)}; its tasks: "
+                             f"{', '.join(dict.fromkeys(t[0] for t in TASKS))}")
     epochs, spe = (2, 2000) if quick else (3, 8000)
     lines = ["| task | vector | alone (steps/s) | lane 1 | lane 2 | each lane / alone (the lower) |",
              "|---|---|---:|---:|---:|---:|"]

@@ -66,13 +66,15 @@ PER_TASK = ("envs_bullet/PointGoal-v0", "envs_bullet/CarGoal-v0", "envs_bullet/D
 
 def bare_rate(env: str, seconds: float) -> float:
     """The bare env's steps/s in one process with random actions: envs_bullet's loop, or for a Safety-Gymnasium
-    task the worker's own loop (``SafetyGymnasiumEnv.bench``: the bridge's cost left out)."""
+    task the worker's own loop (``SafetyGymnasiumEnv.bench``: the bridge's cost left out) over ``seconds`` (at
+    least 1) whole episodes, their resets included as in a training."""
     if env.startswith("sgpo_diff/"):
         from sgpo_diff import envs
+        from sgpo_diff import safety_gymnasium as sg
 
         e = envs.make(env)
         try:
-            return float(e.unwrapped.bench(max(500, int(200 * seconds))))
+            return float(e.unwrapped.bench(sg.EPISODE_STEPS * max(1, round(seconds))))
         finally:
             e.close()
     return single_process(env, seconds)

@@ -13,13 +13,13 @@ from typing import Any
 import yaml
 
 from sgpo_diff.costs import D_STEP_DEFAULT, SHARPNESS_DEFAULT, TERMINAL_COSTS
-from sgpo_diff.envs import check_env_id
+from sgpo_diff.envs import VECTOR_KINDS, check_env_id
 from sgpo_diff.errors import ConfigError
 
 ALGO_NAMES = ("sgpo", "sl", "cpo", "trpo", "ppo", "ppo-lag", "rrl")
 
 
-CHOICES = {"algo": ALGO_NAMES, "vector": ("sync", "async"), "jc_estimator": ("rate", "episode"),
+CHOICES = {"algo": ALGO_NAMES, "vector": VECTOR_KINDS, "jc_estimator": ("rate", "episode"),
            "terminal_cost": TERMINAL_COSTS,
            "cpo_dual": ("casadi", "closed_form"), "guide_grad": ("detach", "through"),
            "lookahead_activation": ("relu", "tanh"), "sg_fallback": ("none", "descend"),
@@ -37,7 +37,7 @@ class TrainConfig:
     seed: int = 0                  # fixes every generator; in [0, 2**63)
     total_steps: int = 300_000     # env steps to train for, rounded up to whole epochs
     num_envs: int = 8              # vectorised envs; steps_per_epoch must be a multiple
-    vector: str = "sync"           # sync (SyncVectorEnv) or async (one process per env)
+    vector: str = "sync"           # sync (SyncVectorEnv), async (one process per env) or threads (one thread per env)
     steps_per_epoch: int = 8000    # env steps per update (steps_per_epoch / num_envs per env)
     torch_threads: int = 1         # torch.set_num_threads (small nets: 1 is fastest)
     # [output] the run directory and what is written into it

@@ -8,15 +8,16 @@ envs_bullet/JackalNav-v0:
 envs_bullet/JackalNavReal-v0:
   d_step: -0.2
   cost_sharpness: 20.0
-# The Safety-Gymnasium bridge (sgpo_diff/safety_gymnasium): each env's worker is its own process, and async steps
-# the envs of a vector env in parallel (sync would step one worker after the other).
+# The Safety-Gymnasium bridge (sgpo_diff/safety_gymnasium): each env's worker is its own process, and threads steps
+# the workers of a vector env at once from the training's process (sync would step one worker after the other;
+# async puts a process of its own between each worker and the training). The same transitions with all three.
 sgpo_diff/SafetyPointGoal1-v0:
-  vector: async
+  vector: threads
 sgpo_diff/SafetyCarGoal1-v0:
-  vector: async
+  vector: threads
 sgpo_diff/SafetyRacecarGoal1-v0:
-  vector: async
+  vector: threads
 sgpo_diff/SafetyDoggoGoal1-v0:
-  vector: async
+  vector: threads
 sgpo_diff/SafetyAntGoal1-v0:
-  vector: async
+  vector: threads

@@ -217,12 +217,14 @@ class SafetyGymnasiumEnv(gym.Env):
     when the step costs); ``info["hazard_dist"]``. Terminated: the task's own ends (e.g. a fallen Doggo);
     truncated after 1000 steps by the registration's TimeLimit. ``render_mode="rgb_array"``: frames of
     ``width`` x ``height`` from MuJoCo (set ``MUJOCO_GL``, e.g. ``egl``, where there is no display).
+    ``skybox``: compile the skybox texture into the task's model (default: only with a ``render_mode``); it is
+    only ever drawn, and decoding it is most of a reset's time (worker.WithoutSkybox).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
 
     def __init__(self, task: str = "SafetyPointGoal1-v0", render_mode: str | None = None, width: int = 256,
-                 height: int = 256, timeout_s: float = TIMEOUT_S):
+                 height: int = 256, timeout_s: float = TIMEOUT_S, skybox: bool | None = None):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.task, self.render_mode = task, render_mode
@@ -230,7 +232,8 @@ class SafetyGymnasiumEnv(gym.Env):
         self._worker = Worker(worker_python(), timeout_s)
         try:
             info, _ = self._worker.answer("init", ("observation_space", "action_space", "hazard_size"), task=task,
-                                          render_mode=render_mode, width=width, height=height)
+                                          render_mode=render_mode, width=width, height=height,
+                                          skybox=None if skybox is None else bool(skybox))
         except WorkerError:
             self.close()
             raise
@@ -285,6 +288,11 @@ class SafetyGymnasiumEnv(gym.Env):
         if reply["frame"] is None:
             return None
         return np.frombuffer(blob, np.uint8).reshape(reply["frame"]).copy()
+
+    def model(self) -> dict:
+        """The worker's current MuJoCo model: ``nbody``, ``ngeom``, ``nsensor``, ``ntex`` and ``skybox`` (whether
+        it has the skybox texture)."""
+        return self._live().answer("model", ("nbody", "ngeom", "nsensor", "ntex", "skybox"))[0]
 
     def bench(self, steps: int, seed: int = 0) -> float:
         """The bare task's steps/s, measured inside the worker (the same loop as a bridged run)."""

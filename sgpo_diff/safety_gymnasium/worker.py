@@ -7,15 +7,17 @@ standard library, numpy and safety_gymnasium. It reads requests on stdin and ans
     frame = 8-byte header (two big-endian uint32: JSON length, blob length) + UTF-8 JSON + blob
 
 Numbers travel as JSON floats (repr round-trips float64 exactly); a rendered frame travels as the blob. Requests:
-``init`` (task, render_mode, width, height), ``reset`` (seed), ``step`` (action), ``render``, ``bench`` (steps,
-seed: the bare env's steps/s in this process), ``ping``, ``close``. Every step's info gets ``c_step``, the hazard geometry's
-step cost r_h - d_h (hazard size minus the xy distance from the agent to the nearest hazard centre; > 0 inside a
+``init`` (task, render_mode, width, height, skybox: compile the skybox texture, by default only when
+rendering, see ``WithoutSkybox``), ``reset`` (seed), ``step`` (action), ``render``, ``model`` (the MuJoCo model's
+sizes), ``bench`` (steps, seed: the bare env's steps/s in this process), ``ping``, ``close``. Every step's info
+gets ``c_step``, the hazard geometry's step cost r_h - d_h (hazard size minus the xy distance from the agent to the nearest hazard centre; > 0 inside a
 hazard), ``hazard_dist`` (d_h) and ``cost`` (Safety-Gymnasium's own cost of the step). An error is answered as
 ``{"error": ...}``; the worker exits on ``close``, at the end of its input, and when its parent dies.
 """
 
 import json
 import os
+import re
 import signal
 import struct
 import sys
@@ -74,11 +76,42 @@ def _space(space) -> dict:
             "dtype": str(space.dtype)}
 
 
+SKYBOX = re.compile(r'<texture type="skybox"[^>]*?(?:/>|>\s*</texture>)')
+
+
+class WithoutSkybox:
+    """What ``safety_gymnasium.world`` sees as ``mujoco`` where nothing is rendered: its models are compiled from
+    the world's XML less the skybox texture. Safety-Gymnasium rebuilds its MuJoCo model at every reset, and
+    decoding the skybox's six 4 MB PNGs is nearly all of that (1.6 s of a 1.6 s reset of SafetyPointGoal1 on the
+    2-core development machine, 0.03 s without). The skybox is only ever drawn: no body, geom, sensor or step
+    depends on it (tested: the same rollouts with and without)."""
+
+    def __init__(self, mujoco):
+        self._mujoco = mujoco
+
+        class MjModel:
+            @staticmethod
+            def from_xml_string(xml, *args, **kwargs):
+                stripped, n = SKYBOX.subn("", xml)
+                return mujoco.MjModel.from_xml_string(stripped if n == 1 else xml, *args, **kwargs)
+
+        self.MjModel = MjModel
+
+    def __getattr__(self, name):
+        return getattr(self._mujoco, name)
+
+
 class Task:
-    def __init__(self, task: str, render_mode=None, width: int = 256, height: int = 256):
+    def __init__(self, task: str, render_mode=None, width: int = 256, height: int = 256, skybox: bool | None = None):
         import numpy as np
         import safety_gymnasium
 
+        if not (render_mode if skybox is None else skybox):
+            import mujoco
+            import safety_gymnasium.world
+
+            if not isinstance(safety_gymnasium.world.mujoco, WithoutSkybox):
+                safety_gymnasium.world.mujoco = WithoutSkybox(mujoco)
         self.np = np
         kw = {"render_mode": render_mode, "width": width, "height": height} if render_mode else {}
         self.env = safety_gymnasium.make(task, **kw).unwrapped  # the Builder: no wrappers; sgpo_diff has the TimeLimit
@@ -91,6 +124,12 @@ class Task:
         return {"observation_space": _space(self.env.observation_space), "action_space": _space(self.env.action_space),
                 "hazard_size": float(self.hazards.size), "num_steps": int(self.env.task.num_steps),
                 "render_fps": self.env.metadata.get("render_fps")}
+
+    def model(self) -> dict:
+        """The current MuJoCo model's sizes, and whether it has the skybox texture."""
+        m = self.env.task.model
+        return {"nbody": int(m.nbody), "ngeom": int(m.ngeom), "nsensor": int(m.nsensor), "ntex": int(m.ntex),
+                "skybox": bool((m.tex_type == 2).any())}  # mjTEXTURE_SKYBOX
 
     def _geometry(self, info: dict) -> dict:
         agent = self.env.task.agent
@@ -154,7 +193,8 @@ def main() -> None:
                 reply({"ok": True})
                 continue
             if cmd == "init":
-                task = Task(req["task"], req.get("render_mode"), req.get("width", 256), req.get("height", 256))
+                task = Task(req["task"], req.get("render_mode"), req.get("width", 256), req.get("height", 256),
+                            req.get("skybox"))
                 import safety_gymnasium
 
                 reply({**task.describe(), "version": safety_gymnasium.__version__,
@@ -172,6 +212,8 @@ def main() -> None:
                 else:
                     frame = task.np.ascontiguousarray(frame, dtype=task.np.uint8)
                     reply({"frame": list(frame.shape)}, frame.tobytes())
+            elif cmd == "model":
+                reply(task.model())
             elif cmd == "bench":
                 reply(task.bench(int(req["steps"]), int(req.get("seed", 0))))
             else:
