@@ -7,6 +7,7 @@ import ctypes
 import math
 import os
 import sys
+import threading
 import time
 from collections.abc import Iterator, Sequence
 from typing import Any
@@ -75,10 +76,19 @@ def disconnect(client: int) -> int:
     return -1
 
 
+_QUIET = threading.RLock()  # file descriptors are the process's: one thread redirects them at a time
+
+
 @contextlib.contextmanager
 def quiet_stdout(stderr: bool = False) -> Iterator[None]:
     """Silence what C code prints to file descriptor 1 (e.g. PyBullet's URDF importer) for the block; with
-    ``stderr``, descriptor 2 too (e.g. PyBullet's build banner on import)."""
+    ``stderr``, descriptor 2 too (e.g. PyBullet's build banner on import). Blocks in several threads (envs made or
+    reset on threads) take turns: interleaved, one thread would save another's /dev/null and restore it for good."""
+    with _QUIET:
+        yield from _quiet(stderr)
+
+
+def _quiet(stderr: bool) -> Iterator[None]:
     sys.stdout.flush()
     sys.stderr.flush()
     libc = ctypes.CDLL(None)

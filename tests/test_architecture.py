@@ -19,7 +19,7 @@ LAYERS = [
     ("leaves", ["version", "errors", "rundir", "costs", "nn", "lookahead", "wrappers", "cli", "safeguard",
                 "safety_gymnasium.worker", "algos.trust_region", "algos.cpo_dual", "notebook.toy", "bench.timing",
                 "bench.compare", "experiments.presets"]),
-    ("envs", ["safety_gymnasium", "envs"]),             # the env gateway and the bridge it registers
+    ("envs", ["safety_gymnasium", "envs", "vector"]),   # the env gateway, the bridge it registers, ThreadVectorEnv
     ("config", ["config"]),
     ("correction", ["correction", "oracle"]),            # the correction step: record, correctors, statistics
     ("data", ["buffer", "checkpoint"]),

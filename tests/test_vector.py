@@ -146,3 +146,26 @@ def test_an_env_error_in_a_step_reaches_the_caller():
         threads.close()
     with pytest.raises(ValueError, match="unknown vector env kind 'forked'; choose one of sync, async, threads"):
         make_vector(ENV, 2, "forked")
+
+
+def test_pybullet_loaders_on_threads_leave_stdout_where_it_was():
+    """envs_bullet silences PyBullet's loaders by pointing file descriptor 1 at /dev/null for the block; blocks in
+    several threads at once (envs made or reset on threads) take turns, so the last one out never restores
+    another's /dev/null (interleaved, stdout was lost for the rest of the process)."""
+    import os
+    import time
+
+    from envs_bullet.common import quiet_stdout
+
+    before = os.fstat(1)
+
+    def load(k):
+        with quiet_stdout():
+            time.sleep(0.02 + 0.01 * k)  # without turns, these blocks would overlap
+
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(4) as pool:
+        list(pool.map(load, range(4)))
+    after = os.fstat(1)
+    assert (after.st_dev, after.st_ino) == (before.st_dev, before.st_ino)
