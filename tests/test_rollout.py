@@ -111,7 +111,8 @@ def test_sync_async_and_threads_give_identical_rollouts(vector):
         np.testing.assert_array_equal(getattr(b1, name), getattr(b2, name), err_msg=name)
 
 
-def test_state_dict_replay_continues_identically():
+@pytest.mark.parametrize("vector", ["sync", "threads"])
+def test_state_dict_replay_continues_identically(vector):
     envs, col, buf, _ = _collect(T=90)  # env 0 is 30 steps into its second episode
     state = col.state_dict()
     norm_state = {k: v.clone() for k, v in col.normalizer.state_dict().items()}
@@ -120,7 +121,7 @@ def test_state_dict_replay_continues_identically():
     col.collect(cont)
     envs.close()
 
-    envs2 = make_vector_env(ENV, 3, "sync", {"max_episode_steps": 60})
+    envs2 = make_vector_env(ENV, 3, vector, {"max_episode_steps": 60})  # the replays on threads too
     torch.manual_seed(0)
     pol2, norm2 = GaussianPolicy(24, 2, log_std_init=0.0), ObsNormalizer(24)
     norm2.load_state_dict(norm_state)
