@@ -14,7 +14,7 @@ disabled (the caller resets finished envs, as ``sgpo_diff.rollout`` does): the o
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 from copy import deepcopy
 
 import gymnasium as gym
@@ -49,10 +49,17 @@ class ThreadVectorEnv(gym.vector.SyncVectorEnv):
 
     def _map(self, fn: Callable, *iterables) -> list:
         """``[fn(*args) for args in zip(*iterables)]`` on the threads, in order; the first env's error is raised
-        once every call has ended (none is left running)."""
+        once every call has ended. A Ctrl-C while they run waits for them too, so no env is still in a step (and
+        no bridge mid-request on its pipe) when the caller goes on to close them."""
         futures = [self._pool.submit(fn, *args) for args in zip(*iterables, strict=True)]
-        for future in futures:
-            future.exception()
+        try:
+            for future in futures:
+                future.exception()
+        except BaseException:
+            for future in futures:
+                future.cancel()
+            wait(futures)
+            raise
         return [future.result() for future in futures]
 
     def step(self, actions):

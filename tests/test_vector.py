@@ -169,3 +169,32 @@ def test_pybullet_loaders_on_threads_leave_stdout_where_it_was():
         list(pool.map(load, range(4)))
     after = os.fstat(1)
     assert (after.st_dev, after.st_ino) == (before.st_dev, before.st_ino)
+
+
+def test_ctrl_c_during_a_step_returns_only_once_every_env_has_ended_its_step():
+    """A KeyboardInterrupt in the caller while the envs step on their threads: it reaches the caller after every
+    step in flight has ended, so closing the envs next never races a step (a bridge's pipe carries one request
+    at a time)."""
+    import signal
+    import time
+
+    running = []
+
+    class Slow(gym.Wrapper):
+        def step(self, action):
+            running.append(1)
+            time.sleep(0.3)
+            running.pop()
+            return self.env.step(action)
+
+    threads = ThreadVectorEnv([lambda: Slow(make(ENV)) for _ in range(3)])
+    try:
+        threads.reset(seed=0)
+        main = threading.main_thread().ident  # a real SIGINT: it interrupts the wait, as Ctrl-C does
+        timer = threading.Timer(0.05, signal.pthread_kill, (main, signal.SIGINT))
+        timer.start()
+        with pytest.raises(KeyboardInterrupt):
+            threads.step(np.zeros((3, 2), np.float32))
+        assert running == []  # no step still in flight
+    finally:
+        threads.close()
