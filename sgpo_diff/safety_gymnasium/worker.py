@@ -10,8 +10,9 @@ Numbers travel as JSON floats (repr round-trips float64 exactly); a rendered fra
 ``init`` (task, render_mode, width, height, skybox: compile the skybox texture, by default only when
 rendering, see ``WithoutSkybox``), ``reset`` (seed), ``step`` (action), ``render``, ``model`` (the MuJoCo model's
 sizes), ``bench`` (steps, seed: the bare env's steps/s in this process), ``ping``, ``close``. Every step's info
-gets ``c_step``, the hazard geometry's step cost r_h - d_h (hazard size minus the xy distance from the agent to the nearest hazard centre; > 0 inside a
-hazard), ``hazard_dist`` (d_h) and ``cost`` (Safety-Gymnasium's own cost of the step). An error is answered as
+gets ``c_step``, the hazard geometry's step cost r_h - d_h (hazard size minus the xy distance from the agent to
+the nearest hazard centre; > 0 inside a hazard), ``hazard_dist`` (d_h) and ``cost`` (Safety-Gymnasium's own cost
+of the step). An error is answered as
 ``{"error": ...}``; the worker exits on ``close``, at the end of its input, and when its parent dies.
 """
 
