@@ -4,9 +4,11 @@ import pytest
 from sgpo_diff.bench import profile
 
 
-def test_profile_of_a_tiny_sgpo_epoch_finds_every_part():
+@pytest.mark.parametrize("vector", ["sync", "threads"])  # (threads: the envs step where cProfile does not look)
+def test_profile_of_a_tiny_sgpo_epoch_finds_every_part(vector):
     res = profile.profile_epoch("envs_bullet/PointGoal-v0", "sgpo", steps_per_epoch=400, num_envs=2,
-                                sets={"env_kwargs": {"max_episode_steps": 50}})  # episodes end within the epoch
+                                sets={"env_kwargs": {"max_episode_steps": 50},  # episodes end within the epoch
+                                      "vector": vector})
     parts = res["parts"]
     for name, _, _ in profile.PARTS:
         assert parts[name] > 0, f"{name}: no time found; a function it names was renamed or moved"
@@ -76,6 +78,7 @@ def test_lanes_bench_runs_its_commands_at_once_and_reads_their_rates(tmp_path, m
     from sgpo_diff.bench import main
 
     assert main(["lanes", "--tasks", "Nope"]) == 2 and main(["safeguard", "--tasks", "PointGoal"]) == 2
+    assert main(["profile", "--tasks", "Nope"]) == 2
 
 
 def test_floor_sums_the_runs_steps_and_time_against_the_bare_rate(tmp_path, monkeypatch, capsys):

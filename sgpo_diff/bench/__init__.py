@@ -156,10 +156,16 @@ def bench_train(quick: bool = False) -> str:
     return train.run(quick=quick)
 
 
-def bench_profile(quick: bool = False) -> str:
+def bench_profile(quick: bool = False, only: list[str] | None = None) -> str:
     from sgpo_diff.bench import profile
 
-    return profile.run(quick=quick)
+    envs = profile.TASKS
+    if only:
+        envs = tuple(e for e in envs if any(name in e for name in only))
+        if not envs:
+            raise ValueError(f"no task of bench profile matches {', '.join(only)}; its tasks: "
+                             f"{', '.join(profile.TASKS)}")
+    return profile.run(quick=quick, envs=envs)
 
 
 def bench_act(quick: bool = False) -> str:
@@ -197,8 +203,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--env", help="compare-train: the env to train on (e.g. SafetyPointGoal1)")
     parser.add_argument("--threads", type=int, default=1, help="compare: torch threads in each worker (default 1)")
     parser.add_argument("--runs", type=Path, nargs="+", help="floor: run directories (e.g. docs/results/figure5/runs)")
-    parser.add_argument("--tasks", help="lanes: only the tasks whose ID contains one of these comma-separated names "
-                                        "(e.g. SafetyPointGoal1)")
+    parser.add_argument("--tasks", help="lanes, profile: only the tasks whose ID contains one of these "
+                                        "comma-separated names (e.g. SafetyPointGoal1)")
     return parser
 
 
@@ -242,12 +248,12 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: {e}", file=sys.stderr)
             return 2
         return 0
-    if args.tasks and args.which != "lanes":
-        print("error: --tasks is an option of lanes only", file=sys.stderr)
+    if args.tasks and args.which not in ("lanes", "profile"):
+        print("error: --tasks is an option of lanes and profile only", file=sys.stderr)
         return 2
-    if args.which == "lanes" and args.tasks:
+    if args.tasks:
         try:
-            print(f"## lanes\n\n{bench_lanes(args.quick, [t for t in args.tasks.split(',') if t])}\n")
+            print(f"## {args.which}\n\n{BENCHES[args.which](args.quick, [t for t in args.tasks.split(',') if t])}\n")
         except ValueError as e:
             print(f"error: {e}", file=sys.stderr)
             return 2

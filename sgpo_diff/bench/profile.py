@@ -37,7 +37,8 @@ def _numpy_mlp_forward() -> tuple[str, int, str]:
 PARTS = [
     ("rollout", 0, [("sgpo_diff/rollout.py", "collect")]),
     ("env stepping", 1, [("gymnasium/vector/sync_vector_env.py", "step"),
-                         ("gymnasium/vector/async_vector_env.py", "step")]),
+                         ("gymnasium/vector/async_vector_env.py", "step"),
+                         ("sgpo_diff/vector.py", "step")]),  # its envs step on threads cProfile does not see
     ("env resets (episode ends)", 1, [("sgpo_diff/rollout.py", "_reset_envs")]),
     ("policy forward", 1, [("POLICY", "forward")]),
     ("safeguard: look-ahead forward", 1, [("sgpo_diff/lookahead.py", "forward_numpy")]),
