@@ -158,14 +158,9 @@ def bench_train(quick: bool = False) -> str:
 
 def bench_profile(quick: bool = False, only: list[str] | None = None) -> str:
     from sgpo_diff.bench import profile
+    from sgpo_diff.bench.train import select_tasks
 
-    envs = profile.TASKS
-    if only:
-        envs = tuple(e for e in envs if any(name in e for name in only))
-        if not envs:
-            raise ValueError(f"no task of bench profile matches {', '.join(only)}; its tasks: "
-                             f"{', '.join(profile.TASKS)}")
-    return profile.run(quick=quick, envs=envs)
+    return profile.run(quick=quick, envs=select_tasks(profile.TASKS, only, "profile"))
 
 
 def bench_act(quick: bool = False) -> str:

@@ -16,7 +16,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from sgpo_diff.bench.train import rate
+from sgpo_diff.bench.train import rate, select_tasks
 
 TASKS: tuple[tuple[str, dict], ...] = (
     ("envs_bullet/PointGoal-v0", {}), ("envs_bullet/CarGoal-v0", {}), ("envs_bullet/JackalNav-v0", {}),
@@ -65,11 +65,7 @@ def run(quick: bool = False, tasks: tuple[tuple[str, dict], ...] = TASKS, only: 
     line."""
     from sgpo_diff import safety_gymnasium as sg
 
-    if only:
-        tasks = tuple(t for t in tasks if any(name in t[0] for name in only))
-        if not tasks:
-            raise ValueError(f"no task of bench lanes matches {', '.join(only)}; its tasks: "
-                             f"{', '.join(dict.fromkeys(t[0] for t in TASKS))}")
+    tasks = select_tasks(tasks, only, "lanes", key=lambda t: t[0])
     epochs, spe = (2, 2000) if quick else (3, 8000)
     lines = ["| task | vector | alone (steps/s) | lane 1 | lane 2 | each lane / alone (the lower) |",
              "|---|---|---:|---:|---:|---:|"]

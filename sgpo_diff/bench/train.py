@@ -29,6 +29,18 @@ def rate(rows: list[dict], steps_per_epoch: int) -> float:
     return len(rows) * steps_per_epoch / wall
 
 
+def select_tasks(items: tuple, only: list[str] | None, bench: str, key=lambda item: item) -> tuple:
+    """The ``items`` whose task ID (``key(item)``) contains one of the names of ``only`` (every item for none);
+    ValueError naming ``bench``'s tasks where none does (``--tasks``)."""
+    if not only:
+        return tuple(items)
+    chosen = tuple(t for t in items if any(name in key(t) for name in only))
+    if not chosen:
+        raise ValueError(f"no task of bench {bench} matches {', '.join(only)}; its tasks: "
+                         f"{', '.join(dict.fromkeys(key(t) for t in items))}")
+    return chosen
+
+
 def measure(num_envs: int, epochs: int, steps_per_epoch: int, algo: str = "cpo",
             env: str = "envs_bullet/PointGoal-v0", sets: dict | None = None) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
