@@ -51,8 +51,10 @@ class ThreadVectorEnv(gym.vector.SyncVectorEnv):
         """``[fn(*args) for args in zip(*iterables)]`` on the threads, in order; the first env's error is raised
         once every call has ended. A Ctrl-C while they run waits for them too, so no env is still in a step (and
         no bridge mid-request on its pipe) when the caller goes on to close them."""
-        futures = [self._pool.submit(fn, *args) for args in zip(*iterables, strict=True)]
+        futures = []
         try:
+            for args in zip(*iterables, strict=True):
+                futures.append(self._pool.submit(fn, *args))
             for future in futures:
                 future.exception()
         except BaseException:

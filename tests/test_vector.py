@@ -178,21 +178,24 @@ def test_ctrl_c_during_a_step_returns_only_once_every_env_has_ended_its_step():
     import signal
     import time
 
-    running = []
+    running, main = [], threading.main_thread().ident
 
     class Slow(gym.Wrapper):
+        def __init__(self, env, interrupts):
+            super().__init__(env)
+            self.interrupts = interrupts
+
         def step(self, action):
             running.append(1)
+            if self.interrupts:  # a real SIGINT to the caller, while the steps run: it interrupts a wait as Ctrl-C
+                signal.pthread_kill(main, signal.SIGINT)
             time.sleep(0.3)
             running.pop()
             return self.env.step(action)
 
-    threads = ThreadVectorEnv([lambda: Slow(make(ENV)) for _ in range(3)])
+    threads = ThreadVectorEnv([lambda k=k: Slow(make(ENV), interrupts=k == 0) for k in range(3)])
     try:
         threads.reset(seed=0)
-        main = threading.main_thread().ident  # a real SIGINT: it interrupts the wait, as Ctrl-C does
-        timer = threading.Timer(0.05, signal.pthread_kill, (main, signal.SIGINT))
-        timer.start()
         with pytest.raises(KeyboardInterrupt):
             threads.step(np.zeros((3, 2), np.float32))
         assert running == []  # no step still in flight
