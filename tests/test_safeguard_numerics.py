@@ -14,7 +14,7 @@ from test_safeguard import make_instances
 from test_safeguard_scale import assert_safe
 
 from sgpo_diff.safeguard import project
-from sgpo_diff.safeguard.base import _instance_scale, _slack, _unit_rows
+from sgpo_diff.safeguard.base import _instance_scale, _max_last, _slack, _sum_last, _unit_rows
 from sgpo_diff.safeguard.dual_active_set import _dot, _scaled_instance, _Slack, _sq_dist
 
 EXACT_PATHS = ("numpy1", "numpy", "torch64")
@@ -252,3 +252,17 @@ def test_random_nearly_parallel_pairs_keep_every_prefix_an_lp_finds_and_witness_
             assert kept[0] >= lp_k, (path, kept[0], lp_k)
             resid = (G[: kept[0]] @ x[0] - h[: kept[0]]) / np.linalg.norm(G[: kept[0]], axis=1)
             assert (resid <= 1e-12 * max(1.0, np.abs(x).max())).all(), path
+
+
+@pytest.mark.parametrize("m", [0, 1, 2, 3, 5, 7, 8, 11])
+def test_the_columnwise_reductions_are_numpys_bit_for_bit(m):
+    """base._max_last and base._sum_last (elementwise over the last axis, for speed) give numpy's max(axis=-1,
+    initial=0) and sum(axis=-1) bit for bit: the order of numpy's sum below 8 entries, its pairwise sum from 8 on;
+    at every scale and with signed zeros."""
+    rng = np.random.default_rng(m)
+    x = rng.normal(size=(300, 4, m)) * 10.0 ** rng.integers(-300, 300, size=(300, 4, m))
+    x[rng.random(x.shape) < 0.1] = -0.0
+    assert _max_last(np.abs(x)).tobytes() == np.abs(x).max(axis=-1, initial=0.0).tobytes()
+    with np.errstate(over="ignore", invalid="ignore"):  # sums beyond float64 (inf, or nan from inf - inf) included
+        assert _sum_last(x).tobytes() == x.sum(axis=-1).tobytes()
+        assert _sum_last(x * x).tobytes() == (x * x).sum(axis=-1).tobytes()

@@ -5,6 +5,7 @@ several threads with one call's result."""
 
 from __future__ import annotations
 
+import math
 import multiprocessing
 
 import numpy as np
@@ -12,7 +13,7 @@ import pytest
 import torch
 from test_safeguard import KINDS, check_kkt, make_instances
 
-from sgpo_diff.safeguard import enumeration, project
+from sgpo_diff.safeguard import dual_active_set, enumeration, project
 from sgpo_diff.safeguard.enumeration import _face_solve, _project_numpy, _project_single
 
 BOXES = ("box", "none", "high", "low", "batch box")
@@ -69,6 +70,46 @@ def test_one_instance_with_bad_or_huge_numbers_takes_the_batched_path():
     assert (huge.action == small.action * 2.0**1000).all() and (huge.num_kept == small.num_kept).all()
     with pytest.raises(ValueError, match="low > high at batch index 0, coordinate 1"):
         project(a, G, h, np.array([0.0, 1.0]), np.array([1.0, 0.5]))
+
+
+def _planar_instances():
+    """Two-coordinate instances for the planar path: every kind at scales 1e-300..1e300 with no box and a two-sided
+    one; rows within 1e-9..3e-7 rad of (anti)parallel; rows whose h / |G| overflows; and a zero row with h < 0."""
+    rng = np.random.default_rng(41)
+    for kind in KINDS:
+        for K in (1, 5, 13):
+            a, G, h = make_instances(K + 400, 30, 2, K, kind)
+            for i in range(len(a)):
+                scale = 10.0 ** rng.choice([-300, -30, 0, 30, 300])
+                box = ([1.0 * scale, 0.7 * scale], [-0.5 * scale, -1.0 * scale]) if i % 2 else ([], [])
+                yield (a[i] * scale).tolist(), (G[i] * 10.0 ** rng.integers(-5, 6)).tolist(), (h[i] * scale).tolist(), *box
+    for theta in (3e-7, 1e-7, 1e-9):
+        for sign in (1.0, -1.0):  # a row within theta of the first row's normal or of its opposite
+            G = [[1.0, 0.0], [sign * math.cos(theta), sign * math.sin(theta)], [0.3, -1.0]]
+            yield [0.3, 0.2], G, [-0.5, 0.4 * sign, 0.1], [], []
+            yield [0.3, 0.2], G, [-0.5, 0.4 * sign, 0.1], [2.0, 2.0], [-2.0, -2.0]
+    yield [2.0, -1.0], [[1e-300, 1e-300], [1.0, 1.0]], [1e10, 0.5], [], []  # |h| / |G| overflows: met by every x
+    yield [2.0, -1.0], [[1.0, 1.0], [0.0, 0.0], [1.0, -1.0]], [0.5, -1.0, 0.2], [1.0, 1.0], [-1.0, -1.0]
+
+
+def test_the_planar_path_is_the_general_dual_active_sets_result_bit_for_bit(monkeypatch):
+    """Two coordinates with no box or a two-sided one take the dual active-set method on scalars
+    (``_solve_planar``): its a*, k*, active set and multipliers are the general list-based method's bit for bit;
+    where active normals come nearly dependent it leaves the instance to the general method (None)."""
+    general_planar = dual_active_set._solve_planar
+    seen = {"planar": 0, "left to the general method": 0}
+    hexed = lambda res: (tuple(v.hex() for v in res[0]), res[1], tuple(res[2]), tuple(v.hex() for v in res[3]))  # noqa: E731
+    for a, G, h, hi, lo in _planar_instances():
+        fast = general_planar(a, G, h, hi, lo, 1e-9)
+        monkeypatch.setattr(dual_active_set, "_solve_planar", lambda *args: None)
+        general = dual_active_set._solve_one(a, G, h, hi, lo, dual_active_set._box_rows(2, bool(lo), bool(hi)), 1e-9)
+        monkeypatch.undo()
+        if fast is None:
+            seen["left to the general method"] += 1
+        else:
+            seen["planar"] += 1
+            assert hexed(fast) == hexed(general), (a, G, h, hi, lo)
+    assert seen["planar"] > 300 and seen["left to the general method"] >= 6, seen
 
 
 @pytest.mark.parametrize("m,K", [(2, 5), (3, 4), (1, 2)])
@@ -144,13 +185,14 @@ def test_the_face_solve_agrees_with_torch_linalg_and_flags_dependent_normals(m):
     N /= np.linalg.norm(N, axis=-1, keepdims=True)
     if m > 1:
         N[:4, 1] = N[:4, 0]  # dependent: singular Gram matrix
-    M = torch.tensor(N @ np.swapaxes(N, 1, 2))
-    r = torch.tensor(rng.normal(size=(32, m)))
+    M = N @ np.swapaxes(N, 1, 2)
+    r = rng.normal(size=(32, m))
     nu, singular = _face_solve(M, r)
     assert singular.tolist() == [m > 1] * 4 + [False] * 28
     ok = ~singular
-    np.testing.assert_allclose(nu[ok].numpy(), torch.linalg.solve(M[ok], r[ok]).numpy(), rtol=1e-7, atol=1e-9)
-    assert torch.isfinite(nu).all()
+    expected = torch.linalg.solve(torch.tensor(M[ok]), torch.tensor(r[ok])).numpy()
+    np.testing.assert_allclose(nu[ok], expected, rtol=1e-7, atol=1e-9)
+    assert np.isfinite(nu).all()
 
 
 def test_kkt_of_the_single_path_with_a_box():

@@ -140,7 +140,13 @@ def project(
 def _refuse_complex(**arrays) -> None:
     """TypeError for a complex G, h, low or high (a cast to float would drop the imaginary part silently)."""
     for name, v in arrays.items():
-        if v is not None and (v.is_complex() if isinstance(v, torch.Tensor) else np.iscomplexobj(v)):
+        if v is None:
+            continue
+        if type(v) is np.ndarray:  # the rollout's case, without iscomplexobj's call
+            complex_ = v.dtype.kind == "c"
+        else:
+            complex_ = v.is_complex() if isinstance(v, torch.Tensor) else np.iscomplexobj(v)
+        if complex_:
             raise TypeError(f"project() takes real inputs; {name} is complex")
 
 

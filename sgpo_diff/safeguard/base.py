@@ -120,6 +120,29 @@ DEFAULT_TOL = 1e-9  # relative feasibility tolerance; every decision is taken in
 MAX_TOL = 1e-3  # a larger relative tolerance would let kept rows be violated by a visible amount
 
 
+def _max_last(x: np.ndarray, initial: float = 0.0) -> np.ndarray:
+    """``x.max(axis=-1, initial=initial)`` as elementwise maxima over the last axis's entries: the same numbers (a
+    maximum does not depend on the order) without numpy's reduction over a short last axis, which costs about five
+    times as much on a rollout's or a minibatch's arrays."""
+    out = np.full(x.shape[:-1], initial, dtype=x.dtype)
+    for j in range(x.shape[-1]):
+        out = np.maximum(out, x[..., j])
+    return out
+
+
+def _sum_last(x: np.ndarray) -> np.ndarray:
+    """``x.sum(axis=-1)`` as elementwise additions over the last axis's entries in numpy's order for fewer than 8 of
+    them (one after the other, from 0.0), the same numbers faster (see :func:`_max_last`); from 8 on, numpy's
+    pairwise sum itself."""
+    m = x.shape[-1]
+    if not 1 <= m < 8:
+        return x.sum(axis=-1)
+    out = 0.0 + x[..., 0]
+    for j in range(1, m):
+        out = out + x[..., j]
+    return out
+
+
 def _unit_rows(G: np.ndarray, h: np.ndarray):
     """Rows scaled to unit norm (zero rows stay zero): ``(G_k / |G_k|, h_k / |G_k|, |G_k|)``, overflow-safe.
 
@@ -128,7 +151,7 @@ def _unit_rows(G: np.ndarray, h: np.ndarray):
     largest entry; a row whose |h_k| / |G_k| overflows (a tiny G_k against a finite h_k) is met by every action the
     solvers can represent when h_k > 0 and by none when h_k < 0, so it becomes the zero row with h = sign(h_k).
     """
-    big = np.abs(G).max(axis=-1, initial=0.0)
+    big = _max_last(np.abs(G))
     safe_big = np.where(big > 0, big, 1.0)
     Gs = G / safe_big[..., None]
     sq = Gs[..., 0] * Gs[..., 0]  # the sum of squares in index order, as the plain-Python copy adds them
@@ -175,11 +198,11 @@ def _instance_scale(a, hn, norms, low, high) -> np.ndarray:
     instance's largest number is beyond 2**1023; no overflow in the squared terms at any scale) and makes the
     solver's arithmetic the same at every scale. ``dual_active_set._scaled_instance`` is the plain-Python copy.
     """
-    v = np.abs(a).max(axis=1, initial=0.0)
-    v = np.maximum(v, np.where(norms > 0, np.abs(hn), 0.0).max(axis=1, initial=0.0))
+    v = _max_last(np.abs(a))
+    v = np.maximum(v, _max_last(np.where(norms > 0, np.abs(hn), 0.0)))
     for bound in (low, high):
         if bound is not None:
-            v = np.maximum(v, np.abs(bound).max(axis=1, initial=0.0))
+            v = np.maximum(v, _max_last(np.abs(bound)))
     # 2**e > v >= 2**(e - 1); e is capped at 1023, the largest finite power of two (v < 2**1024)
     return np.where(v > 0, np.ldexp(1.0, np.minimum(np.frexp(v)[1], MAX_EXPONENT)), 1.0)
 

@@ -6,6 +6,7 @@ optimum; a row that the active constraints make infeasible ends the prefix. No n
 
 from __future__ import annotations
 
+import functools
 import math
 import operator
 
@@ -235,18 +236,24 @@ def _scaled_instance(a_i: list, G_i: list, h_i: list, hi_i: list, lo_i: list):
     return rows, rhs, norms, sc
 
 
-def _box_rows(m: int, has_low: bool, has_high: bool) -> list:
-    """The box faces' unit normals in the constraint order of :class:`enumeration._ActiveSets`: +e_j, then -e_j."""
-    eye = [[float(j == c) for c in range(m)] for j in range(m)]
-    return (eye if has_high else []) + ([[-v for v in e] for e in eye] if has_low else [])
+@functools.lru_cache(maxsize=64)
+def _box_rows(m: int, has_low: bool, has_high: bool) -> tuple:
+    """The box faces' unit normals in the constraint order of :class:`enumeration._ActiveSets`: +e_j, then -e_j
+    (tuples: shared by every call)."""
+    eye = tuple(tuple(float(j == c) for c in range(m)) for j in range(m))
+    return (eye if has_high else ()) + (tuple(tuple(-v for v in e) for e in eye) if has_low else ())
 
 
 def _solve_one(a_i: list, G_i: list, h_i: list, hi_i: list, lo_i: list, box_rows: list, tol: float):
     """One instance (plain lists) scaled by :func:`_scaled_instance`, solved and mapped back: ``(x, k*, active,
     nu)`` in the original units, with the multipliers ``nu`` (n,) of 1/2 ||x - a||^2 and the active indices."""
+    if len(a_i) == 2 and len(hi_i) == len(lo_i):  # two coordinates, no box or a two-sided one: on scalars
+        res = _solve_planar(a_i, G_i, h_i, hi_i, lo_i, tol)
+        if res is not None:
+            return res
     K = len(G_i)
     rows, rhs, norms, sc = _scaled_instance(a_i, G_i, h_i, hi_i, lo_i)
-    x, active, u, k = _dual_active_set([c / sc for c in a_i], rows + box_rows,
+    x, active, u, k = _dual_active_set([c / sc for c in a_i], rows + list(box_rows),
                                        [r / sc for r in rhs] + [c / sc for c in hi_i] + [-(c / sc) for c in lo_i],
                                        K, tol)
     lam = [0.0] * (K + len(box_rows))
@@ -275,3 +282,163 @@ def _solve_few(a, G, h, low, high, tol):
         nu.append(lam)
     return (np.array(actions).reshape(B, m), np.array(kept, dtype=np.int64),
             np.array(support, dtype=np.int64).reshape(B, m), np.array(nu).reshape(B, n))
+
+
+class _Fallback(Exception):
+    """The planar path leaves the instance to :func:`_solve_one` (nearly dependent normals, or no convergence)."""
+
+
+def _solve_planar(a_i: list, G_i: list, h_i: list, hi_i: list, lo_i: list, tol: float):
+    """:func:`_solve_one` for two coordinates with no box or a two-sided one, on scalars: the operations of
+    :func:`_scaled_instance`, :func:`_dual_active_set` and :func:`_dual_active_set_solve` in their order, so its
+    result is theirs bit for bit, without their lists and calls. ``None`` where active normals come within
+    NEAR_DEPENDENT_SINE of each other (the orthogonalising path) or the iterations do not converge:
+    :func:`_solve_one` then takes the instance from its start and meets the same numbers up to that point."""
+    box = bool(hi_i)
+    # _scaled_instance: unit rows (n0, n1), right-hand sides, norms, and the power of two sc
+    a0, a1 = a_i
+    e0, e1 = abs(a0), abs(a1)
+    v = e1 if e1 > e0 else e0
+    rows, norms = [], []
+    for (g0, g1), hk in zip(G_i, h_i):
+        e0, e1 = abs(g0), abs(g1)
+        big = e1 if e1 > e0 else e0
+        if not big > 0:
+            big = 1.0
+        s0, s1 = g0 / big, g1 / big
+        r = math.sqrt((0.0 + s0 * s0) + s1 * s1)
+        nk = r * big
+        safe = nk if nk > 0 else 1.0
+        n0, n1, rk = g0 / safe, g1 / safe, hk / safe
+        if nk == _INF:
+            n0, n1, rk = s0 / r, s1 / r, (hk / big) / r
+        if not math.isfinite(rk):
+            n0, n1, rk = 0.0, 0.0, math.copysign(1.0, hk)
+        if (g0 or g1) and abs(rk) > v:
+            v = abs(rk)
+        rows.append((n0, n1, rk))
+        norms.append(safe)
+    if box:
+        for c in (*hi_i, *lo_i):
+            if abs(c) > v:
+                v = abs(c)
+    sc = math.ldexp(1.0, min(math.frexp(v)[1], MAX_EXPONENT)) if v > 0 else 1.0
+    K = len(rows)
+    # the constraints of the scaled problem: rows, then x_j <= high_j, then -x_j <= -low_j
+    A0 = [row[0] for row in rows]
+    A1 = [row[1] for row in rows]
+    b = [row[2] / sc for row in rows]
+    if box:
+        A0 += [1.0, 0.0, -1.0, -0.0]
+        A1 += [0.0, 1.0, -0.0, -1.0]
+        b += [hi_i[0] / sc, hi_i[1] / sc, -(lo_i[0] / sc), -(lo_i[1] / sc)]
+    a0, a1 = a0 / sc, a1 / sc
+    try:
+        x0, x1, active, u, kept = _planar_dual_active_set(a0, a1, A0, A1, b, K, tol)
+    except _Fallback:
+        return None
+    lam = [0.0] * len(b)
+    for q, uq in zip(active, u):
+        lam[q] = uq * sc / (norms[q] if q < K else 1.0)
+    return [x0 * sc, x1 * sc], kept, active, lam
+
+
+def _planar_dual_active_set(a0, a1, A0, A1, b, K, tol, max_iter: int = 200):
+    """:func:`_dual_active_set` for two coordinates on scalars (see :func:`_solve_planar`)."""
+    n = len(b)
+    norm_a = math.sqrt((0.0 + a0 * a0) + a1 * a1)
+    x0, x1, active, u = a0, a1, [], []
+    if n > K:  # the box: its projection is the clip (the faces' normals are +-e_j, so A_ij a_j = +-a_j exactly)
+        for i, j in ((K, 0), (K + 1, 1), (K + 2, 0), (K + 3, 1)):
+            over = (a0 if j == 0 else a1) * (1.0 if i < K + 2 else -1.0) - b[i]
+            if over > 0:
+                if j == 0:
+                    x0 = b[i] * (1.0 if i < K + 2 else -1.0)
+                else:
+                    x1 = b[i] * (1.0 if i < K + 2 else -1.0)
+                active.append(i)
+                u.append(over)
+    considered = list(range(K, n))
+    for k in range(K):
+        if not (A0[k] or A1[k]):  # a zero row: satisfied iff 0 <= h
+            if b[k] < 0:
+                return x0, x1, active, u, k
+            continue
+        considered.append(k)
+        base = norm_a + math.sqrt((0.0 + (x0 - a0) ** 2) + (x1 - a1) ** 2)
+        if (((0.0 + A0[k] * x0) + A1[k] * x1) - b[k]) - tol * (abs(b[k]) + base) <= 0:
+            continue  # the previous optimum satisfies row k: it stays optimal
+        saved = (x0, x1, list(active), list(u))
+        feasible, x0, x1 = _planar_solve(x0, x1, a0, a1, norm_a, active, u, A0, A1, b, considered, tol, max_iter)
+        if not feasible:
+            return (*saved, k)
+    return x0, x1, active, u, K
+
+
+def _planar_solve(x0, x1, a0, a1, norm_a, active, u, A0, A1, b, considered, tol, max_iter):
+    """:func:`_dual_active_set_solve` for two coordinates on scalars: ``(feasible, x0, x1)``, active and u in place.
+    Considered constraints are never zero rows; at most two are active."""
+    for _ in range(max_iter):
+        p, worst = -1, 0.0
+        base = norm_a + math.sqrt((0.0 + (x0 - a0) ** 2) + (x1 - a1) ** 2)
+        for i in considered:
+            if i in active:
+                continue
+            bi = b[i]
+            v = (((0.0 + A0[i] * x0) + A1[i] * x1) - bi) - tol * (abs(bi) + base)
+            if v > worst:
+                p, worst = i, v
+        if p < 0:
+            return True, x0, x1
+        p0, p1, u_p = A0[p], A1[p], 0.0
+        while True:
+            s = len(active)
+            if s == 0:
+                r, z0, z1 = (), p0, p1
+            elif s == 1:
+                q0 = active[0]
+                N00, N01 = A0[q0], A1[q0]
+                M00 = (0.0 + N00 * N00) + N01 * N01
+                if M00 == 0:
+                    raise _Fallback
+                r0 = ((0.0 + N00 * p0) + N01 * p1) / M00
+                r = (r0,)
+                z0, z1 = p0 - (0.0 + r0 * N00), p1 - (0.0 + r0 * N01)
+                if (0.0 + z0 * z0) + z1 * z1 <= _NEAR2:
+                    raise _Fallback
+            else:
+                q0, q1 = active
+                N00, N01, N10, N11 = A0[q0], A1[q0], A0[q1], A1[q1]
+                M00 = (0.0 + N00 * N00) + N01 * N01
+                M01 = (0.0 + N00 * N10) + N01 * N11
+                M11 = (0.0 + N10 * N10) + N11 * N11
+                c0 = (0.0 + N00 * p0) + N01 * p1
+                c1 = (0.0 + N10 * p0) + N11 * p1
+                det = M00 * M11 - M01 * M01
+                if det == 0:
+                    raise _Fallback
+                r = ((c0 * M11 - c1 * M01) / det, (c1 * M00 - c0 * M01) / det)
+                z0 = z1 = 0.0
+            zz = (0.0 + z0 * z0) + z1 * z1
+            if _NEAR2 >= zz > _DEP2:
+                raise _Fallback
+            t2 = (((0.0 + p0 * x0) + p1 * x1) - b[p]) / zz if zz > _DEP2 else _INF  # full step: row p active
+            t1, drop = _INF, -1  # partial step: an active multiplier reaches zero
+            for q, rq in enumerate(r):
+                if rq > 1e-12 and u[q] / rq < t1:
+                    t1, drop = u[q] / rq, q
+            if t1 == _INF and t2 == _INF:
+                return False, x0, x1  # n_p is a non-positive combination of active normals: infeasible
+            t = min(t1, t2)
+            if t2 < _INF:
+                x0 -= t * z0
+                x1 -= t * z1
+            for q in range(len(u)):
+                u[q] -= t * r[q]
+            u_p += t
+            if t2 <= t1:
+                active.append(p)
+                u.append(u_p)
+                break
+            del active[drop], u[drop]
+    raise _Fallback

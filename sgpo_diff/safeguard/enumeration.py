@@ -30,8 +30,9 @@ from sgpo_diff.safeguard.base import (
     NEAR_DEPENDENT_SINE,
     ProjectionResult,
     _instance_scale,
-    _row_norms_torch,
+    _max_last,
     _slack,
+    _sum_last,
     _unit_rows,
 )
 from sgpo_diff.safeguard.dual_active_set import _box_rows, _dot, _solve_few, _solve_one
@@ -155,7 +156,7 @@ def _select(a: np.ndarray, A: np.ndarray, b: np.ndarray, K: int, sets: _ActiveSe
     for k in range(1, m):
         resid -= nu[k][:, None, :] * P[sup[:, k], :n]
     dist2 = sum(nu[k] * rS[k] for k in range(m))  # (C, B)
-    size = np.sqrt((a * a).sum(axis=1))[None] + np.sqrt(np.abs(dist2))  # |a| + |x_S - a|
+    size = np.sqrt(_sum_last(a * a))[None] + np.sqrt(np.abs(dist2))  # |a| + |x_S - a|
     violated = resid > _slack(b.T[None], size[:, None, :], nonzero[None], tol)
 
     first_bad = np.full(violated.shape[::2], K)  # (C, B): the first violated row, K where none is
@@ -247,15 +248,15 @@ def _fast_path(x, a, G, h, low, high, tol):
     Without a two-sided box only a zero row with h_k < 0 is infeasible on its own.
     """
     K = G.shape[1]
-    nonzero = np.abs(G).max(axis=-1, initial=0.0) > 0
-    size = np.sqrt((a * a).sum(axis=1)) + np.sqrt(((x - a) ** 2).sum(axis=1))
+    nonzero = _max_last(np.abs(G)) > 0
+    size = np.sqrt(_sum_last(a * a)) + np.sqrt(_sum_last((x - a) ** 2))
     slack = _slack(h, size[:, None], nonzero, tol)
     violated = np.einsum("bkm,bm->bk", G, x) - h > slack
     if low is None or high is None:
         alone_infeasible = ~nonzero & (h < 0)
     else:
         box_min = np.minimum(G * low[:, None, :], G * high[:, None, :])  # low, high: (B, m)
-        alone_infeasible = box_min.sum(axis=-1) - h > slack
+        alone_infeasible = _sum_last(box_min) - h > slack
     k_inf = np.where(alone_infeasible.any(axis=1), alone_infeasible.argmax(axis=1), K)
     ok = ~(violated & (np.arange(K) < k_inf[:, None])).any(axis=1)
     return ok, k_inf
@@ -412,26 +413,27 @@ def _project_single(a, G, h, low, high, tol) -> ProjectionResult | None:
                             out([[[2 * lo, 2 * hi] for lo, hi in zip(lam_low, lam_high)]]), np.array([kstar], np.int64))
 
 
-_UNROLLED_M = 4  # the torch backward factorises faces of up to this many normals elementwise (no LAPACK call)
+_UNROLLED_M = 4  # the backward factorises faces of up to this many normals elementwise (no LAPACK call)
 
 
-def _face_solve(M: torch.Tensor, r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Solve the SPD systems M nu = r, M (B, m, m) (the lower triangle is read): ``(nu, singular)``, where
+def _face_solve(M: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Solve the SPD systems M nu = r, M (B, m, m) float64 (the lower triangle is read): ``(nu, singular)``, where
     ``singular`` (B,) marks a Cholesky pivot that is not positive (normals dependent to float64; nu there is finite
-    but meaningless). Up to m = 4 by Cholesky unrolled over the batch (elementwise tensor operations: batched LAPACK
-    calls on tiny matrices cost milliseconds of dispatch and threading at small B); beyond, ``torch.linalg``."""
+    but meaningless). Up to m = 4 by Cholesky unrolled over the batch (elementwise numpy operations: batched LAPACK
+    calls on tiny matrices cost more in dispatch than they compute at small B); beyond, ``torch.linalg``."""
     m = M.shape[-1]
     if m > _UNROLLED_M:
-        singular = torch.linalg.cholesky_ex(M.detach())[1] != 0
-        eye = torch.eye(m, dtype=M.dtype, device=M.device).expand_as(M)
-        return torch.linalg.solve(torch.where(singular[:, None, None], eye, M), r), singular
+        Mt = torch.from_numpy(M)
+        singular = torch.linalg.cholesky_ex(Mt)[1] != 0
+        eye = torch.eye(m, dtype=Mt.dtype).expand_as(Mt)
+        return torch.linalg.solve(torch.where(singular[:, None, None], eye, Mt), torch.from_numpy(r)).numpy(), singular.numpy()
     L = [[None] * m for _ in range(m)]
-    singular = torch.zeros(M.shape[0], dtype=torch.bool, device=M.device)
+    singular = np.zeros(M.shape[0], dtype=bool)
     for j in range(m):
         d = M[:, j, j] - sum(L[j][k] * L[j][k] for k in range(j)) if j else M[:, j, j]
-        bad = ~(d.detach() > 0)
+        bad = ~(d > 0)
         singular = singular | bad
-        L[j][j] = torch.sqrt(torch.where(bad, 1.0, d))
+        L[j][j] = torch.sqrt(torch.from_numpy(np.where(bad, 1.0, d))).numpy()  # torch's sqrt (its last bit can differ from numpy's)
         for i in range(j + 1, m):
             dot = M[:, i, j] - sum(L[i][k] * L[j][k] for k in range(j)) if j else M[:, i, j]
             L[i][j] = dot / L[j][j]
@@ -442,7 +444,15 @@ def _face_solve(M: torch.Tensor, r: torch.Tensor) -> tuple[torch.Tensor, torch.T
     for i in reversed(range(m)):
         rest = sum(L[k][i] * nu[k] for k in range(i + 1, m)) if i + 1 < m else 0.0
         nu[i] = (y[i] - rest) / L[i][i]
-    return torch.stack(nu, dim=1), singular
+    return np.stack(nu, axis=1), singular
+
+
+def _face_norms(N: np.ndarray) -> np.ndarray:
+    """The row norms of N (B, s, m), 1 for a zero row: :func:`base._row_norms_torch`'s numbers (its elementwise steps
+    in numpy, its ``vector_norm`` in torch, whose rounding they keep) without its autograd."""
+    big = np.maximum(_max_last(np.abs(N)), np.finfo(np.float64).tiny)[..., None]
+    norms = torch.linalg.vector_norm(torch.from_numpy(N / big), dim=-1).numpy() * big[..., 0]
+    return np.where(norms > 0, norms, 1.0)
 
 
 def _project_exact_torch(a, G, h, low, high, tol) -> ProjectionResult:
@@ -450,6 +460,11 @@ def _project_exact_torch(a, G, h, low, high, tol) -> ProjectionResult:
     the multipliers, bit for bit those of the numpy path; :class:`_FaceProjection` gives their exact gradients."""
     lam_rows, lam_box, action, kstar = _FaceProjection.apply(a, G, h, low, high, tol)
     return ProjectionResult(action, lam_rows, lam_box, kstar)
+
+
+def _host(t: torch.Tensor | None) -> np.ndarray | None:
+    """A tensor's values as a float64 numpy array on the host (no copy where it already is one)."""
+    return None if t is None else t.detach().cpu().numpy().astype(np.float64, copy=False)
 
 
 class _FaceProjection(torch.autograd.Function):
@@ -462,55 +477,66 @@ class _FaceProjection(torch.autograd.Function):
 
         dL/da = g - N^T y,    dL/db_S = y,    dL/dN_i = -(y_i x + nu_i dL/da),
 
-    computed on the inputs' device with unit rows (N = D N_hat, y = y_hat / D). Where the active normals are
+    computed in float64 on the host, where the selection ran (numpy, with torch's batched products and row norms),
+    with unit rows (N = D N_hat, y = y_hat / D), and returned on the inputs' device. Where the active normals are
     dependent to float64 (a Cholesky pivot of N_hat N_hat^T not positive) the instance has no gradient."""
 
     @staticmethod
     def forward(ctx, a, G, h, low, high, tol):
         B, K, m = G.shape
-        host = lambda t: None if t is None else t.detach().cpu().numpy().astype(np.float64, copy=False)  # noqa: E731
         sets = _active_sets(m, K, low is not None, high is not None)
-        x, kstar, support, lam_rows, lam_box = _solve(host(a), host(G), host(h), host(low), host(high), tol, sets,
+        x, kstar, support, lam_rows, lam_box = _solve(_host(a), _host(G), _host(h), _host(low), _host(high), tol, sets,
                                                       need_support=True)
         dev = lambda v, dtype=a.dtype: torch.from_numpy(v).to(device=a.device, dtype=dtype)  # noqa: E731
         out = dev(lam_rows), dev(lam_box), dev(x), dev(kstar, torch.int64)
         ctx.mark_non_differentiable(out[3])
-        ctx.save_for_backward(a, G, h, low, high, dev(x, torch.float64), dev(lam_rows, torch.float64),
-                              dev(lam_box, torch.float64), dev(support, torch.int64))
+        ctx.save_for_backward(a, G, h, low, high)  # (autograd's check that they are not changed in place)
+        ctx.face = x, lam_rows, lam_box, support
         return out
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, g_rows, g_box, g_x, _):
-        a, G, h, low, high, x, lam_rows, lam_box, sup = ctx.saved_tensors
+        a, G, h, low, high = ctx.saved_tensors
+        x, lam_rows, lam_box, sup = ctx.face
         B, K, m = G.shape
         has_low, has_high = low is not None, high is not None
-        f64 = lambda t: None if t is None else t.to(torch.float64)  # noqa: E731
-        A, _ = _constraints(f64(G), f64(h), f64(low), f64(high))  # (B, n, m), constraint order rows, high, low
-        n = A.shape[1]
+        n = K + m * (has_low + has_high)  # constraint order: rows, high, low
         lam = [lam_rows] + ([lam_box[..., 1]] if has_high else []) + ([lam_box[..., 0]] if has_low else [])
-        dlam = [g_rows] + ([g_box[..., 1]] if has_high else []) + ([g_box[..., 0]] if has_low else [])
-        pad = lambda parts, v: torch.cat([*parts, torch.full((B, 1), v, dtype=torch.float64, device=A.device)], 1)  # noqa: E731
+        g_box = _host(g_box)
+        dlam = [_host(g_rows)] + ([g_box[..., 1]] if has_high else []) + ([g_box[..., 0]] if has_low else [])
+        pad = lambda parts, v: np.concatenate([*parts, np.full((B, 1), v)], 1)  # noqa: E731
         real = sup < n
-        mask = real.to(torch.float64)
-        idx = torch.where(real, sup, torch.full_like(sup, n))  # slot -> constraint; n: a zero row for padding
-        N = torch.gather(torch.cat([A, A.new_zeros(B, 1, m)], 1), 1, idx[..., None].expand(B, m, m))  # (B, slots, m)
-        _, nrm = _row_norms_torch(N)  # 1 on the padded (zero) slots
+        mask = real.astype(np.float64)
+        idx = np.where(real, sup, n)  # slot -> constraint; n: a zero row for padding
+        faces = np.concatenate([np.eye(m)] * has_high + [-np.eye(m)] * has_low + [np.zeros((1, m))])  # and padding
+        N = faces[np.maximum(idx - K, 0)]  # (B, slots, m): the normals of the active face
+        if K:
+            rows = np.take_along_axis(_host(G), np.minimum(idx, K - 1)[..., None], 1)
+            N = np.where((idx < K)[..., None], rows, N)
+        nrm = _face_norms(N)  # 1 on the padded (zero) slots
         N = N / nrm[..., None] * mask[..., None]  # unit normals of the active face
-        nu = torch.gather(pad(lam, 0.0), 1, idx) * mask / 2
-        q = torch.gather(pad([t.to(torch.float64) for t in dlam], 0.0), 1, idx) * mask * 2  # dL/dnu = 2 dL/dlambda
-        g = g_x.to(torch.float64)
-        gram = N @ N.transpose(1, 2) + torch.diag_embed(1.0 - mask)
-        y_hat, singular = _face_solve(gram, (N @ g[..., None])[..., 0] - q / nrm)
-        keep = (~singular).to(torch.float64)[:, None]
+        nu = np.take_along_axis(pad(lam, 0.0), idx, 1) * mask / 2
+        q = np.take_along_axis(pad(dlam, 0.0), idx, 1) * mask * 2  # dL/dnu = 2 dL/dlambda
+        g_t = g_x.detach().cpu().to(torch.float64)
+        g = g_t.numpy()
+        N_t = torch.from_numpy(N)
+        unit = np.zeros((B, m, m))
+        unit[:, range(m), range(m)] = 1.0 - mask
+        gram = (N_t @ N_t.transpose(1, 2)).numpy() + unit
+        y_hat, singular = _face_solve(gram, (N_t @ g_t[..., None])[..., 0].numpy() - q / nrm)
+        keep = (~singular).astype(np.float64)[:, None]
         y_hat = y_hat * mask * keep
-        da = (g - (N.transpose(1, 2) @ y_hat[..., None])[..., 0]) * keep
+        da = (g - (N_t.transpose(1, 2) @ torch.from_numpy(y_hat)[..., None])[..., 0].numpy()) * keep
         y = y_hat / nrm
         dN = -(y[..., None] * x[:, None, :] + nu[..., None] * da[:, None, :])  # (B, slots, m)
-        dA = A.new_zeros(B, n + 1, m).scatter_add(1, idx[..., None].expand(B, m, m), dN)
-        db = A.new_zeros(B, n + 1).scatter_add(1, idx, y)
-        cast = lambda t, like: None if like is None or not ctx.needs_input_grad[like[0]] else t.to(like[1].dtype)  # noqa: E731
+        dA, db, rows = np.zeros((B, n + 1, m)), np.zeros((B, n + 1)), np.arange(B)
+        for k in range(m):  # an instance's real slots hold distinct constraints; padding lands in column n
+            dA[rows, idx[:, k]] += dN[:, k]
+            db[rows, idx[:, k]] += y[:, k]
+        cast = lambda v, i, like: (None if like is None or not ctx.needs_input_grad[i]  # noqa: E731
+                                   else torch.from_numpy(v).to(device=like.device, dtype=like.dtype))
         d_low = -db[:, K + m * has_high : n] if has_low else None
         d_high = db[:, K : K + m] if has_high else None
-        return (cast(da, (0, a)), cast(dA[:, :K], (1, G)), cast(db[:, :K], (2, h)),
-                None if low is None else cast(d_low, (3, low)), None if high is None else cast(d_high, (4, high)), None)
+        return (cast(da, 0, a), cast(dA[:, :K], 1, G), cast(db[:, :K], 2, h), cast(d_low, 3, low),
+                cast(d_high, 4, high), None)
