@@ -116,6 +116,51 @@ def test_killing_the_sweep_kills_its_trainings(tmp_path):
             proc.kill()
 
 
+def _start_sweep_and_wait_for_training(out: Path, *extra: str):
+    run = out / "PointGoal" / "ppo" / "s0"
+    proc = subprocess.Popen([sys.executable, "-m", "sgpo_diff.experiments.sweep", *_sweep_args(out, 10_000_000),
+                             *extra], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    t0 = time.time()
+    while (holder(run) is None or not (run / "progress.csv").exists()) and time.time() - t0 < 60:
+        time.sleep(0.2)
+    assert holder(run), "the training never started"
+    return proc, run, holder(run)
+
+
+@pytest.mark.skipif(not Path("/proc/self/autogroup").exists(), reason="needs Linux's autogroup scheduling")
+def test_each_sweep_training_runs_in_a_session_of_its_own_with_the_sweeps_nice(tmp_path):
+    """So the kernel shares the CPU between lanes, not processes: the training leads its own session (and autogroup)
+    at the sweep's --nice, and the process itself runs under that nice too."""
+    proc, run, child = _start_sweep_and_wait_for_training(tmp_path / "sw", "--nice", "7")
+    try:
+        assert os.getsid(child) != os.getsid(proc.pid)
+        session = os.getsid(child)  # the session's leader is the nice command the training replaced
+        assert Path(f"/proc/{session}/autogroup").read_text().split()[-1] == "7"
+        assert Path(f"/proc/{child}/autogroup").read_text() == Path(f"/proc/{session}/autogroup").read_text()
+        assert os.getpriority(os.PRIO_PROCESS, child) == 7
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+def test_a_ctrl_c_of_the_sweep_reaches_its_trainings_in_their_own_sessions(tmp_path):
+    """A SIGINT to the sweep alone (the terminal's Ctrl-C no longer reaches the trainings' sessions) is passed on:
+    the training ends its epoch, writes its checkpoint and exits; the sweep says how to resume."""
+    proc, run, child = _start_sweep_and_wait_for_training(tmp_path / "sw")
+    try:
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=60)
+        assert "Ctrl-C: running trainings finish their epoch and checkpoint" in out
+        t0 = time.time()
+        while holder(run) is not None and time.time() - t0 < 20:
+            time.sleep(0.2)
+        assert holder(run) is None, "the training did not stop"
+        assert (run / "checkpoints" / "last.pt").exists()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
 def test_a_sweep_never_deletes_or_trains_into_a_directory_a_live_process_writes(tmp_path):
     out = tmp_path / "sw"
     spec = sweep.specs_from_args(sweep.parse_args(_sweep_args(out, 400)))[0]

@@ -6,11 +6,17 @@ steps over its epochs' wall time, the first epoch (warm-up) left out, as in ``be
 2-core machine: each lane keeps at least 0.8 of the rate alone. Safety-Gymnasium's task runs with each vector env
 kind: ``async`` (8 env processes, each with its worker), ``sync`` (8 workers, stepped one after the other) and
 ``threads`` (8 workers, stepped at once from threads of the training's process).
+
+Two different tasks side by side (:data:`MIXED`: the Jackal, one process, beside Safety-Gymnasium's task, a training
+with 8 worker processes) are measured twice: as plain processes of one session, and as the sweep starts its jobs,
+each in a session of its own (``sweep.start_job``; where the kernel schedules by autogroup it then shares the CPU
+between the sessions, not between the processes).
 """
 
 from __future__ import annotations
 
 import csv
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -23,6 +29,7 @@ TASKS: tuple[tuple[str, dict], ...] = (
     ("envs_bullet/DoggoGoal-v0", {}),
     *(("sgpo_diff/SafetyPointGoal1-v0", {"vector": v}) for v in ("async", "sync", "threads")))
 TARGET = 0.8
+MIXED: tuple[tuple[str, dict], ...] = (("envs_bullet/JackalNav-v0", {}), ("sgpo_diff/SafetyPointGoal1-v0", {}))
 
 
 def command(algo: str, env: str, seed: int, epochs: int, steps_per_epoch: int, logdir: Path, sets: dict) -> list[str]:
@@ -33,10 +40,18 @@ def command(algo: str, env: str, seed: int, epochs: int, steps_per_epoch: int, l
             *(x for k, v in keys.items() for x in ("--set", f"{k}={v}"))]
 
 
-def run_together(commands: list[list[str]], run_dirs: list[Path], steps_per_epoch: int) -> list[float]:
-    """Start every command at once, wait for all; the rate of each run (RuntimeError naming a failed one)."""
-    procs = [subprocess.Popen(c, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True) for c in commands]
+def run_together(commands: list[list[str]], run_dirs: list[Path], steps_per_epoch: int,
+                 sessions: bool = False) -> list[float]:
+    """Start every command at once (``sessions``: each in a session of its own, as the sweep starts its jobs), wait
+    for all; the rate of each run (RuntimeError naming a failed one)."""
+    from sgpo_diff.experiments import sweep
+
+    start = sweep.start_job if sessions else subprocess.Popen
+    procs = [start(c, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True) for c in commands]
     errors = [p.communicate()[1] for p in procs]
+    if sessions:
+        for p in procs:
+            sweep.wait_job(p)
     for p, err, c in zip(procs, errors, commands):
         if p.returncode != 0:
             raise RuntimeError(f"{' '.join(c[2:])} failed: {(err or '').strip().splitlines()[-1:]}")
@@ -57,6 +72,23 @@ def lanes(env: str, sets: dict, algo: str = "sgpo", epochs: int = 3, steps_per_e
         both = run_together([command(algo, env, s, epochs, steps_per_epoch, two_dir, sets) for s in (0, 1)],
                             [two_dir / "s0", two_dir / "s1"], steps_per_epoch)
     return {"alone": alone, "lanes": both, "kept": min(both) / alone}
+
+
+def mixed(pair: tuple[tuple[str, dict], ...] = MIXED, algo: str = "sgpo", epochs: int = 3,
+          steps_per_epoch: int = 8000) -> dict:
+    """The two tasks of ``pair`` each alone, then side by side as plain processes and in sessions of their own:
+    {"alone": [steps/s, steps/s], "one session": [...], "sessions": [...]}."""
+    with tempfile.TemporaryDirectory() as tmp:
+        cmds = [command(algo, env, 0, epochs, steps_per_epoch, Path(tmp) / f"t{i}", sets)
+                for i, (env, sets) in enumerate(pair)]
+        dirs = [Path(tmp) / f"t{i}" / "s0" for i in range(len(pair))]
+        alone = [run_together([c], [d], steps_per_epoch)[0] for c, d in zip(cmds, dirs)]
+        out = {"alone": alone}
+        for name, sessions in (("one session", False), ("sessions", True)):
+            for d in dirs:
+                shutil.rmtree(d.parent)
+            out[name] = run_together(cmds, dirs, steps_per_epoch, sessions=sessions)
+    return out
 
 
 def run(quick: bool = False, tasks: tuple[tuple[str, dict], ...] = TASKS, only: list[str] | None = None) -> str:
@@ -81,4 +113,23 @@ def run(quick: bool = False, tasks: tuple[tuple[str, dict], ...] = TASKS, only: 
                      f"{r['lanes'][0]:,.0f} | {r['lanes'][1]:,.0f} | {r['kept']:.2f} |")
     lines.append(f"\nSGPO, {epochs} epochs of {spe} steps per run, the first left out; two lanes: seeds 0 and 1 "
                  f"started at once; target: each lane >= {TARGET} of the rate alone.")
+    if not quick and (only is None or any(name in env for env, _ in MIXED for name in only)):
+        try:
+            sg.worker_python()
+        except sg.WorkerError as e:
+            lines += ["", f"Two tasks side by side: skipped ({e})."]
+        else:
+            lines += ["", _mixed_table(mixed(epochs=epochs, steps_per_epoch=spe))]
+    return "\n".join(lines)
+
+
+def _mixed_table(r: dict) -> str:
+    names = [env.split("/")[-1] for env, _ in MIXED]
+    lines = [f"| two tasks side by side | {names[0]} (steps/s) | {names[1]} | each / alone (the lower) |",
+             "|---|---:|---:|---:|",
+             f"| alone, one after the other | {r['alone'][0]:,.0f} | {r['alone'][1]:,.0f} | |"]
+    for name in ("one session", "sessions"):
+        kept = min(x / y for x, y in zip(r[name], r["alone"]))
+        label = "plain processes of one session" if name == "one session" else "a session each (as the sweep starts them)"
+        lines.append(f"| {label} | {r[name][0]:,.0f} | {r[name][1]:,.0f} | {kept:.2f} |")
     return "\n".join(lines)

@@ -181,16 +181,64 @@ def _die_with_parent() -> None:
     _PRCTL(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
 
 
-def _run_logged(spec: RunSpec, cmd: list[str], nice: int) -> None:
+def _lane_child(nice: int) -> None:
+    """In a job's child before exec: a session of its own, with the job's ``nice`` as the session's, and SIGTERM when
+    the sweep dies (Linux). Where the kernel schedules by autogroup (Linux's default on most distributions), the CPU
+    is then shared between sessions, not processes: a Safety-Gymnasium training with its 8 worker processes gets one
+    lane's share, as a training of one process does, instead of 9 shares against 1."""
+    os.setsid()
+    if nice:
+        try:
+            with open("/proc/self/autogroup", "w") as f:  # absent without autogroup scheduling: nothing to set
+                f.write(str(nice))
+        except OSError:
+            pass
+    if _PRCTL is not None:
+        _die_with_parent()
+
+
+_LIVE: set[subprocess.Popen] = set()  # the jobs' processes now running (each the leader of its own session)
+_LIVE_LOCK = threading.Lock()
+
+
+def start_job(cmd: list[str], nice: int = 0, **popen) -> subprocess.Popen:
+    """``cmd`` (under ``nice -n nice``) as a sweep job: its own session (:func:`_lane_child`), tracked until
+    :func:`wait_job`, so that a Ctrl-C of the sweep reaches it (:func:`interrupt_jobs`)."""
     if nice:
         cmd = ["nice", "-n", str(nice)] + cmd
+    proc = subprocess.Popen(cmd, preexec_fn=lambda: _lane_child(nice), **popen)
+    with _LIVE_LOCK:
+        _LIVE.add(proc)
+    return proc
+
+
+def wait_job(proc: subprocess.Popen) -> int:
+    try:
+        return proc.wait()
+    finally:
+        with _LIVE_LOCK:
+            _LIVE.discard(proc)
+
+
+def interrupt_jobs() -> None:
+    """SIGINT to every running job's session, as a Ctrl-C in the terminal gives its own process group: each training
+    finishes its epoch, writes its checkpoint and exits."""
+    with _LIVE_LOCK:
+        live = list(_LIVE)
+    for proc in live:
+        try:
+            os.killpg(proc.pid, signal.SIGINT)
+        except ProcessLookupError:
+            pass
+
+
+def _run_logged(spec: RunSpec, cmd: list[str], nice: int) -> None:
     log_file = log_path(spec)
     log_file.parent.mkdir(parents=True, exist_ok=True)
     with log_file.open("a") as log:
-        log.write(f"\n$ {shlex.join(cmd)}\n")
+        log.write(f"\n$ {shlex.join(['nice', '-n', str(nice), *cmd] if nice else cmd)}\n")
         log.flush()
-        preexec = _die_with_parent if _PRCTL is not None else None
-        rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, preexec_fn=preexec).returncode
+        rc = wait_job(start_job(cmd, nice, stdout=log, stderr=subprocess.STDOUT))
     if rc != 0:
         raise RuntimeError(f"{shlex.join(cmd)} exited with {rc}; see {shlex.quote(str(log_file))}")
 
@@ -286,6 +334,7 @@ def run_local(specs: list[RunSpec], jobs: int, nice: int = 0, echo=print) -> lis
                 results.append(_report_one(futs[fut], fut, echo))
         except KeyboardInterrupt:
             stop.set()
+            interrupt_jobs()  # (each job runs in a session of its own, out of reach of the terminal's Ctrl-C)
             echo("Ctrl-C: running trainings finish their epoch and checkpoint; rerun the sweep to resume")
             ex.shutdown(wait=True, cancel_futures=True)
             raise
