@@ -66,9 +66,9 @@ def test_lanes_bench_runs_its_commands_at_once_and_reads_their_rates(tmp_path, m
     assert got == [200 / 2.0, 200 / 4.0]
     with pytest.raises(RuntimeError, match="failed"):
         lanes.run_together([[sys.executable, "-c", "raise SystemExit(3)"]], dirs[:1], 100)
-    dirs = [tmp_path / "c", tmp_path / "d"]  # in sessions of their own, as the sweep starts its jobs
+    dirs = [tmp_path / "c", tmp_path / "d"]  # in autogroups of their own, as the sweep starts its jobs
     assert lanes.run_together([[sys.executable, "-c", writer, str(dirs[0]), "3.0"],
-                               [sys.executable, "-c", writer, str(dirs[1]), "5.0"]], dirs, 100, sessions=True) == got
+                               [sys.executable, "-c", writer, str(dirs[1]), "5.0"]], dirs, 100, own_autogroups=True) == got
     from sgpo_diff import safety_gymnasium
     from sgpo_diff.experiments import sweep
 
@@ -76,12 +76,12 @@ def test_lanes_bench_runs_its_commands_at_once_and_reads_their_rates(tmp_path, m
     monkeypatch.setattr(lanes, "lanes", lambda env, sets, epochs, steps_per_epoch: {
         "alone": 1000.0, "lanes": [900.0, 700.0], "kept": 0.7})
     monkeypatch.setattr(lanes, "mixed", lambda epochs, steps_per_epoch: {
-        "alone": [1000.0, 800.0], "one session": [250.0, 700.0], "sessions": [900.0, 480.0]})
+        "alone": [1000.0, 800.0], "one autogroup": [250.0, 700.0], "autogroups": [900.0, 480.0]})
     monkeypatch.setattr(safety_gymnasium, "worker_python", lambda: sys.executable)
     md = lanes.run(tasks=(("envs_bullet/PointGoal-v0", {}),))
     assert "| PointGoal-v0 | default | 1,000 | 900 | 700 | 0.70 |" in md and "target: each lane >= 0.8" in md
-    assert "| plain processes of one session | 250 | 700 | 0.25 |" in md
-    assert "| a session each (as the sweep starts them) | 900 | 480 | 0.60 |" in md
+    assert "| plain processes, one autogroup | 250 | 700 | 0.25 |" in md
+    assert "| an autogroup each (as the sweep starts them) | 900 | 480 | 0.60 |" in md
     assert "two tasks side by side" not in lanes.run(tasks=(("envs_bullet/PointGoal-v0", {}),), only=["PointGoal-v0"])
     # --tasks: only the matching rows (every vector env kind of Safety-Gymnasium's task), and a bad name refused
     only = lanes.run(tasks=(("envs_bullet/PointGoal-v0", {}), ("envs_bullet/JackalNav-v0", {"vector": "sync"})),

@@ -8,9 +8,9 @@ kind: ``async`` (8 env processes, each with its worker), ``sync`` (8 workers, st
 ``threads`` (8 workers, stepped at once from threads of the training's process).
 
 Two different tasks side by side (:data:`MIXED`: the Jackal, one process, beside Safety-Gymnasium's task, a training
-with 8 worker processes) are measured twice: as plain processes of one session, and as the sweep starts its jobs,
-each in a session of its own (``sweep.start_job``; where the kernel schedules by autogroup it then shares the CPU
-between the sessions, not between the processes).
+with 8 worker processes) are measured twice: as plain processes of one autogroup, and as the sweep starts its jobs,
+each in an autogroup of its own (``sweep.start_job``; where the kernel schedules by autogroup it then shares the CPU
+between the autogroups, not between the processes).
 """
 
 from __future__ import annotations
@@ -41,15 +41,15 @@ def command(algo: str, env: str, seed: int, epochs: int, steps_per_epoch: int, l
 
 
 def run_together(commands: list[list[str]], run_dirs: list[Path], steps_per_epoch: int,
-                 sessions: bool = False) -> list[float]:
-    """Start every command at once (``sessions``: each in a session of its own, as the sweep starts its jobs), wait
+                 own_autogroups: bool = False) -> list[float]:
+    """Start every command at once (``own_autogroups``: each in an autogroup of its own, as the sweep starts its jobs), wait
     for all; the rate of each run (RuntimeError naming a failed one)."""
     from sgpo_diff.experiments import sweep
 
-    start = sweep.start_job if sessions else subprocess.Popen
+    start = sweep.start_job if own_autogroups else subprocess.Popen
     procs = [start(c, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True) for c in commands]
     errors = [p.communicate()[1] for p in procs]
-    if sessions:
+    if own_autogroups:
         for p in procs:
             sweep.wait_job(p)
     for p, err, c in zip(procs, errors, commands):
@@ -76,18 +76,18 @@ def lanes(env: str, sets: dict, algo: str = "sgpo", epochs: int = 3, steps_per_e
 
 def mixed(pair: tuple[tuple[str, dict], ...] = MIXED, algo: str = "sgpo", epochs: int = 3,
           steps_per_epoch: int = 8000) -> dict:
-    """The two tasks of ``pair`` each alone, then side by side as plain processes and in sessions of their own:
-    {"alone": [steps/s, steps/s], "one session": [...], "sessions": [...]}."""
+    """The two tasks of ``pair`` each alone, then side by side as plain processes and in autogroups of their own:
+    {"alone": [steps/s, steps/s], "one autogroup": [...], "autogroups": [...]}."""
     with tempfile.TemporaryDirectory() as tmp:
         cmds = [command(algo, env, 0, epochs, steps_per_epoch, Path(tmp) / f"t{i}", sets)
                 for i, (env, sets) in enumerate(pair)]
         dirs = [Path(tmp) / f"t{i}" / "s0" for i in range(len(pair))]
         alone = [run_together([c], [d], steps_per_epoch)[0] for c, d in zip(cmds, dirs)]
         out = {"alone": alone}
-        for name, sessions in (("one session", False), ("sessions", True)):
+        for name, own in (("one autogroup", False), ("autogroups", True)):
             for d in dirs:
                 shutil.rmtree(d.parent)
-            out[name] = run_together(cmds, dirs, steps_per_epoch, sessions=sessions)
+            out[name] = run_together(cmds, dirs, steps_per_epoch, own_autogroups=own)
     return out
 
 
@@ -128,8 +128,8 @@ def _mixed_table(r: dict) -> str:
     lines = [f"| two tasks side by side | {names[0]} (steps/s) | {names[1]} | each / alone (the lower) |",
              "|---|---:|---:|---:|",
              f"| alone, one after the other | {r['alone'][0]:,.0f} | {r['alone'][1]:,.0f} | |"]
-    for name in ("one session", "sessions"):
+    for name in ("one autogroup", "autogroups"):
         kept = min(x / y for x, y in zip(r[name], r["alone"]))
-        label = "plain processes of one session" if name == "one session" else "a session each (as the sweep starts them)"
+        label = "plain processes, one autogroup" if name == "one autogroup" else "an autogroup each (as the sweep starts them)"
         lines.append(f"| {label} | {r[name][0]:,.0f} | {r[name][1]:,.0f} | {kept:.2f} |")
     return "\n".join(lines)

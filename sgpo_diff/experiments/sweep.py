@@ -182,10 +182,10 @@ def _die_with_parent() -> None:
 
 
 def _lane_child(nice: int) -> None:
-    """In a job's child before exec: a session of its own, with the job's ``nice`` as the session's, and SIGTERM when
-    the sweep dies (Linux). Where the kernel schedules by autogroup (Linux's default on most distributions), the CPU
-    is then shared between sessions, not processes: a Safety-Gymnasium training with its 8 worker processes gets one
-    lane's share, as a training of one process does, instead of 9 shares against 1."""
+    """In a job's child before exec: ``setsid``, which gives it an autogroup of its own, at the job's ``nice``, and
+    SIGTERM when the sweep dies (Linux). Where the kernel schedules by autogroup (Linux's default on most
+    distributions), the CPU is then shared between autogroups, not processes: a Safety-Gymnasium training with its 8
+    worker processes gets one lane's share, as a training of one process does, instead of 9 shares against 1."""
     os.setsid()
     if nice:
         try:
@@ -197,12 +197,12 @@ def _lane_child(nice: int) -> None:
         _die_with_parent()
 
 
-_LIVE: set[subprocess.Popen] = set()  # the jobs' processes now running (each the leader of its own session)
+_LIVE: set[subprocess.Popen] = set()  # the jobs' processes now running (each in an autogroup of its own)
 _LIVE_LOCK = threading.Lock()
 
 
 def start_job(cmd: list[str], nice: int = 0, **popen) -> subprocess.Popen:
-    """``cmd`` (under ``nice -n nice``) as a sweep job: its own session (:func:`_lane_child`), tracked until
+    """``cmd`` (under ``nice -n nice``) as a sweep job: an autogroup of its own (:func:`_lane_child`), tracked until
     :func:`wait_job`, so that a Ctrl-C of the sweep reaches it (:func:`interrupt_jobs`)."""
     if nice:
         cmd = ["nice", "-n", str(nice)] + cmd
@@ -221,7 +221,7 @@ def wait_job(proc: subprocess.Popen) -> int:
 
 
 def interrupt_jobs() -> None:
-    """SIGINT to every running job's session, as a Ctrl-C in the terminal gives its own process group: each training
+    """SIGINT to every running job's process group, as a Ctrl-C in the terminal gives the terminal's own: each training
     finishes its epoch, writes its checkpoint and exits."""
     with _LIVE_LOCK:
         live = list(_LIVE)
@@ -334,7 +334,7 @@ def run_local(specs: list[RunSpec], jobs: int, nice: int = 0, echo=print) -> lis
                 results.append(_report_one(futs[fut], fut, echo))
         except KeyboardInterrupt:
             stop.set()
-            interrupt_jobs()  # (each job runs in a session of its own, out of reach of the terminal's Ctrl-C)
+            interrupt_jobs()  # (after setsid the jobs are out of reach of the terminal's Ctrl-C)
             echo("Ctrl-C: running trainings finish their epoch and checkpoint; rerun the sweep to resume")
             ex.shutdown(wait=True, cancel_futures=True)
             raise
