@@ -181,20 +181,16 @@ def _die_with_parent() -> None:
     _PRCTL(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
 
 
-def _lane_child(nice: int) -> None:
-    """In a job's child before exec: ``setsid``, which gives it an autogroup of its own, at the job's ``nice``, and
-    SIGTERM when the sweep dies (Linux). Where the kernel schedules by autogroup (Linux's default on most
-    distributions), the CPU is then shared between autogroups, not processes: a Safety-Gymnasium training with its 8
-    worker processes gets one lane's share, as a training of one process does, instead of 9 shares against 1."""
-    os.setsid()
-    if nice:
-        try:
-            with open("/proc/self/autogroup", "w") as f:  # absent without autogroup scheduling: nothing to set
-                f.write(str(nice))
-        except OSError:
-            pass
-    if _PRCTL is not None:
-        _die_with_parent()
+def _autogroup_nice(pid: int, nice: int) -> None:
+    """Set the autogroup of ``pid`` (a job just started with ``setsid``, so the group is its own) to ``nice``. Where
+    the kernel schedules by autogroup (Linux's default on most distributions), the CPU is shared between
+    autogroups, not processes: a Safety-Gymnasium training with its 8 worker processes gets one lane's share, as a
+    training of one process does, instead of 9 shares against 1. Without autogroups there is nothing to set."""
+    try:
+        with open(f"/proc/{pid}/autogroup", "w") as f:
+            f.write(str(nice))
+    except OSError:
+        pass
 
 
 _LIVE: set[subprocess.Popen] = set()  # the jobs' processes now running (each in an autogroup of its own)
@@ -202,11 +198,15 @@ _LIVE_LOCK = threading.Lock()
 
 
 def start_job(cmd: list[str], nice: int = 0, **popen) -> subprocess.Popen:
-    """``cmd`` (under ``nice -n nice``) as a sweep job: an autogroup of its own (:func:`_lane_child`), tracked until
+    """``cmd`` (under ``nice -n nice``) as a sweep job: started with ``setsid``, in an autogroup of its own at
+    ``nice`` (:func:`_autogroup_nice`), SIGTERM to it when the sweep dies (Linux), and tracked until
     :func:`wait_job`, so that a Ctrl-C of the sweep reaches it (:func:`interrupt_jobs`)."""
     if nice:
         cmd = ["nice", "-n", str(nice)] + cmd
-    proc = subprocess.Popen(cmd, preexec_fn=lambda: _lane_child(nice), **popen)
+    preexec = _die_with_parent if _PRCTL is not None else None
+    proc = subprocess.Popen(cmd, start_new_session=True, preexec_fn=preexec, **popen)
+    if nice:
+        _autogroup_nice(proc.pid, nice)
     with _LIVE_LOCK:
         _LIVE.add(proc)
     return proc
