@@ -67,8 +67,8 @@ def test_lanes_bench_runs_its_commands_at_once_and_reads_their_rates(tmp_path, m
     with pytest.raises(RuntimeError, match="failed"):
         lanes.run_together([[sys.executable, "-c", "raise SystemExit(3)"]], dirs[:1], 100)
     dirs = [tmp_path / "c", tmp_path / "d"]  # in autogroups of their own, as the sweep starts its jobs
-    assert lanes.run_together([[sys.executable, "-c", writer, str(dirs[0]), "3.0"],
-                               [sys.executable, "-c", writer, str(dirs[1]), "5.0"]], dirs, 100, own_autogroups=True) == got
+    writers = [[sys.executable, "-c", writer, str(d), t] for d, t in zip(dirs, ("3.0", "5.0"))]
+    assert lanes.run_together(writers, dirs, 100, own_autogroups=True) == got
     from sgpo_diff import safety_gymnasium
     from sgpo_diff.experiments import sweep
 

@@ -42,8 +42,8 @@ def command(algo: str, env: str, seed: int, epochs: int, steps_per_epoch: int, l
 
 def run_together(commands: list[list[str]], run_dirs: list[Path], steps_per_epoch: int,
                  own_autogroups: bool = False) -> list[float]:
-    """Start every command at once (``own_autogroups``: each in an autogroup of its own, as the sweep starts its jobs), wait
-    for all; the rate of each run (RuntimeError naming a failed one)."""
+    """Start every command at once (``own_autogroups``: each in an autogroup of its own, as the sweep starts its
+    jobs), wait for all; the rate of each run (RuntimeError naming a failed one)."""
     from sgpo_diff.experiments import sweep
 
     start = sweep.start_job if own_autogroups else subprocess.Popen
@@ -130,6 +130,7 @@ def _mixed_table(r: dict) -> str:
              f"| alone, one after the other | {r['alone'][0]:,.0f} | {r['alone'][1]:,.0f} | |"]
     for name in ("one autogroup", "autogroups"):
         kept = min(x / y for x, y in zip(r[name], r["alone"]))
-        label = "plain processes, one autogroup" if name == "one autogroup" else "an autogroup each (as the sweep starts them)"
+        label = {"one autogroup": "plain processes, one autogroup",
+                 "autogroups": "an autogroup each (as the sweep starts them)"}[name]
         lines.append(f"| {label} | {r[name][0]:,.0f} | {r[name][1]:,.0f} | {kept:.2f} |")
     return "\n".join(lines)

@@ -426,14 +426,16 @@ def _face_solve(M: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         Mt = torch.from_numpy(M)
         singular = torch.linalg.cholesky_ex(Mt)[1] != 0
         eye = torch.eye(m, dtype=Mt.dtype).expand_as(Mt)
-        return torch.linalg.solve(torch.where(singular[:, None, None], eye, Mt), torch.from_numpy(r)).numpy(), singular.numpy()
+        nu = torch.linalg.solve(torch.where(singular[:, None, None], eye, Mt), torch.from_numpy(r))
+        return nu.numpy(), singular.numpy()
     L = [[None] * m for _ in range(m)]
     singular = np.zeros(M.shape[0], dtype=bool)
     for j in range(m):
         d = M[:, j, j] - sum(L[j][k] * L[j][k] for k in range(j)) if j else M[:, j, j]
         bad = ~(d > 0)
         singular = singular | bad
-        L[j][j] = torch.sqrt(torch.from_numpy(np.where(bad, 1.0, d))).numpy()  # torch's sqrt (its last bit can differ from numpy's)
+        # torch's square root, whose last bit can differ from numpy's: the torch path's numbers
+        L[j][j] = torch.sqrt(torch.from_numpy(np.where(bad, 1.0, d))).numpy()
         for i in range(j + 1, m):
             dot = M[:, i, j] - sum(L[i][k] * L[j][k] for k in range(j)) if j else M[:, i, j]
             L[i][j] = dot / L[j][j]
