@@ -514,8 +514,8 @@ class _FaceProjection(torch.autograd.Function):
         faces = np.concatenate([np.eye(m)] * has_high + [-np.eye(m)] * has_low + [np.zeros((1, m))])  # and padding
         N = faces[np.maximum(idx - K, 0)]  # (B, slots, m): the normals of the active face
         if K:
-            rows = np.take_along_axis(_host(G), np.minimum(idx, K - 1)[..., None], 1)
-            N = np.where((idx < K)[..., None], rows, N)
+            row_normals = np.take_along_axis(_host(G), np.minimum(idx, K - 1)[..., None], 1)
+            N = np.where((idx < K)[..., None], row_normals, N)
         nrm = _face_norms(N)  # 1 on the padded (zero) slots
         N = N / nrm[..., None] * mask[..., None]  # unit normals of the active face
         nu = np.take_along_axis(pad(lam, 0.0), idx, 1) * mask / 2
