@@ -336,7 +336,11 @@ def run_local(specs: list[RunSpec], jobs: int, nice: int = 0, echo=print) -> lis
             stop.set()
             interrupt_jobs()  # (after setsid the jobs are out of reach of the terminal's Ctrl-C)
             echo("Ctrl-C: running trainings finish their epoch and checkpoint; rerun the sweep to resume")
-            ex.shutdown(wait=True, cancel_futures=True)
+            try:
+                ex.shutdown(wait=True, cancel_futures=True)
+            except KeyboardInterrupt:  # a second Ctrl-C reaches them too: they abort at once, as in train
+                interrupt_jobs()
+                raise
             raise
     return results
 
