@@ -145,6 +145,30 @@ def _dual_active_set(a: list, A: list, b: list, K: int, tol: float, max_iter: in
     return x, active, u, K
 
 
+def _ratio_test(u: list, r) -> tuple[float, int]:
+    """The partial step of a Goldfarb-Idnani iteration: the step length at which the first active multiplier u_q,
+    falling at rate r_q, reaches zero, and its slot (inf and -1 where none falls)."""
+    t1, drop = _INF, -1
+    for q, rq in enumerate(r):
+        if rq > 1e-12 and u[q] / rq < t1:
+            t1, drop = u[q] / rq, q
+    return t1, drop
+
+
+def _dual_step(active: list, u: list, r, t: float, p: int, u_p: float, drop: int) -> float:
+    """The multipliers' side of a step of length t (in place): u_q -= t r_q and u_p += t; then the active slot
+    ``drop`` leaves, or with ``drop`` -1 (the full step) constraint p joins with u_p. Returns u_p."""
+    for q in range(len(u)):
+        u[q] -= t * r[q]
+    u_p += t
+    if drop < 0:
+        active.append(p)
+        u.append(u_p)
+    else:
+        del active[drop], u[drop]
+    return u_p
+
+
 def _dual_active_set_solve(x, active, u, A, b, considered, slack, max_iter) -> bool:
     """Goldfarb-Idnani iterations over ``considered`` (in place). False when they are infeasible.
 
@@ -189,24 +213,16 @@ def _dual_active_set_solve(x, active, u, A, b, considered, slack, max_iter) -> b
             if _NEAR2 >= zz > _DEP2:
                 slack.orthogonalise = True  # p joins nearly dependent normals: orthogonalise from here on
             t2 = (_dot(n_p, x) - b[p]) / zz if zz > _DEP2 else _INF  # full step: row p active
-            t1, drop = _INF, -1  # partial step: an active multiplier reaches zero
-            for q, rq in enumerate(r):
-                if rq > 1e-12 and u[q] / rq < t1:
-                    t1, drop = u[q] / rq, q
+            t1, drop = _ratio_test(u, r)
             if t1 == _INF and t2 == _INF:
                 return False  # n_p is a non-positive combination of active normals: infeasible
             t = min(t1, t2)
             if t2 < _INF:
                 for c in range(m):
                     x[c] -= t * z[c]
-            for q in range(len(u)):
-                u[q] -= t * r[q]
-            u_p += t
+            u_p = _dual_step(active, u, r, t, p, u_p, drop if t2 > t1 else -1)
             if t2 <= t1:
-                active.append(p)
-                u.append(u_p)
                 break
-            del active[drop], u[drop]
     raise RuntimeError("the dual active-set method did not converge; use the batched exact path")
 
 
@@ -423,22 +439,14 @@ def _planar_solve(x0, x1, a0, a1, norm_a, active, u, A0, A1, b, considered, tol,
             if _NEAR2 >= zz > _DEP2:
                 raise _Fallback
             t2 = (((0.0 + p0 * x0) + p1 * x1) - b[p]) / zz if zz > _DEP2 else _INF  # full step: row p active
-            t1, drop = _INF, -1  # partial step: an active multiplier reaches zero
-            for q, rq in enumerate(r):
-                if rq > 1e-12 and u[q] / rq < t1:
-                    t1, drop = u[q] / rq, q
+            t1, drop = _ratio_test(u, r)
             if t1 == _INF and t2 == _INF:
                 return False, x0, x1  # n_p is a non-positive combination of active normals: infeasible
             t = min(t1, t2)
             if t2 < _INF:
                 x0 -= t * z0
                 x1 -= t * z1
-            for q in range(len(u)):
-                u[q] -= t * r[q]
-            u_p += t
+            u_p = _dual_step(active, u, r, t, p, u_p, drop if t2 > t1 else -1)
             if t2 <= t1:
-                active.append(p)
-                u.append(u_p)
                 break
-            del active[drop], u[drop]
     raise _Fallback
