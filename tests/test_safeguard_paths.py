@@ -308,3 +308,16 @@ def test_a_forked_process_projects_a_large_batch_on_its_own_threads():
         assert child.exitcode == 0 and got == expected
     finally:
         torch.set_num_threads(threads)
+
+
+def test_the_backwards_row_norms_are_base_row_norms_bit_for_bit():
+    """enumeration._face_norms (numpy with torch's vector_norm, for the backward's speed) gives the numbers of
+    base._row_norms_torch (its definition) on random, zero, huge and subnormal rows."""
+    from sgpo_diff.safeguard.base import _row_norms_torch
+    from sgpo_diff.safeguard.enumeration import _face_norms
+
+    rng = np.random.default_rng(5)
+    N = rng.normal(size=(400, 3, 2)) * 10.0 ** rng.integers(-300, 300, size=(400, 3, 1))
+    N[::7, 1] = 0.0
+    N[::11, 2] = [5e-324, -1e-320]
+    assert _face_norms(N).tobytes() == _row_norms_torch(torch.from_numpy(N))[1].numpy().tobytes()
