@@ -197,14 +197,16 @@ _LIVE: set[subprocess.Popen] = set()  # the jobs' processes now running (each in
 _LIVE_LOCK = threading.Lock()
 
 
+def _niced(cmd: list[str], nice: int) -> list[str]:
+    return ["nice", "-n", str(nice), *cmd] if nice else cmd
+
+
 def start_job(cmd: list[str], nice: int = 0, **popen) -> subprocess.Popen:
     """``cmd`` (under ``nice -n nice``) as a sweep job: started with ``setsid``, in an autogroup of its own at
     ``nice`` (:func:`_autogroup_nice`), SIGTERM to it when the sweep dies (Linux), and tracked until
     :func:`wait_job`, so that a Ctrl-C of the sweep reaches it (:func:`interrupt_jobs`)."""
-    if nice:
-        cmd = ["nice", "-n", str(nice)] + cmd
     preexec = _die_with_parent if _PRCTL is not None else None
-    proc = subprocess.Popen(cmd, start_new_session=True, preexec_fn=preexec, **popen)
+    proc = subprocess.Popen(_niced(cmd, nice), start_new_session=True, preexec_fn=preexec, **popen)
     if nice:
         _autogroup_nice(proc.pid, nice)
     with _LIVE_LOCK:
@@ -236,7 +238,7 @@ def _run_logged(spec: RunSpec, cmd: list[str], nice: int) -> None:
     log_file = log_path(spec)
     log_file.parent.mkdir(parents=True, exist_ok=True)
     with log_file.open("a") as log:
-        log.write(f"\n$ {shlex.join(['nice', '-n', str(nice), *cmd] if nice else cmd)}\n")
+        log.write(f"\n$ {shlex.join(_niced(cmd, nice))}\n")
         log.flush()
         rc = wait_job(start_job(cmd, nice, stdout=log, stderr=subprocess.STDOUT))
     if rc != 0:
