@@ -266,3 +266,30 @@ def test_the_columnwise_reductions_are_numpys_bit_for_bit(m):
     with np.errstate(over="ignore", invalid="ignore"):  # sums beyond float64 (inf, or nan from inf - inf) included
         assert _sum_last(x).tobytes() == x.sum(axis=-1).tobytes()
         assert _sum_last(x * x).tobytes() == (x * x).sum(axis=-1).tobytes()
+
+
+@pytest.mark.parametrize("count", [1, 2, 3, 5])
+def test_the_sum_of_squares_is_sums_bit_for_bit(count):
+    """enumeration._sum_squares (from its first term) gives sum(t * t for t in terms) (from 0) bit for bit: at every
+    scale, with signed zeros, overflow and NaN among the terms."""
+    from sgpo_diff.safeguard.enumeration import _sum_squares
+
+    rng = np.random.default_rng(count)
+    terms = [rng.normal(size=400) * 10.0 ** rng.integers(-200, 200, size=400) for _ in range(count)]
+    for t in terms:
+        t[rng.random(400) < 0.1] = -0.0
+        t[rng.random(400) < 0.02] = np.nan
+    with np.errstate(over="ignore", invalid="ignore", under="ignore"):
+        assert _sum_squares(terms).tobytes() == sum(t * t for t in terms).tobytes()
+
+
+def test_the_slack_written_into_an_array_is_the_slack():
+    """base._slack(..., out=) (the enumeration's buffer) gives the numbers of base._slack without it, zero rows
+    included."""
+    rng = np.random.default_rng(0)
+    b, size = rng.normal(size=(9, 1, 50)) * 1e3, np.abs(rng.normal(size=(44, 50)))
+    for nonzero in (np.ones((9, 1, 50), dtype=bool), rng.random((9, 1, 50)) < 0.7):
+        out = np.empty((9, 44, 50))
+        got = _slack(b, size, nonzero, 1e-9, out=out)
+        assert got is out and got.tobytes() == _slack(b, size, nonzero, 1e-9).tobytes()
+        assert got.tobytes() == (1e-9 * (np.abs(b) + size) * nonzero).tobytes()

@@ -321,3 +321,25 @@ def test_the_backwards_row_norms_are_base_row_norms_bit_for_bit():
     N[::7, 1] = 0.0
     N[::11, 2] = [5e-324, -1e-320]
     assert _face_norms(N).tobytes() == _row_norms_torch(torch.from_numpy(N))[1].numpy().tobytes()
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_an_output_the_loss_leaves_out_gives_the_gradient_of_a_zero_weight(dtype):
+    """The backward skips an output the loss does not use (autograd passes None for it, not zeros): its gradients
+    are bit for bit those of the same loss with that output in it at weight 0."""
+    rng = np.random.default_rng(3)
+    B, K, m = 64, 5, 2
+    a, G, h = rng.normal(size=(B, m)) * 1.5, rng.normal(size=(B, K, m)), rng.normal(size=(B, K)) * 0.7
+    w = [torch.tensor(rng.normal(size=s), dtype=dtype) for s in ((B, m), (B, K), (B, m, 2))]
+    for box in ((-np.ones(m), np.ones(m)), (None, np.ones(m)), (None, None)):
+        for used in ((0,), (1,), (2,), (0, 1), (1, 2), (0, 2)):
+            grads = []
+            for weights in ([w[i] if i in used else None for i in range(3)],
+                            [w[i] if i in used else torch.zeros_like(w[i]) for i in range(3)]):
+                args = [torch.tensor(v, dtype=dtype, requires_grad=True) for v in (a, G, h)]
+                lo, hi = (None if v is None else torch.tensor(v, dtype=dtype, requires_grad=True) for v in box)
+                r = project(*args, lo, hi)
+                outs = (r.action, r.multipliers, r.box_multipliers)
+                sum((o * wi).sum() for o, wi in zip(outs, weights) if wi is not None).backward()
+                grads.append(b"".join(v.grad.numpy().tobytes() for v in (*args, lo, hi) if v is not None))
+            assert grads[0] == grads[1], (box, used)

@@ -175,13 +175,17 @@ def _unit_rows(G: np.ndarray, h: np.ndarray):
     return Gn, hn, norms
 
 
-def _slack(b: np.ndarray, size: np.ndarray, nonzero: np.ndarray, tol: float) -> np.ndarray:
+def _slack(b: np.ndarray, size: np.ndarray, nonzero: np.ndarray, tol: float, out: np.ndarray | None = None) -> np.ndarray:
     """The feasibility test of every method (its one definition; ``dual_active_set._Slack`` is the plain-Python
     copy, tested bit-equal): on the scaled unit-row problem, constraint k counts as violated by a candidate x when
     its residual ``A_k x - b_k`` exceeds ``tol (|b_k| + |a| + |x - a|)`` (``size = |a| + |x - a|``), the size of the
-    terms the residual is computed from; a zero row (``nonzero`` False) exactly when its residual -b_k > 0."""
-    slack = tol * (np.abs(b) + size)
-    return slack if nonzero.all() else slack * nonzero  # (multiplying by True changes nothing)
+    terms the residual is computed from; a zero row (``nonzero`` False) exactly when its residual -b_k > 0.
+    ``out``: an array of the broadcast shape to write the slack into."""
+    slack = np.add(np.abs(b), size, out=out)
+    slack *= tol
+    if not nonzero.all():
+        slack *= nonzero  # (multiplying by True changes nothing)
+    return slack
 
 
 def _row_norms_torch(A: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

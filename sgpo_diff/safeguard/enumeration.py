@@ -51,6 +51,13 @@ class _ActiveSets:
     maxrow: np.ndarray  # (C,) largest look-ahead row index in the candidate, -1 if none
     n: int  # number of real constraints
 
+    @functools.cached_property
+    def pairs(self) -> list:
+        """``pairs[i][j]`` (j <= i): the flat index ``support[:, i] (n + m) + support[:, j]`` of each candidate's
+        entry (i, j) in an (n + m, n + m) matrix (the lower triangle of its normal equations)."""
+        nm = self.n + self.support.shape[1]
+        return [[self.support[:, i] * nm + self.support[:, j] for j in range(i + 1)] for i in range(self.support.shape[1])]
+
 
 def num_active_sets(m: int, K: int, has_low: bool = True, has_high: bool = True) -> int:
     """Number of candidate active sets the exact method enumerates (44 for m=2, K=5 and a box).
@@ -111,11 +118,12 @@ def _spd_solve(M: list, r: list, eps: float) -> tuple[list, np.ndarray]:
     """
     s = len(r)
     L = [[None] * s for _ in range(s)]
-    ok = np.ones(r[0].shape, dtype=bool)
+    ok = None
     for j in range(s):
-        d = M[j][j] - sum(L[j][k] * L[j][k] for k in range(j)) if j else M[j][j]
-        ok &= d > eps
-        L[j][j] = np.sqrt(np.where(d > eps, d, 1.0))
+        d = M[j][j] - _sum_squares([L[j][k] for k in range(j)]) if j else M[j][j]
+        pivot = d > eps
+        ok = pivot if ok is None else ok & pivot
+        L[j][j] = np.sqrt(np.where(pivot, d, 1.0))
         for i in range(j + 1, s):
             dot = M[i][j] - sum(L[i][k] * L[j][k] for k in range(j)) if j else M[i][j]
             L[i][j] = dot / L[j][j]
@@ -124,9 +132,15 @@ def _spd_solve(M: list, r: list, eps: float) -> tuple[list, np.ndarray]:
         y[i] = (r[i] - sum(L[i][k] * y[k] for k in range(i))) / L[i][i] if i else r[i] / L[i][i]
     nu = [None] * s
     for i in reversed(range(s)):
-        rest = sum(L[k][i] * nu[k] for k in range(i + 1, s)) if i + 1 < s else 0.0
-        nu[i] = (y[i] - rest) / L[i][i]
+        rest = y[i] - sum(L[k][i] * nu[k] for k in range(i + 1, s)) if i + 1 < s else y[i]  # (y - 0.0 is y)
+        nu[i] = rest / L[i][i]
     return nu, ok
+
+
+def _sum_squares(terms: list):
+    """``sum(t * t for t in terms)``, the same numbers with one addition fewer: sum() starts from 0, and 0 + x is x
+    for every square x (never -0.0)."""
+    return functools.reduce(operator.add, [t * t for t in terms])
 
 
 def _select(a: np.ndarray, A: np.ndarray, b: np.ndarray, K: int, sets: _ActiveSets, tol: float):
@@ -141,30 +155,38 @@ def _select(a: np.ndarray, A: np.ndarray, b: np.ndarray, K: int, sets: _ActiveSe
     a* (B, m) and the multipliers nu (B, m) of 1/2 ||x - a||^2 on the chosen support (0 on padding).
     """
     B, n, m = A.shape
-    P = np.zeros((n + m, n + m, B))  # indices n.. : the virtual padding constraints
+    nm = n + m
+    P = np.zeros((nm, nm, B))  # indices n.. : the virtual padding constraints
     P[:n, :n] = (A @ np.swapaxes(A, 1, 2)).transpose(1, 2, 0)
-    P[range(n, n + m), range(n, n + m)] = 1.0
-    r = np.zeros((n + m, B))
+    P[range(n, nm), range(n, nm)] = 1.0
+    r = np.zeros((nm, B))
     r[:n] = (np.einsum("bnm,bm->bn", A, a) - b).T
     nonzero = functools.reduce(np.logical_or, [A[..., j] != 0 for j in range(m)]).T  # (n, B)
 
     sup = sets.support
-    M = [[P[sup[:, i], sup[:, j]] for j in range(m)] for i in range(m)]  # (C, B) each
+    flat = P.reshape(nm * nm, B)
+    # (C, B) each; _spd_solve reads the lower triangle only
+    M = [[flat[sets.pairs[i][j]] if j <= i else None for j in range(m)] for i in range(m)]
     rS = [r[sup[:, i]] for i in range(m)]
     nu, independent = _spd_solve(M, rS, 1e-12)
-    resid = r[None, :n] - nu[0][:, None, :] * P[sup[:, 0], :n]  # (C, n, B): A x_S - b
+    # constraint-major (n, C, B) arrays, so that each constraint's slice below is contiguous
+    Pt = P[:, :n].transpose(1, 0, 2)  # Pt[k, s] = P[s, k]
+    resid = np.multiply(nu[0], Pt[:, sup[:, 0]])
+    np.subtract(r[:n, None], resid, out=resid)  # A x_S - b = r - P[:, S] nu
+    work = np.empty_like(resid)
     for k in range(1, m):
-        resid -= nu[k][:, None, :] * P[sup[:, k], :n]
-    dist2 = sum(nu[k] * rS[k] for k in range(m))  # (C, B)
+        resid -= np.multiply(nu[k], Pt[:, sup[:, k]], out=work)
+    # (C, B); from the first term, not sum()'s 0 (its 0 + -0.0 = +0.0 reaches only |dist2| and comparisons)
+    dist2 = functools.reduce(operator.add, [nu[k] * rS[k] for k in range(m)])
     size = np.sqrt(_sum_last(a * a))[None] + np.sqrt(np.abs(dist2))  # |a| + |x_S - a|
-    violated = resid > _slack(b.T[None], size[:, None, :], nonzero[None], tol)
+    violated = resid > _slack(b.T[:, None], size, nonzero[:, None], tol, out=work)
 
-    first_bad = np.full(violated.shape[::2], K)  # (C, B): the first violated row, K where none is
-    for k in range(K - 1, -1, -1):  # (slices of the last axis: faster than argmax over the middle one)
-        np.copyto(first_bad, k, where=violated[:, k])
+    first_bad = np.full(violated.shape[1:], K)  # (C, B): the first violated row, K where none is
+    for k in range(K - 1, -1, -1):
+        np.copyto(first_bad, k, where=violated[k])
     usable = independent & (first_bad > sets.maxrow[:, None])
-    for k in range(K, n):  # the box must hold
-        usable &= ~violated[:, k]
+    if n > K:  # the box must hold
+        usable &= ~violated[K:].any(axis=0)
     kstar = np.where(usable, first_bad, -1).max(axis=0)  # the longest feasible prefix, >= 0
 
     # among candidates feasible for the kept prefix, the nearest is a*; ties prefer non-negative duals
@@ -230,11 +252,13 @@ def _clip_support(a, low, high, K: int) -> np.ndarray:
     coordinate j, else the padding index n + j."""
     B, m = a.shape
     n = K + m * ((low is not None) + (high is not None))
-    sup = np.broadcast_to(n + np.arange(m), (B, m)).copy()
+    j = np.arange(m)
+    sup = np.empty((B, m), dtype=np.int64)
+    sup[:] = n + j
     if high is not None:
-        sup = np.where(a > high, K + np.arange(m), sup)
+        np.copyto(sup, K + j, where=a > high)
     if low is not None:
-        sup = np.where(a < low, K + m * (high is not None) + np.arange(m), sup)
+        np.copyto(sup, K + m * (high is not None) + j, where=a < low)
     return sup
 
 
@@ -340,7 +364,7 @@ def _solve(a, G, h, low, high, tol, sets: _ActiveSets, need_support: bool = Fals
             idx = todo[hard]
             best, k, x, nu_s = _select_batch(a_s[hard], A, b, K, sets, tol)
             nu_h = np.zeros((hard.size, n + m))
-            np.put_along_axis(nu_h, sets.support[best], nu_s, axis=1)  # padding lands in columns n..
+            nu_h[np.arange(hard.size)[:, None], sets.support[best]] = nu_s  # padding lands in columns n..
             sh = s[hard][:, None]
             action[idx], kstar[idx] = x * sh, k
             if need_support:
@@ -429,11 +453,11 @@ def _face_solve(M: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         nu = torch.linalg.solve(torch.where(singular[:, None, None], eye, Mt), torch.from_numpy(r))
         return nu.numpy(), singular.numpy()
     L = [[None] * m for _ in range(m)]
-    singular = np.zeros(M.shape[0], dtype=bool)
+    singular = None
     for j in range(m):
-        d = M[:, j, j] - sum(L[j][k] * L[j][k] for k in range(j)) if j else M[:, j, j]
+        d = M[:, j, j] - _sum_squares([L[j][k] for k in range(j)]) if j else M[:, j, j]
         bad = ~(d > 0)
-        singular = singular | bad
+        singular = bad if singular is None else singular | bad
         # torch's square root, whose last bit can differ from numpy's: the torch path's numbers
         L[j][j] = torch.sqrt(torch.from_numpy(np.where(bad, 1.0, d))).numpy()
         for i in range(j + 1, m):
@@ -444,9 +468,18 @@ def _face_solve(M: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         y[i] = (r[:, i] - sum(L[i][k] * y[k] for k in range(i))) / L[i][i] if i else r[:, i] / L[i][i]
     nu = [None] * m
     for i in reversed(range(m)):
-        rest = sum(L[k][i] * nu[k] for k in range(i + 1, m)) if i + 1 < m else 0.0
-        nu[i] = (y[i] - rest) / L[i][i]
+        rest = y[i] - sum(L[k][i] * nu[k] for k in range(i + 1, m)) if i + 1 < m else y[i]  # (y - 0.0 is y)
+        nu[i] = rest / L[i][i]
     return np.stack(nu, axis=1), singular
+
+
+@functools.lru_cache(maxsize=64)
+def _box_faces(m: int, has_high: bool, has_low: bool) -> np.ndarray:
+    """The box faces' normals in constraint order (+e_j for high, -e_j for low), then a zero row for padding slots:
+    ``(m * (has_high + has_low) + 1, m)``, read-only (shared by every call)."""
+    faces = np.concatenate([np.eye(m)] * has_high + [-np.eye(m)] * has_low + [np.zeros((1, m))])
+    faces.flags.writeable = False
+    return faces
 
 
 def _face_norms(N: np.ndarray) -> np.ndarray:
@@ -492,6 +525,7 @@ class _FaceProjection(torch.autograd.Function):
         dev = lambda v, dtype=a.dtype: torch.from_numpy(v).to(device=a.device, dtype=dtype)  # noqa: E731
         out = dev(lam_rows), dev(lam_box), dev(x), dev(kstar, torch.int64)
         ctx.mark_non_differentiable(out[3])
+        ctx.set_materialize_grads(False)  # an output the loss does not use gets None, not a tensor of zeros
         ctx.save_for_backward(a, G, h, low, high)  # (autograd's check that they are not changed in place)
         ctx.face = x, lam_rows, lam_box, support
         return out
@@ -505,34 +539,37 @@ class _FaceProjection(torch.autograd.Function):
         has_low, has_high = low is not None, high is not None
         n = K + m * (has_low + has_high)  # constraint order: rows, high, low
         lam = [lam_rows] + ([lam_box[..., 1]] if has_high else []) + ([lam_box[..., 0]] if has_low else [])
-        g_box = _host(g_box)
-        dlam = [_host(g_rows)] + ([g_box[..., 1]] if has_high else []) + ([g_box[..., 0]] if has_low else [])
         pad = lambda parts, v: np.concatenate([*parts, np.full((B, 1), v)], 1)  # noqa: E731
         real = sup < n
         mask = real.astype(np.float64)
         idx = np.where(real, sup, n)  # slot -> constraint; n: a zero row for padding
-        faces = np.concatenate([np.eye(m)] * has_high + [-np.eye(m)] * has_low + [np.zeros((1, m))])  # and padding
-        N = faces[np.maximum(idx - K, 0)]  # (B, slots, m): the normals of the active face
+        rows, slot = np.arange(B), np.arange(B)[:, None]  # (slot, idx): instance b's slot -> its constraint
+        N = _box_faces(m, has_high, has_low)[np.maximum(idx - K, 0)]  # (B, slots, m): the normals of the active face
         if K:
-            row_normals = np.take_along_axis(_host(G), np.minimum(idx, K - 1)[..., None], 1)
-            N = np.where((idx < K)[..., None], row_normals, N)
+            N = np.where((idx < K)[..., None], _host(G)[slot, np.minimum(idx, K - 1)], N)
         nrm = _face_norms(N)  # 1 on the padded (zero) slots
         N = N / nrm[..., None] * mask[..., None]  # unit normals of the active face
-        nu = np.take_along_axis(pad(lam, 0.0), idx, 1) * mask / 2
-        q = np.take_along_axis(pad(dlam, 0.0), idx, 1) * mask * 2  # dL/dnu = 2 dL/dlambda
-        g_t = g_x.detach().cpu().to(torch.float64)
+        nu = pad(lam, 0.0)[slot, idx] * mask / 2
+        g_t = torch.zeros((B, m), dtype=torch.float64) if g_x is None else g_x.detach().cpu().to(torch.float64)
         g = g_t.numpy()
         N_t = torch.from_numpy(N)
-        unit = np.zeros((B, m, m))
-        unit[:, range(m), range(m)] = 1.0 - mask
+        unit = np.zeros((B, m * m))
+        unit[:, :: m + 1] = 1.0 - mask  # the diagonal
+        unit = unit.reshape(B, m, m)
         gram = (N_t @ N_t.transpose(1, 2)).numpy() + unit
-        y_hat, singular = _face_solve(gram, (N_t @ g_t[..., None])[..., 0].numpy() - q / nrm)
+        rhs = (N_t @ g_t[..., None])[..., 0].numpy()
+        if g_rows is not None or g_box is not None:  # (without, dL/dnu is +0.0 and rhs - 0.0 is rhs)
+            zero = lambda v, shape: np.zeros(shape) if v is None else _host(v)  # noqa: E731
+            g_box = zero(g_box, (B, m, 2))
+            dlam = [zero(g_rows, (B, K))] + ([g_box[..., 1]] if has_high else []) + ([g_box[..., 0]] if has_low else [])
+            rhs = rhs - pad(dlam, 0.0)[slot, idx] * mask * 2 / nrm  # dL/dnu = 2 dL/dlambda
+        y_hat, singular = _face_solve(gram, rhs)
         keep = (~singular).astype(np.float64)[:, None]
         y_hat = y_hat * mask * keep
         da = (g - (N_t.transpose(1, 2) @ torch.from_numpy(y_hat)[..., None])[..., 0].numpy()) * keep
         y = y_hat / nrm
         dN = -(y[..., None] * x[:, None, :] + nu[..., None] * da[:, None, :])  # (B, slots, m)
-        dA, db, rows = np.zeros((B, n + 1, m)), np.zeros((B, n + 1)), np.arange(B)
+        dA, db = np.zeros((B, n + 1, m)), np.zeros((B, n + 1))
         for k in range(m):  # an instance's real slots hold distinct constraints; padding lands in column n
             dA[rows, idx[:, k]] += dN[:, k]
             db[rows, idx[:, k]] += y[:, k]
