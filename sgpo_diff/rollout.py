@@ -10,6 +10,7 @@ since its episode began, so a checkpoint can rebuild each env mid-episode exactl
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import gymnasium as gym
@@ -22,6 +23,17 @@ from sgpo_diff.correction import ActionCorrector, ClipToBox
 from sgpo_diff.costs import absorbing_tail, check_terminal_cost, cost_from_c_step, score
 from sgpo_diff.nn import GaussianPolicy, ObsNormalizer, numpy_mlp
 
+# A resume's replayed observations may differ from the checkpoint's by this many units of their dtype's epsilon
+# (relative, and absolute near 0): a few roundings, as a simulator can give; beyond, the env is not the checkpoint's.
+REPLAY_ULPS = 64
+
+
+
+def replay_tolerance(dtype) -> float:
+    """How far (relative) a resume's replayed observations of this dtype may be from the checkpoint's: REPLAY_ULPS
+    epsilons for floats, 0 (exact) for integers."""
+    dtype = np.dtype(dtype)
+    return REPLAY_ULPS * float(np.finfo(dtype).eps) if dtype.kind == "f" else 0.0
 
 class EpisodeRecorder(gym.Wrapper):
     """Remembers the current episode's reset seed and the actions executed since; replays them when
@@ -217,9 +229,19 @@ class Collector:
             getattr(self, name)[:] = state[name]
         self.envs.set_attr("pending_replay", [(s, np.asarray(a)) for s, a in state["replay"]])
         obs, info = self.envs.reset()
-        if not np.array_equal(obs, state["obs"]):
-            raise RuntimeError("replaying the checkpoint's actions did not reproduce the saved observations; "
-                               "the environment is not deterministic or has changed since the checkpoint")
+        saved = np.asarray(state["obs"])
+        if not np.array_equal(obs, saved):
+            tol = replay_tolerance(obs.dtype)
+            if obs.shape != saved.shape or not np.allclose(obs, saved, rtol=tol, atol=tol):
+                raise RuntimeError("replaying the checkpoint's actions did not reproduce the saved observations; "
+                                   "the environment is not deterministic or has changed since the checkpoint")
+            # the simulator's last bits: MuJoCo (Safety-Gymnasium) has given resets that differ there between a
+            # fresh worker and one that has run many episodes
+            which = np.flatnonzero((obs != saved).reshape(len(obs), -1).any(axis=1))
+            warnings.warn(f"the replayed observations of envs {which.tolist()} differ from the checkpoint's by up to "
+                          f"{np.abs(obs - saved).max():.3g} (float rounding in the simulator); the run goes on from "
+                          "the replayed state, so from here on it may differ from an uninterrupted run",
+                          RuntimeWarning, stacklevel=2)
         self.obs = obs
         self.c_step = np.asarray(state["c_step"], np.float64).copy()
 

@@ -172,3 +172,31 @@ def test_dither_needs_a_bounded_action_box():
     with pytest.raises(ValueError, match="needs a bounded box"):
         Collector(envs, GaussianPolicy(1, 1), ObsNormalizer(1), 0, 0.99, 10.0, torch.Generator(), dither=0.1)
     envs.close()
+
+
+def test_a_replay_off_in_the_last_bits_goes_on_with_a_warning_and_one_further_off_stops():
+    """load_state_dict: replayed observations within REPLAY_RTOL of the checkpoint's (a simulator's rounding, as
+    Safety-Gymnasium's MuJoCo resets have shown) resume from the replayed state with a warning naming the envs;
+    further off, the env is not the checkpoint's and resuming raises."""
+    from sgpo_diff.rollout import replay_tolerance
+
+    envs, col, buf, _ = _collect(T=90)
+    state = col.state_dict()
+    envs.close()
+    tol = replay_tolerance(state["obs"].dtype)
+    assert 0 < tol < 1e-4 and replay_tolerance(np.int64) == 0.0
+    for shift, ok in ((lambda o: np.nextafter(o, np.inf)), True), ((lambda o: o + 1e3 * tol * (1 + abs(o))), False):
+        bad = {**state, "obs": state["obs"].copy()}
+        bad["obs"][1, 3] = shift(bad["obs"][1, 3])
+        envs2 = make_vector_env(ENV, 3, "sync", {"max_episode_steps": 60})
+        col2 = Collector(envs2, GaussianPolicy(24, 2), ObsNormalizer(24), 0, 0.99, 10.0, torch.Generator())
+        try:
+            if ok:
+                with pytest.warns(RuntimeWarning, match=r"envs \[1\] differ from the checkpoint's"):
+                    col2.load_state_dict(bad)
+                np.testing.assert_array_equal(col2.obs, state["obs"])  # the replayed state, not the saved one
+            else:
+                with pytest.raises(RuntimeError, match="did not reproduce the saved observations"):
+                    col2.load_state_dict(bad)
+        finally:
+            envs2.close()
