@@ -17,8 +17,22 @@ def test_profile_of_a_tiny_sgpo_epoch_finds_every_part(vector):
     assert parts["CPO: line search"] < parts["policy update"]
     top = sum(parts[n] for n, depth, _ in profile.PARTS if depth == 0)
     assert abs(top - res["profiled_s"]) < 1e-9 and res["rollout_s"] > 0 and res["update_s"] > 0
+    assert top <= res["train_s"]  # disjoint pieces of the profiled training
     md = profile.markdown(res)
     assert "| rollout |" in md and "look-ahead fit (eq. 12)" in md
+
+
+def test_a_part_of_functions_that_call_one_another_counts_the_outer_one_once():
+    """SGPO's update calls CPO's: the policy update is the outer cumulative time, not the sum of both; the parts of
+    separate functions (the normaliser's normalize and update) add up."""
+    from types import SimpleNamespace
+
+    table = {("/x/sgpo_diff/algos/sgpo.py", 126, "update"): (2, 2, 0.01, 2.0, {}),
+             ("/x/sgpo_diff/algos/cpo.py", 43, "update"): (2, 2, 0.01, 1.5, {}),
+             ("/x/sgpo_diff/nn.py", 10, "normalize"): (9, 9, 0.1, 0.3, {}),
+             ("/x/sgpo_diff/nn.py", 20, "update"): (2, 2, 0.1, 0.2, {})}
+    parts = profile.part_times(SimpleNamespace(stats=table))
+    assert parts["policy update"] == 2.0 and parts["observation normaliser"] == 0.5 and parts["rollout"] == 0.0
 
 
 def test_per_task_train_bench_gives_a_row_per_task(monkeypatch):

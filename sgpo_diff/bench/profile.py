@@ -33,7 +33,8 @@ def _numpy_mlp_forward() -> tuple[str, int, str]:
 
 
 # (part, depth, [(file suffix, function name)]): a part's time is the cumulative time of its functions (the first
-# match of each), depth 1 parts lie inside the depth-0 part above them.
+# match of each), summed, but for a part in NESTED, whose functions call one another (SGPO's update is CPO's plus the
+# guide loss), the largest; depth 1 parts lie inside the depth-0 part above them.
 PARTS = [
     ("rollout", 0, [("sgpo_diff/rollout.py", "collect")]),
     ("env stepping", 1, [("gymnasium/vector/sync_vector_env.py", "step"),
@@ -63,21 +64,28 @@ PARTS = [
 ]
 
 
+NESTED = {"policy update"}
+
+
+def _cumulative(table: dict, suffix: str, name: str) -> float:
+    """The cumulative seconds of the functions ``name`` in files ending with ``suffix`` (``POLICY``: the numpy
+    policy's forward)."""
+    policy = _numpy_mlp_forward() if suffix == "POLICY" else None
+    total = 0.0
+    for (file, line, fname), (_, _, _, ct, _) in table.items():
+        if (file, line, fname) == policy or (policy is None and fname == name
+                                             and file.replace("\\", "/").endswith(suffix)):
+            total += ct
+    return total
+
+
 def part_times(stats: pstats.Stats) -> dict[str, float]:
     """Seconds per part of :data:`PARTS` from a profile of one epoch."""
-    policy = _numpy_mlp_forward()
     table = stats.stats  # {(file, line, name): (cc, nc, tt, ct, callers)}
     out = {}
     for part, _, funcs in PARTS:
-        total = 0.0
-        for suffix, name in funcs:
-            for (file, line, fname), (_, _, _, ct, _) in table.items():
-                if suffix == "POLICY":
-                    if (file, line, fname) == policy:
-                        total += ct
-                elif fname == name and file.replace("\\", "/").endswith(suffix):
-                    total += ct
-        out[part] = total
+        times = [_cumulative(table, suffix, name) for suffix, name in funcs]
+        out[part] = max(times) if part in NESTED else sum(times)
     return out
 
 
@@ -103,12 +111,13 @@ def profile_epoch(env: str, algo: str = "sgpo", steps_per_epoch: int | None = No
         prof.disable()
         with (run / "progress.csv").open() as f:
             rows = list(csv.DictReader(f))
-    parts = part_times(pstats.Stats(prof))
+    stats = pstats.Stats(prof)
+    parts = part_times(stats)
     top = sum(v for (p, depth, _), v in zip(PARTS, parts.values()) if depth == 0)
     warm = rows[1]
     return {"env": cfg.env, "algo": algo, "steps_per_epoch": cfg.steps_per_epoch, "num_envs": cfg.num_envs,
-            "parts": parts, "profiled_s": top, "rollout_s": float(warm["rollout_s"]),
-            "update_s": float(warm["update_s"])}
+            "parts": parts, "profiled_s": top, "train_s": _cumulative(stats.stats, "sgpo_diff/train.py", "_train"),
+            "rollout_s": float(warm["rollout_s"]), "update_s": float(warm["update_s"])}
 
 
 def markdown(result: dict) -> str:
