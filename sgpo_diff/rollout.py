@@ -224,26 +224,43 @@ class Collector:
                 "c_step": self.c_step.copy(), "replay": list(self.envs.get_attr("replay_log"))}
 
     def load_state_dict(self, state: dict) -> None:
-        """Rebuild every env mid-episode by replaying its recorded actions from its episode seed."""
+        """Rebuild every env mid-episode by replaying its recorded actions from its episode seed.
+
+        An env whose replay misses the saved observations is replayed once more: some envs' first reset differs
+        from their later ones with the same seed (Safety-Gymnasium's SafetyCarGoal1, where MuJoCo's warm start
+        leaves the first reset's accelerometer a unit in the last place apart), and a checkpoint taken in a later
+        episode needs a later reset. Observations still within :func:`replay_tolerance` go on with a warning;
+        beyond it the env is not the checkpoint's and resuming stops."""
         for name in ("episode", "ep_ret", "ep_cv", "ep_len", "ep_disc_cost"):
             getattr(self, name)[:] = state[name]
-        self.envs.set_attr("pending_replay", [(s, np.asarray(a)) for s, a in state["replay"]])
-        obs, info = self.envs.reset()
+        replays = [(s, np.asarray(a)) for s, a in state["replay"]]
         saved = np.asarray(state["obs"])
-        if not np.array_equal(obs, saved):
+        self.envs.set_attr("pending_replay", replays)
+        obs, info = self.envs.reset()
+        off = _rows_differ(obs, saved)
+        if off.any() and obs.shape == saved.shape:  # once more, the envs' second reset
+            self.envs.set_attr("pending_replay", [r if o else None for r, o in zip(replays, off)])
+            again, _ = self.envs.reset(options={"reset_mask": off})
+            obs = np.where(off.reshape(-1, *[1] * (obs.ndim - 1)), again, obs)
+            off = _rows_differ(obs, saved)
+        if off.any():
             tol = replay_tolerance(obs.dtype)
             if obs.shape != saved.shape or not np.allclose(obs, saved, rtol=tol, atol=tol):
                 raise RuntimeError("replaying the checkpoint's actions did not reproduce the saved observations; "
                                    "the environment is not deterministic or has changed since the checkpoint")
-            # the simulator's last bits: MuJoCo (Safety-Gymnasium) has given resets that differ there between a
-            # fresh worker and one that has run many episodes
-            which = np.flatnonzero((obs != saved).reshape(len(obs), -1).any(axis=1))
-            warnings.warn(f"the replayed observations of envs {which.tolist()} differ from the checkpoint's by up to "
-                          f"{np.abs(obs - saved).max():.3g} (float rounding in the simulator); the run goes on from "
-                          "the replayed state, so from here on it may differ from an uninterrupted run",
-                          RuntimeWarning, stacklevel=2)
+            warnings.warn(f"the replayed observations of envs {np.flatnonzero(off).tolist()} differ from the "
+                          f"checkpoint's by up to {np.abs(obs - saved).max():.3g} (float rounding in the simulator); "
+                          "the run goes on from the replayed state, so from here on it may differ from an "
+                          "uninterrupted run", RuntimeWarning, stacklevel=2)
         self.obs = obs
         self.c_step = np.asarray(state["c_step"], np.float64).copy()
+
+
+def _rows_differ(obs: np.ndarray, saved: np.ndarray) -> np.ndarray:
+    """(N,) bool: the envs whose observation is not the saved one bit for bit (all of them if the shapes differ)."""
+    if obs.shape != saved.shape:
+        return np.ones(len(obs), dtype=bool)
+    return (obs != saved).reshape(len(obs), -1).any(axis=1)
 
 
 def timed_collect(collector: Collector, buf: RolloutBuffer) -> tuple[EpisodeStats, float]:

@@ -83,3 +83,32 @@ def make_faulty_line_world(field: str = "reward", bad_step: int = 250) -> gym.En
 
 if "FaultyLineWorld-v0" not in gym.registry:
     gym.register(id="FaultyLineWorld-v0", entry_point="line_env:make_faulty_line_world", max_episode_steps=60)
+
+
+class FirstResetLineEnv(LineEnv):
+    """LineWorld whose first reset (over the env's life) starts 1e-3 off the start its seed gives, as an env whose
+    first reset differs from its later ones (Safety-Gymnasium's SafetyCarGoal1 in its last bits), for the resume
+    tests."""
+
+    def __init__(self):
+        super().__init__()
+        self.resets = 0
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = super().reset(seed=seed, options=options)
+        self.resets += 1
+        if self.resets == 1:
+            self.x += 1e-3
+            obs = self._obs()
+        return obs, info
+
+
+def make_first_reset_line_world() -> gym.Env:
+    from sgpo_diff.wrappers import CostFromInfo
+
+    return CostFromInfo(FirstResetLineEnv(), key="violation",
+                        c_step=lambda obs, info, cost: 0.2 if cost else -float(obs[1]))
+
+
+if "FirstResetLineWorld-v0" not in gym.registry:
+    gym.register(id="FirstResetLineWorld-v0", entry_point="line_env:make_first_reset_line_world", max_episode_steps=60)

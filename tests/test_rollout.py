@@ -200,3 +200,39 @@ def test_a_replay_off_in_the_last_bits_goes_on_with_a_warning_and_one_further_of
                     col2.load_state_dict(bad)
         finally:
             envs2.close()
+
+
+@pytest.mark.parametrize("vector", ["sync", "threads"])
+@pytest.mark.parametrize("T", [30, 90])  # in the first episode of every env, and 30 steps into the second
+def test_an_env_whose_first_reset_differs_from_its_later_ones_resumes_exactly(vector, T):
+    """A checkpoint taken in a later episode of an env whose first reset differs (line_env.FirstResetLineEnv) is
+    replayed once more, as a later reset: no warning, and the same next epoch as without the interruption."""
+    import warnings
+
+    import line_env  # noqa: F401  (registers FirstResetLineWorld-v0)
+
+    def collector(envs, gen):
+        torch.manual_seed(0)
+        return Collector(envs, GaussianPolicy(2, 1, log_std_init=0.0), ObsNormalizer(2), 0, 0.99, 10.0, gen)
+
+    envs = make_vector_env("FirstResetLineWorld-v0", 2, vector)
+    col = collector(envs, torch.Generator().manual_seed(0))
+    col.start()
+    col.collect(RolloutBuffer(T, 2, 2, 1))
+    state, gen_state = col.state_dict(), col.gen.get_state()
+    norm_state = {k: v.clone() for k, v in col.normalizer.state_dict().items()}
+    cont = RolloutBuffer(40, 2, 2, 1)
+    col.collect(cont)
+    envs.close()
+
+    envs2 = make_vector_env("FirstResetLineWorld-v0", 2, vector)
+    col2 = collector(envs2, torch.Generator().set_state(gen_state))
+    col2.normalizer.load_state_dict(norm_state)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # an exact resume: no warning
+        col2.load_state_dict(state)
+    again = RolloutBuffer(40, 2, 2, 1)
+    col2.collect(again)
+    envs2.close()
+    for name in ("obs", "act", "rew", "cost", "truncated"):
+        np.testing.assert_array_equal(getattr(cont, name), getattr(again, name), err_msg=name)
