@@ -227,8 +227,8 @@ class Collector:
         """Rebuild every env mid-episode by replaying its recorded actions from its episode seed.
 
         An env whose replay misses the saved observations is replayed once more: some envs' first reset differs
-        from their later ones with the same seed (Safety-Gymnasium's SafetyCarGoal1, where MuJoCo's warm start
-        leaves the first reset's accelerometer a unit in the last place apart), and a checkpoint taken in a later
+        from their later ones with the same seed (Safety-Gymnasium's SafetyCarGoal1, which builds its first world otherwise than it
+        rebuilds later ones: the first reset's accelerometer is a unit in the last place apart), and a checkpoint taken in a later
         episode needs a later reset. Observations still within :func:`replay_tolerance` go on with a warning;
         beyond it the env is not the checkpoint's and resuming stops."""
         for name in ("episode", "ep_ret", "ep_cv", "ep_len", "ep_disc_cost"):
