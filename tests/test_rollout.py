@@ -202,7 +202,7 @@ def test_a_replay_off_in_the_last_bits_goes_on_with_a_warning_and_one_further_of
             envs2.close()
 
 
-@pytest.mark.parametrize("vector", ["sync", "threads"])
+@pytest.mark.parametrize("vector", ["sync", "async", "threads"])
 @pytest.mark.parametrize("T", [30, 90])  # in the first episode of every env, and 30 steps into the second
 def test_an_env_whose_first_reset_differs_from_its_later_ones_resumes_exactly(vector, T):
     """A checkpoint taken in a later episode of an env whose first reset differs (line_env.FirstResetLineEnv) is
