@@ -6,6 +6,7 @@ copies refused. The tests that need the worker are skipped by name when there is
 from __future__ import annotations
 
 import copy
+import csv
 import os
 import pickle
 import re
@@ -14,6 +15,7 @@ import subprocess
 import sys
 import textwrap
 import time
+import warnings
 from pathlib import Path
 
 import gymnasium as gym
@@ -452,3 +454,35 @@ def test_a_real_worker_made_in_a_thread_outlives_the_thread():
     env.reset(seed=0)
     assert np.isfinite(env.step(np.zeros(env.action_space.shape))[1])
     env.close()
+
+
+@needs_worker
+def test_a_safety_car_run_resumes_exactly_after_its_envs_first_episode(tmp_path):
+    """SafetyCarGoal1's first reset differs from its later ones with the same seed (the accelerometer's last bit, in
+    most seeds): a run checkpointed in its envs' second episode resumes with a second replay to the same epochs as
+    the run uninterrupted."""
+    from sgpo_diff import train as trainmod
+    from sgpo_diff.rollout import episode_seed
+
+    def first_reset_differs(seed):
+        env = gym.make("sgpo_diff/SafetyCarGoal1-v0")
+        try:
+            return not np.array_equal(env.reset(seed=seed)[0], env.reset(seed=seed)[0])
+        finally:
+            env.close()
+
+    seed = next(s for s in range(10) if any(first_reset_differs(episode_seed(s, i, 1)) for i in range(2)))
+    sets = {"total_steps": 320, "num_envs": 2, "steps_per_epoch": 160, "tensorboard": False, "progress_bar": False,
+            "env_kwargs": {"max_episode_steps": 50}, "seed": seed}  # epoch 1 ends 30 steps into episode 2
+    trainmod.train(cfgmod.resolve("sgpo", "SafetyCarGoal1", sets=sets), tmp_path / "whole")
+    cfg = cfgmod.resolve("sgpo", "SafetyCarGoal1", sets={**sets, "total_steps": 160})
+    trainmod.train(cfg, tmp_path / "resumed")
+    cfg = cfgmod.load_run_config(tmp_path / "resumed" / "config.yaml")
+    cfg.total_steps = 320
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # exact: no replay warning
+        trainmod.train(cfg, tmp_path / "resumed", True)
+    timing = ("wall_time", "steps_per_s", "rollout_s", "update_s")
+    rows = [[{k: v for k, v in r.items() if k not in timing} for r in csv.DictReader(open(tmp_path / d / "progress.csv"))]
+            for d in ("whole", "resumed")]
+    assert len(rows[0]) == 2 and rows[0] == rows[1]
