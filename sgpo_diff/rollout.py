@@ -35,6 +35,7 @@ def replay_tolerance(dtype) -> float:
     dtype = np.dtype(dtype)
     return REPLAY_ULPS * float(np.finfo(dtype).eps) if dtype.kind == "f" else 0.0
 
+
 class EpisodeRecorder(gym.Wrapper):
     """Remembers the current episode's reset seed and the actions executed since; replays them when
     ``pending_replay = (seed, actions)`` is set before a reset (bit-identical: the envs are deterministic)."""
@@ -226,11 +227,12 @@ class Collector:
     def load_state_dict(self, state: dict) -> None:
         """Rebuild every env mid-episode by replaying its recorded actions from its episode seed.
 
-        An env whose replay misses the saved observations is replayed once more: some envs' first reset differs
-        from their later ones with the same seed (Safety-Gymnasium's SafetyCarGoal1, which builds its first world otherwise than it
-        rebuilds later ones: the first reset's accelerometer is a unit in the last place apart), and a checkpoint taken in a later
-        episode needs a later reset. Observations still within :func:`replay_tolerance` go on with a warning;
-        beyond it the env is not the checkpoint's and resuming stops."""
+        An env whose replay misses the saved observations is replayed once more. Some envs' first reset differs
+        from their later ones with the same seed: Safety-Gymnasium's SafetyCarGoal1 builds its first world
+        otherwise than it rebuilds later ones, and its accelerometer reads a unit in the last place apart. A
+        checkpoint taken in a later episode then needs a later reset. Observations still within
+        :func:`replay_tolerance` go on with a warning; beyond it the env is not the checkpoint's and resuming
+        stops."""
         for name in ("episode", "ep_ret", "ep_cv", "ep_len", "ep_disc_cost"):
             getattr(self, name)[:] = state[name]
         replays = [(s, np.asarray(a)) for s, a in state["replay"]]

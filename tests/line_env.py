@@ -111,4 +111,5 @@ def make_first_reset_line_world() -> gym.Env:
 
 
 if "FirstResetLineWorld-v0" not in gym.registry:
-    gym.register(id="FirstResetLineWorld-v0", entry_point="line_env:make_first_reset_line_world", max_episode_steps=60)
+    gym.register(id="FirstResetLineWorld-v0", entry_point="line_env:make_first_reset_line_world",
+                 max_episode_steps=60)

@@ -175,7 +175,8 @@ def _unit_rows(G: np.ndarray, h: np.ndarray):
     return Gn, hn, norms
 
 
-def _slack(b: np.ndarray, size: np.ndarray, nonzero: np.ndarray, tol: float, out: np.ndarray | None = None) -> np.ndarray:
+def _slack(b: np.ndarray, size: np.ndarray, nonzero: np.ndarray, tol: float,
+           out: np.ndarray | None = None) -> np.ndarray:
     """The feasibility test of every method (its one definition; ``dual_active_set._Slack`` is the plain-Python
     copy, tested bit-equal): on the scaled unit-row problem, constraint k counts as violated by a candidate x when
     its residual ``A_k x - b_k`` exceeds ``tol (|b_k| + |a| + |x - a|)`` (``size = |a| + |x - a|``), the size of the

@@ -55,8 +55,8 @@ class _ActiveSets:
     def pairs(self) -> list:
         """``pairs[i][j]`` (j <= i): the flat index ``support[:, i] (n + m) + support[:, j]`` of each candidate's
         entry (i, j) in an (n + m, n + m) matrix (the lower triangle of its normal equations)."""
-        nm = self.n + self.support.shape[1]
-        return [[self.support[:, i] * nm + self.support[:, j] for j in range(i + 1)] for i in range(self.support.shape[1])]
+        sup, nm = self.support, self.n + self.support.shape[1]
+        return [[sup[:, i] * nm + sup[:, j] for j in range(i + 1)] for i in range(sup.shape[1])]
 
 
 def num_active_sets(m: int, K: int, has_low: bool = True, has_high: bool = True) -> int:
