@@ -111,27 +111,42 @@ def test_sync_async_and_threads_give_identical_rollouts(vector):
         np.testing.assert_array_equal(getattr(b1, name), getattr(b2, name), err_msg=name)
 
 
-@pytest.mark.parametrize("vector", ["sync", "threads"])
-def test_state_dict_replay_continues_identically(vector):
-    envs, col, buf, _ = _collect(T=90)  # env 0 is 30 steps into its second episode
-    state = col.state_dict()
+def _check_resume(make_envs, make_collector, T: int, N: int, obs_dim: int, act_dim: int, load=None) -> None:
+    """Collect T steps, checkpoint, collect 40 more; then from the checkpoint in new envs (``load``: how the
+    collector loads it), the same 40 steps."""
+    envs = make_envs()
+    col = make_collector(envs, torch.Generator().manual_seed(0))
+    col.start()
+    col.collect(RolloutBuffer(T, N, obs_dim, act_dim))
+    state, gen_state = col.state_dict(), col.gen.get_state()
     norm_state = {k: v.clone() for k, v in col.normalizer.state_dict().items()}
-    gen_state = col.gen.get_state()
-    cont = RolloutBuffer(40, 3, 24, 2)
+    cont = RolloutBuffer(40, N, obs_dim, act_dim)
     col.collect(cont)
     envs.close()
 
-    envs2 = make_vector_env(ENV, 3, vector, {"max_episode_steps": 60})  # the replays on threads too
-    torch.manual_seed(0)
-    pol2, norm2 = GaussianPolicy(24, 2, log_std_init=0.0), ObsNormalizer(24)
-    norm2.load_state_dict(norm_state)
-    col2 = Collector(envs2, pol2, norm2, 0, 0.99, 10.0, torch.Generator().set_state(gen_state))
-    col2.load_state_dict(state)
-    again = RolloutBuffer(40, 3, 24, 2)
+    envs2 = make_envs()
+    col2 = make_collector(envs2, torch.Generator().set_state(gen_state))
+    col2.normalizer.load_state_dict(norm_state)
+    (load or (lambda c, s: c.load_state_dict(s)))(col2, state)
+    again = RolloutBuffer(40, N, obs_dim, act_dim)
     col2.collect(again)
     envs2.close()
     for name in ("obs", "act", "rew", "cost", "truncated"):
         np.testing.assert_array_equal(getattr(cont, name), getattr(again, name), err_msg=name)
+
+
+def _collector(obs_dim: int, act_dim: int):
+    def make(envs, gen):
+        torch.manual_seed(0)  # the same policy weights in both
+        return Collector(envs, GaussianPolicy(obs_dim, act_dim, log_std_init=0.0), ObsNormalizer(obs_dim), 0, 0.99,
+                         10.0, gen)
+    return make
+
+
+@pytest.mark.parametrize("vector", ["sync", "threads"])
+def test_state_dict_replay_continues_identically(vector):
+    # T = 90: env 0 is 30 steps into its second episode; the replays on threads too
+    _check_resume(lambda: make_vector_env(ENV, 3, vector, {"max_episode_steps": 60}), _collector(24, 2), 90, 3, 24, 2)
 
 
 def test_reused_buffer_forgets_last_epochs_truncations():
@@ -211,28 +226,9 @@ def test_an_env_whose_first_reset_differs_from_its_later_ones_resumes_exactly(ve
 
     import line_env  # noqa: F401  (registers FirstResetLineWorld-v0)
 
-    def collector(envs, gen):
-        torch.manual_seed(0)
-        return Collector(envs, GaussianPolicy(2, 1, log_std_init=0.0), ObsNormalizer(2), 0, 0.99, 10.0, gen)
+    def load(col, state):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # an exact resume: no warning
+            col.load_state_dict(state)
 
-    envs = make_vector_env("FirstResetLineWorld-v0", 2, vector)
-    col = collector(envs, torch.Generator().manual_seed(0))
-    col.start()
-    col.collect(RolloutBuffer(T, 2, 2, 1))
-    state, gen_state = col.state_dict(), col.gen.get_state()
-    norm_state = {k: v.clone() for k, v in col.normalizer.state_dict().items()}
-    cont = RolloutBuffer(40, 2, 2, 1)
-    col.collect(cont)
-    envs.close()
-
-    envs2 = make_vector_env("FirstResetLineWorld-v0", 2, vector)
-    col2 = collector(envs2, torch.Generator().set_state(gen_state))
-    col2.normalizer.load_state_dict(norm_state)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")  # an exact resume: no warning
-        col2.load_state_dict(state)
-    again = RolloutBuffer(40, 2, 2, 1)
-    col2.collect(again)
-    envs2.close()
-    for name in ("obs", "act", "rew", "cost", "truncated"):
-        np.testing.assert_array_equal(getattr(cont, name), getattr(again, name), err_msg=name)
+    _check_resume(lambda: make_vector_env("FirstResetLineWorld-v0", 2, vector), _collector(2, 1), T, 2, 2, 1, load)
