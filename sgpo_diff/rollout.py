@@ -229,7 +229,7 @@ class Collector:
 
         An env whose replay misses the saved observations is replayed once more. Some envs' first reset differs
         from their later ones with the same seed: Safety-Gymnasium's SafetyCarGoal1 builds its first world
-        otherwise than it rebuilds later ones, and its accelerometer reads a unit in the last place apart. A
+        otherwise than it rebuilds later ones, and its accelerometer reads a few units in the last place apart. A
         checkpoint taken in a later episode then needs a later reset. Observations still within
         :func:`replay_tolerance` go on with a warning; beyond it the env is not the checkpoint's and resuming
         stops."""

@@ -458,7 +458,7 @@ def test_a_real_worker_made_in_a_thread_outlives_the_thread():
 
 @needs_worker
 def test_a_safety_car_run_resumes_exactly_after_its_envs_first_episode(tmp_path):
-    """SafetyCarGoal1's first reset differs from its later ones with the same seed (the accelerometer's last bit, in
+    """SafetyCarGoal1's first reset differs from its later ones with the same seed (the accelerometer's last bits, in
     most seeds): a run checkpointed in its envs' second episode resumes with a second replay to the same epochs as
     the run uninterrupted."""
     from sgpo_diff import train as trainmod
