@@ -28,7 +28,6 @@ from sgpo_diff.nn import GaussianPolicy, ObsNormalizer, numpy_mlp
 REPLAY_ULPS = 64
 
 
-
 def replay_tolerance(dtype) -> float:
     """How far (relative) a resume's replayed observations of this dtype may be from the checkpoint's: REPLAY_ULPS
     epsilons for floats, 0 (exact) for integers."""

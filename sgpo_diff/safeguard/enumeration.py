@@ -543,7 +543,8 @@ class _FaceProjection(torch.autograd.Function):
         real = sup < n
         mask = real.astype(np.float64)
         idx = np.where(real, sup, n)  # slot -> constraint; n: a zero row for padding
-        rows, slot = np.arange(B), np.arange(B)[:, None]  # (slot, idx): instance b's slot -> its constraint
+        rows = np.arange(B)
+        slot = rows[:, None]  # (slot, idx): instance b's slot -> its constraint
         N = _box_faces(m, has_high, has_low)[np.maximum(idx - K, 0)]  # (B, slots, m): the normals of the active face
         if K:
             N = np.where((idx < K)[..., None], _host(G)[slot, np.minimum(idx, K - 1)], N)
