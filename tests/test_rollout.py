@@ -204,7 +204,7 @@ def test_a_replay_off_in_the_last_bits_goes_on_with_a_warning_and_one_further_of
         bad = {**state, "obs": state["obs"].copy()}
         bad["obs"][1, 3] = shift(bad["obs"][1, 3])
         envs2 = make_vector_env(ENV, 3, "sync", {"max_episode_steps": 60})
-        col2 = Collector(envs2, GaussianPolicy(24, 2), ObsNormalizer(24), 0, 0.99, 10.0, torch.Generator())
+        col2 = _collector(24, 2)(envs2, torch.Generator())
         try:
             if ok:
                 with pytest.warns(RuntimeWarning, match=r"envs \[1\] differ from the checkpoint's"):
