@@ -124,10 +124,11 @@ def test_no_runs_is_a_clear_error(tmp_path, capsys):
 def test_several_envs_also_get_a_side_by_side_figure(runs, tmp_path):
     write_run(runs / "e", "cpo", 0, [1] * 3, [1] * 3, 0.0, env="envs_bullet/CarGoal-v0")
     written = report.report(runs, tmp_path / "out")
-    assert {"PointGoal-v0", "CarGoal-v0", "figure5"} <= set(written)
+    assert {"PointGoal-v0", "CarGoal-v0", "all_envs"} <= set(written)
     assert list(report.group(report.load_runs(runs))) == ["envs_bullet/PointGoal-v0", "envs_bullet/CarGoal-v0"]
-    with Image.open(written["figure5"]) as im:
+    with Image.open(written["all_envs"]) as im:
         assert im.size[0] > 1.5 * im.size[1]  # two columns
+    assert not (tmp_path / "out" / "figure5.png").exists()  # that name is the Figure 5 layout's (--figure5)
 
 
 def test_cv_sources_table_weights_epochs_by_their_cv_steps(runs, tmp_path):

@@ -18,6 +18,7 @@ RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
 FOLDERS = {
     "figure5": ["figure5/runs"],
     "safety_gymnasium": ["safety_gymnasium/runs"],
+    "safeguard_design": ["safeguard_design/runs"],
     "earlier/paper_horizons": ["earlier/paper_horizons/runs"],
     "earlier/safety_gymnasium_k10": ["earlier/safety_gymnasium_k10/runs"],
 }

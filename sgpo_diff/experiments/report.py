@@ -29,7 +29,7 @@ SMOOTH_DEFAULT = 5; the tables are not), and the legend sits below the axes, off
 The CV limit per episode is d x T, with d = ``cost_limit_per_step`` and T the episode length (max_episode_steps):
 the J_C <= d / (1 - gamma) constraint of the training loop read as "mean cost per step <= d" (docs/training.md),
 e.g. 25 CVs for the 1000-step goal tasks. Runs with an ``eval_real.csv`` (JackalNav, sweep.py) add a real-env
-table and ``<Env>_real.png``; with several envs ``figure5.png`` puts them side by side. RRL runs with an
+table and ``<Env>_real.png``; with several envs ``all_envs.png`` puts them side by side. RRL runs with an
 ``offline.csv`` (the offline phase, not part of total_steps) add the offline steps and CVs as a column.
 
 ``--figure5`` lays the report out as the paper's Figure 5 instead (:data:`FIGURE5`): panels a-d (PointGoal,
@@ -765,7 +765,7 @@ def report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3,
     names: set[str] = set()
     for env, g in groups.items():
         short = file_name(env)
-        while short in names or short == "figure5":  # two envs with one file name: number the later one
+        while short in names or short == "all_envs":  # two envs with one file name: number the later one
             short = f"{short}_{len(names) + 1}"
         names.add(short)
         png = out / f"{short}.png"
@@ -781,9 +781,9 @@ def report(runs_dir: str | Path, out: str | Path, final_epochs: int = 3,
             written[short + "_real"] = str(real_png)
             parts += [real_table(env, g), f"![{short} real]({real_png.name})", ""]
     if len(groups) > 1:
-        plot_all(groups, out / "figure5.png", smooth=smooth)
-        written["figure5"] = str(out / "figure5.png")
-        parts.insert(2, "![all envs](figure5.png)\n")
+        plot_all(groups, out / "all_envs.png", smooth=smooth)
+        written["all_envs"] = str(out / "all_envs.png")
+        parts.insert(2, "![all envs](all_envs.png)\n")
     if evaluations:
         parts += [evaluations_table([Path(e) for e in evaluations])]
     md = out / "results.md"
