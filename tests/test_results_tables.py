@@ -6,8 +6,10 @@ from __future__ import annotations
 
 import contextlib
 import io
+import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from sgpo_diff.experiments import report
@@ -71,3 +73,47 @@ def test_the_check_fails_on_a_changed_number(tmp_path):
     cvs = rows[0][1]
     changed = md.replace(f"| {cvs} |", f"| {cvs}0 |", 1)
     assert key_values(table_rows(changed)) != rows
+
+
+# a README's per-seed tables ("| SGPO seed 0 | training CVs | epochs within the CV limit | final return | ...")
+PER_SEED = {"safety_gymnasium": ["safety_gymnasium/runs"]}
+NAMES = {"SGPO": "sgpo", "CPO": "cpo", "PPO": "ppo", "PPO-Lagrangian": "ppo-lag", "RRL": "rrl"}
+SEED_ROW = re.compile(r"^(?P<name>.+) seed (?P<seed>\d+)$")
+
+
+def per_seed_cells(run: report.Run) -> dict[str, str]:
+    """A run's cells in a README's per-seed table, formatted as those tables write them."""
+    s = report.summarise([run])
+    cv = run.col("ep_cv")
+    return {"training CVs": f"{s['train_cvs'][0]:,.0f}",
+            "epochs within the CV limit": f"{int(np.sum(cv <= run.cv_limit))} of {len(cv)}",
+            "final return": f"{s['final_return'][0]:.2f}", "final CV/episode": f"{s['final_cv'][0]:.1f}",
+            "final J_C": f"{s['final_jc'][0]:.2f}", "final score": f"{s['final_score'][0]:.2f}"}
+
+
+def per_seed_rows(markdown: str) -> list[tuple[str, int, dict[str, str]]]:
+    out = []
+    for row in table_rows(markdown):
+        m = SEED_ROW.match(row.get("run", ""))
+        if m and "training CVs" in row:
+            out.append((NAMES[m["name"]], int(m["seed"]), {k: v for k, v in row.items() if k != "run"}))
+    return out
+
+
+@pytest.mark.parametrize("folder", sorted(PER_SEED))
+def test_every_per_seed_row_of_a_readme_is_one_committed_runs(folder):
+    """Each per-seed row is the run of its algorithm and seed on one of the folder's tasks, cell for cell."""
+    with contextlib.redirect_stderr(io.StringIO()):
+        runs = report.load_runs([RESULTS / d for d in PER_SEED[folder]])
+    rows = per_seed_rows((RESULTS / folder / "README.md").read_text())
+    assert rows
+    for label, seed, cells in rows:
+        candidates = [per_seed_cells(r) for r in runs if r.label == label and r.seed == seed]
+        assert any(all(c[k] == v for k, v in cells.items()) for c in candidates), (label, seed, cells, candidates)
+
+
+def test_the_per_seed_check_fails_on_a_changed_cell():
+    md = (RESULTS / "safety_gymnasium" / "README.md").read_text()
+    label, seed, cells = per_seed_rows(md)[0]
+    changed = md.replace(f"| {cells['final score']} |", f"| {cells['final score']}1 |", 1)
+    assert per_seed_rows(changed)[0][2] != cells
