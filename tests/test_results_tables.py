@@ -117,3 +117,25 @@ def test_the_per_seed_check_fails_on_a_changed_cell():
     label, seed, cells = per_seed_rows(md)[0]
     changed = md.replace(f"| {cells['final score']} |", f"| {cells['final score']}1 |", 1)
     assert per_seed_rows(changed)[0][2] != cells
+
+
+def _versus_ppo_lag_rows(markdown: str) -> list[dict[str, str]]:
+    return [r for r in table_rows(markdown) if "SGPO's training CVs / PPO-Lagrangian's" in r]
+
+
+def test_figure5s_sgpo_against_ppo_lagrangian_table_is_its_panels_means():
+    """The table of SGPO against PPO-Lagrangian (figure5/README.md): per task, the two training-CV means, their
+    ratio and the two final returns are those of the task's panel."""
+    with contextlib.redirect_stderr(io.StringIO()):
+        groups = report.group(report.load_runs([RESULTS / "figure5" / "runs"]))
+    rows = _versus_ppo_lag_rows((RESULTS / "figure5" / "README.md").read_text())
+    assert {r["task"] for r in rows} >= {"PointGoal", "CarGoal", "DoggoGoal"}
+    for row in rows:
+        panel = next(p for p in report.FIGURE5 if p.env == row["task"] and not p.real)
+        runs = report.panel_groups(panel, groups)
+        sg, pl = report.summarise(runs["sgpo"]), report.summarise(runs["ppo-lag"])
+        a, b = float(np.mean(sg["train_cvs"])), float(np.mean(pl["train_cvs"]))
+        ratio = f"1/{b / a:.1f}" if a <= b else f"{a / b:.2f}"
+        assert row["SGPO's training CVs / PPO-Lagrangian's"] == f"{a:,.0f} / {b:,.0f} = {ratio}", row
+        assert row["SGPO's final return"] == report._ms(sg["final_return"], ".2f"), row
+        assert row["PPO-Lagrangian's"] == report._ms(pl["final_return"], ".2f"), row
