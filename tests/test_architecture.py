@@ -220,7 +220,7 @@ def test_learn_makes_the_run_the_command_line_makes(tmp_path):
     assert trainmod.main(["--algo", "cpo", "--env", "PointGoal", "--total-steps", "400", "--logdir", str(tmp_path),
                           "--set", "run_name=cli", *sets]) == 0
     rows = [list(csv.DictReader(open(tmp_path / name / "progress.csv"))) for name in ("py", "cli")]
-    timing = {"wall_time", "steps_per_s", "rollout_s", "update_s"}
+    timing = set(trainmod.TB_GROUPS["time"])
     assert [{k: v for k, v in r.items() if k not in timing} for r in rows[0]] == \
         [{k: v for k, v in r.items() if k not in timing} for r in rows[1]]
     from sgpo_diff.errors import ConfigError

@@ -31,7 +31,7 @@ from sgpo_diff.rundir import RunDirBusy, RunDirLock, holder
 
 TINY = dict(env="envs_bullet/PointGoal-v0", env_kwargs={"max_episode_steps": 100}, num_envs=2, steps_per_epoch=200,
             tensorboard=False, progress_bar=False, seed=1)
-TIMES = {"wall_time", "steps_per_s", "rollout_s", "update_s"}
+TIMES = set(trainmod.TB_GROUPS["time"])  # the timing columns: not reproducible
 SWEEP_TINY = ["--set", "steps_per_epoch=200", "--set", "num_envs=2", "--set", "tensorboard=false",
               "--set", "env_kwargs={max_episode_steps: 50}", "--seeds", "1"]
 

@@ -16,7 +16,7 @@ from sgpo_diff.algos.rrl import RRL, collect_offline, next_observations, qrisk_t
 from sgpo_diff.buffer import RolloutBuffer
 from sgpo_diff.correction import switch
 from sgpo_diff.nn import GaussianPolicy
-from sgpo_diff.train import build_learner, train
+from sgpo_diff.train import TB_GROUPS, build_learner, train
 
 BOX = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
 
@@ -94,7 +94,7 @@ def _rows(run_dir):
         return list(csv.DictReader(f))
 
 
-TIMES = {"wall_time", "steps_per_s", "rollout_s", "update_s"}
+TIMES = set(TB_GROUPS["time"])  # the timing columns: not reproducible
 
 
 def test_short_rrl_run_logs_its_columns_and_resumes_exactly(tmp_path):

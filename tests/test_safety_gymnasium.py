@@ -482,7 +482,7 @@ def test_a_safety_car_run_resumes_exactly_after_its_envs_first_episode(tmp_path)
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)  # exact: no replay warning
         trainmod.train(cfg, tmp_path / "resumed", True)
-    timing = ("wall_time", "steps_per_s", "rollout_s", "update_s")
+    timing = trainmod.TB_GROUPS["time"]
     rows = [[{k: v for k, v in r.items() if k not in timing}
              for r in csv.DictReader(open(tmp_path / d / "progress.csv"))] for d in ("whole", "resumed")]
     assert len(rows[0]) == 2 and rows[0] == rows[1]

@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from sgpo_diff import config as cfgmod
-from sgpo_diff.train import COLUMNS, main, train
+from sgpo_diff.train import COLUMNS, TB_GROUPS, main, train
 
 PY = sys.executable
 try:
@@ -24,7 +24,7 @@ try:
     HAVE_TB = True
 except ImportError:
     HAVE_TB = False
-TIME_COLUMNS = {"wall_time", "steps_per_s", "rollout_s", "update_s"}
+TIME_COLUMNS = set(TB_GROUPS["time"])  # the timing columns: not reproducible
 
 
 class TinyGoal(gym.Env):
