@@ -10,10 +10,16 @@ STAMP  := $(VENV)/.sgpo-installed
 venv: $(STAMP)
 
 # torch first (the pinned CPU build; override with e.g. `make TORCH=torch`), then the package and its dev extras.
+# A download cut off part-way is tried again: pip's own retries per request, and the whole install up to 3 times.
+PIP_INSTALL := $(PY) -m pip install --retries 10 --timeout 60
+define pip_install
+	for try in 1 2 3; do $(PIP_INSTALL) $(1) && break; test $$try -lt 3 || exit 1; \
+	  echo "pip install failed (try $$try of 3); trying again in 10 s" >&2; sleep 10; done
+endef
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install "$(TORCH)"
-	$(PY) -m pip install -e ".[dev]"
+	$(call pip_install,"$(TORCH)")
+	$(call pip_install,-e ".[dev]")
 	touch $(STAMP)
 
 # The default job (SGPO on PointGoal, 300k env steps, seed 0) in runs/demo, ending with a printed summary. Run again,
