@@ -380,6 +380,8 @@ def test_two_epoch_cli_runs_resume_and_evaluate(tmp_path, algo, extra):
     from sgpo_diff.train import main
 
     sets = tiny_sets(tmp_path, algo, 1, **extra)
+    if extra.get("guide_target") == "projection":  # its oracle evaluation below takes (2m + 1) max(M) steps a step
+        sets["env_kwargs"] = {"max_episode_steps": 60}
     args = ["--algo", algo] + [x for k, v in sets.items() for x in ("--set", f"{k}={v}")]
     assert main(args) == 0
     run = tmp_path / algo
@@ -398,7 +400,7 @@ def test_two_epoch_cli_runs_resume_and_evaluate(tmp_path, algo, extra):
     without = evaluate(run, episodes=1, seed=5, safeguard=False)
     assert with_sg["safeguard"] and not without["safeguard"] and "sg_intervention" in with_sg
     assert with_sg["feasibility"] == extra.get("sg_feasibility", "rows") and "cv_steps" in with_sg
-    if extra.get("guide_target") == "projection":  # the oracle rows, on a shortened episode
+    if extra.get("guide_target") == "projection":  # the oracle rows, on the 60-step episode
         from sgpo_diff.evaluate import main as evaluate_main
 
         assert evaluate_main([str(run), "--episodes", "1", "--lookahead", "oracle", "--feasibility", "box"]) == 0
