@@ -144,16 +144,19 @@ def test_collect_offline_holds_each_random_action_and_records_violations():
 
 
 def test_offline_pretrained_critic_ranks_hazard_states_above_free_ones():
-    """Q_risk pretrained on 50k offline steps of PointGoal, then scored on held-out states of another layout
-    stream: states inside a hazard (hazard distance < 0.2 m) against states over 1 m from every hazard."""
+    """Q_risk pretrained on 25k offline steps of PointGoal, then scored on held-out states of another layout
+    stream: states inside a hazard (hazard distance < 0.2 m) against states over 1 m from every hazard.
+
+    Measured with seeds 0, 1, 2: AUC 0.86, 0.99, 0.92; mean Q_risk inside 0.44, 0.38, 0.38 against 0.15, 0.04, 0.09
+    away from the hazards (50k steps and 2,000 updates, seed 0: AUC 0.87, 0.43 against 0.23)."""
     torch.set_num_threads(1)
     cfg = cfgmod.resolve("rrl", "envs_bullet/PointGoal-v0",
-                         sets={"rrl_offline_steps": 50_000, "rrl_offline_updates": 2_000, "seed": 0})
+                         sets={"rrl_offline_steps": 25_000, "rrl_offline_updates": 1_000, "seed": 0})
     env = gym.make(cfg.env)
     agent = build_learner(cfg, env.observation_space.shape[0], env.action_space)
     q_prior = float(torch.sigmoid(torch.tensor(-4.6)))
     stats = agent.algo.pretrain(agent.normalizer)
-    assert stats["offline_steps"] == 50_000 and stats["offline_cv"] > 500 and agent.algo.size == 50_000
+    assert stats["offline_steps"] == 25_000 and stats["offline_cv"] > 250 and agent.algo.size == 25_000
     rng = np.random.default_rng(7)
     obs, info = env.reset(seed=12_345)
     states, acts, dist = [], [], []

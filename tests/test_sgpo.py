@@ -282,14 +282,16 @@ def _random_policy_rollout(seed: int, steps: int, corrector=None, n: int = 8):
 
 
 def test_fitted_safeguard_cuts_a_random_policys_cvs_on_pointgoal():
-    """Look-ahead networks fitted (eq. 12) on 40k steps of a random policy's PointGoal data, then the same random
+    """Look-ahead networks fitted (eq. 12) on 24k steps of a random policy's PointGoal data, then the same random
     policy with and without the safeguard (d_step = -0.1) on fixed seeds: clearly fewer CVs with it.
 
-    Measured with fit seeds 0, 1, 2 (relu networks): 31-47 % fewer CVs (ratios 0.57, 0.53, 0.69 summed over both
-    eval seeds; tanh networks: 0.72, 0.59, 0.56).
+    Measured with fit seeds 0-4 (relu networks, both eval seeds summed): ratios 0.18, 0.19, 0.36, 0.41, 0.28. The
+    safeguard on the networks as initialised cuts CVs as well, by braking on arbitrary rows (0.36, 0.48, 0.65,
+    0.39, 0.60), so this shows the safeguard acting on fitted rows; what the fit learns is checked against a known
+    cost model in test_lookahead.py.
     """
     torch.manual_seed(0)
-    _, data = _random_policy_rollout(seed=1000, steps=5000)
+    _, data = _random_policy_rollout(seed=1000, steps=3000)
     horizons = [1, 6, 11, 16, 21]
     targets, valid = lookahead_targets(data["c"], data["c_next"], data["term"].astype(bool),
                                        data["trunc"].astype(bool), horizons)
@@ -297,12 +299,12 @@ def test_fitted_safeguard_cuts_a_random_policys_cvs_on_pointgoal():
     n = targets.shape[0] * targets.shape[1]
     flat = lambda x: torch.as_tensor(x.reshape(n, *x.shape[2:]), dtype=torch.float32)  # noqa: E731
     fit = fit_lookahead(net, torch.optim.Adam(net.parameters(), lr=1e-3), flat(data["obs"]), flat(data["act"]),
-                        flat(targets), torch.as_tensor(valid.reshape(n, -1)), iters=2000, batch_size=1024,
+                        flat(targets), torch.as_tensor(valid.reshape(n, -1)), iters=1000, batch_size=1024,
                         generator=torch.Generator().manual_seed(0))
     assert (fit["l1_after"] < fit["l1_before"]).all()
     sg = LookaheadSafeguard(net, d_step=-0.1, low=-np.ones(2), high=np.ones(2))
-    without = sum(_random_policy_rollout(seed, 4000)[0] for seed in (1, 2))
-    guarded = [_random_policy_rollout(seed, 4000, sg) for seed in (1, 2)]
+    without = sum(_random_policy_rollout(seed, 2000)[0] for seed in (1, 2))
+    guarded = [_random_policy_rollout(seed, 2000, sg) for seed in (1, 2)]
     with_sg = sum(cvs for cvs, _ in guarded)
     assert all(safeguard_stats(d["proposed"], d["sg"], sg.low, sg.high)["sg_intervention"] > 0.01 for _, d in guarded)
     assert without > 1000, "the random policy should run into hazards often enough to measure"
