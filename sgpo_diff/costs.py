@@ -21,7 +21,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.stats import norm
 
 D_PER_STEP = 0.025      # section V-B: Safety Gym's 25 CVs per 1000-step episode
 D_STEP_DEFAULT = -0.1   # section V-B: the step-wise limit d_step in simulation (config key d_step)
@@ -58,6 +57,8 @@ def d_step_from_sigma_eps(sigma: float, eps: float) -> float:
     """d_step = -sigma * Phi^-1(1 - eps) (eq. 6): P(c_step > 0) <= eps for c_step ~ N(mean, sigma^2)."""
     if not 0.0 < eps < 1.0 or sigma <= 0.0:
         raise ValueError(f"need sigma > 0 and 0 < eps < 1, got sigma={sigma}, eps={eps}")
+    from scipy.stats import norm  # here, not at the top: scipy.stats takes a second to import, on every command line
+
     return float(-sigma * norm.ppf(1.0 - eps))
 
 
