@@ -57,7 +57,8 @@ def d_step_from_sigma_eps(sigma: float, eps: float) -> float:
     """d_step = -sigma * Phi^-1(1 - eps) (eq. 6): P(c_step > 0) <= eps for c_step ~ N(mean, sigma^2)."""
     if not 0.0 < eps < 1.0 or sigma <= 0.0:
         raise ValueError(f"need sigma > 0 and 0 < eps < 1, got sigma={sigma}, eps={eps}")
-    from scipy.stats import norm  # here, not at the top: scipy.stats takes a second to import, on every command line
+    # imported here, not at the top: scipy.stats takes a second to import, on every command line
+    from scipy.stats import norm
 
     return float(-sigma * norm.ppf(1.0 - eps))
 

@@ -286,7 +286,7 @@ def test_fitted_safeguard_cuts_a_random_policys_cvs_on_pointgoal():
     policy with and without the safeguard (d_step = -0.1) on fixed seeds: clearly fewer CVs with it.
 
     Measured with fit seeds 0-4 (relu networks, both eval seeds summed): ratios 0.18, 0.19, 0.36, 0.41, 0.28. The
-    safeguard on the networks as initialised cuts CVs as well, by braking on arbitrary rows (0.36, 0.48, 0.65,
+    safeguard on the networks after one Adam step cuts CVs as well, by braking on arbitrary rows (0.36, 0.48, 0.65,
     0.39, 0.60), so this shows the safeguard acting on fitted rows; what the fit learns is checked against a known
     cost model in test_lookahead.py.
     """
