@@ -30,10 +30,11 @@ train: $(STAMP)
 	$(PY) -m sgpo_diff.train $(if $(wildcard $(DEMO)/checkpoints/last.pt),--resume $(DEMO),--set run_name=demo $(TRAIN_ARGS))
 
 # The suite on PYTEST_WORKERS processes (pytest-xdist; each test module stays on one worker, so its module-scoped
-# fixtures are built once). PYTEST_WORKERS=0 runs it in this process.
+# fixtures are built once; the modules go out in the order tests/conftest.py gives them, the longest first).
+# PYTEST_WORKERS=0 runs it in this process.
 PYTEST_WORKERS ?= 2
 test: $(STAMP)
-	$(PY) -m pytest -q tests $(if $(filter 0,$(PYTEST_WORKERS)),,-n $(PYTEST_WORKERS) --dist loadscope)
+	$(PY) -m pytest -q tests $(if $(filter 0,$(PYTEST_WORKERS)),,-n $(PYTEST_WORKERS) --dist loadscope --no-loadscope-reorder)
 
 bench: $(STAMP)
 	$(PY) -m sgpo_diff.bench all

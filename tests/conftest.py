@@ -16,3 +16,16 @@ if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
 
 if os.environ.get("PYTEST_XDIST_WORKER"):
     torch.set_num_threads(1)
+
+
+# Under `make test` the two workers take whole modules (--dist loadscope) in collection order; the modules that take
+# longest (measured with --durations=0) go first, so the short ones fill in at the end and both workers finish
+# close together. A module not named keeps its place after these; a stale list costs balance, never a test.
+LONGEST_FIRST = ("test_sweep.py", "test_sgpo.py", "test_reliability.py", "test_train.py", "test_notebooks.py",
+                 "test_oracle.py", "test_rrl.py", "test_docs.py", "test_report.py", "test_architecture.py",
+                 "test_terminal_cost.py", "test_run_dir_is_data.py", "test_quickstart.py", "test_agent.py")
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: a module's own order is kept

@@ -1,6 +1,7 @@
 """Config layers, precedence and fail-fast validation; the training CLI's --help and error exits."""
 
 import dataclasses
+import functools
 import subprocess
 import sys
 
@@ -12,6 +13,12 @@ from sgpo_diff.config import ConfigError, TrainConfig
 from sgpo_diff.train import main as train_main
 
 PY = sys.executable
+
+
+@functools.cache
+def train_help() -> subprocess.CompletedProcess:
+    """``python -m sgpo_diff.train --help``, run once for the tests that read it (each start costs seconds)."""
+    return subprocess.run([PY, "-m", "sgpo_diff.train", "--help"], capture_output=True, text=True, timeout=120)
 
 
 def test_defaults_and_every_algo_yaml_resolve():
@@ -116,7 +123,7 @@ def test_parse_set_and_roundtrip(tmp_path):
 
 
 def test_cli_help_and_errors(tmp_path, capsys):
-    out = subprocess.run([PY, "-m", "sgpo_diff.train", "--help"], capture_output=True, text=True, timeout=120)
+    out = train_help()
     assert out.returncode == 0
     for opt in ("--algo", "--env", "--total-steps", "--seed", "--num-envs", "--config", "--set", "--logdir",
                 "--resume"):
@@ -147,8 +154,6 @@ def test_runs_saved_before_sg_feasibility_load_with_box_feasibility(tmp_path):
 
 
 def test_every_config_key_has_a_meaning_and_the_readme_table_is_generated_from_them():
-    import subprocess
-    import sys
     from pathlib import Path
 
     described = cfgmod.describe()
@@ -157,8 +162,7 @@ def test_every_config_key_has_a_meaning_and_the_readme_table_is_generated_from_t
     readme = (Path(__file__).parents[1] / "docs" / "training.md").read_text()
     table = readme.split("<!-- config-keys:start -->\n")[1].split("\n<!-- config-keys:end -->")[0]
     assert table == cfgmod.keys_table()
-    help_text = subprocess.run([sys.executable, "-m", "sgpo_diff.train", "--help"], capture_output=True,
-                               text=True).stdout
+    help_text = train_help().stdout
     assert all(f"  {k} = " in help_text for k in described)
     assert "  algo = 'sgpo': update rule" in help_text
 

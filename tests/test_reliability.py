@@ -127,27 +127,19 @@ def _start_sweep_and_wait_for_training(out: Path, *extra: str):
     return proc, run, holder(run)
 
 
-@pytest.mark.skipif(not Path("/proc/self/autogroup").exists(), reason="needs Linux's autogroup scheduling")
-def test_each_sweep_training_runs_in_an_autogroup_of_its_own_at_the_sweeps_nice(tmp_path):
+def test_a_sweep_training_runs_in_an_autogroup_of_its_own_at_the_sweeps_nice_and_a_ctrl_c_reaches_it(tmp_path):
     """So the kernel shares the CPU between lanes, not processes: the training runs in a new process group and autogroup
-    (setsid) at the sweep's --nice, and the process itself under that nice too."""
+    (setsid) at the sweep's --nice, and the process itself under that nice too. A SIGINT to the sweep alone (after
+    setsid the terminal's Ctrl-C no longer reaches the trainings) is passed on: the training ends its epoch, writes
+    its checkpoint and exits; the sweep says how to resume. (One sweep for both: each start costs seconds.)"""
     proc, run, child = _start_sweep_and_wait_for_training(tmp_path / "sw", "--nice", "7")
     try:
         assert os.getsid(child) != os.getsid(proc.pid)
-        leader = os.getsid(child)  # the nice command the training replaced (setsid made it the leader)
-        assert Path(f"/proc/{leader}/autogroup").read_text().split()[-1] == "7"
-        assert Path(f"/proc/{child}/autogroup").read_text() == Path(f"/proc/{leader}/autogroup").read_text()
+        if Path("/proc/self/autogroup").exists():  # Linux's autogroup scheduling
+            leader = os.getsid(child)  # the nice command the training replaced (setsid made it the leader)
+            assert Path(f"/proc/{leader}/autogroup").read_text().split()[-1] == "7"
+            assert Path(f"/proc/{child}/autogroup").read_text() == Path(f"/proc/{leader}/autogroup").read_text()
         assert os.getpriority(os.PRIO_PROCESS, child) == 7
-    finally:
-        proc.kill()
-        proc.wait()
-
-
-def test_a_ctrl_c_of_the_sweep_reaches_its_trainings_in_their_own_autogroups(tmp_path):
-    """A SIGINT to the sweep alone (after setsid the terminal's Ctrl-C no longer reaches the trainings) is passed on:
-    the training ends its epoch, writes its checkpoint and exits; the sweep says how to resume."""
-    proc, run, child = _start_sweep_and_wait_for_training(tmp_path / "sw")
-    try:
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=60)
         assert "Ctrl-C: running trainings finish their epoch and checkpoint" in out
@@ -159,6 +151,7 @@ def test_a_ctrl_c_of_the_sweep_reaches_its_trainings_in_their_own_autogroups(tmp
     finally:
         if proc.poll() is None:
             proc.kill()
+            proc.wait()
 
 
 def test_a_sweep_never_deletes_or_trains_into_a_directory_a_live_process_writes(tmp_path):
