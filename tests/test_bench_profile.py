@@ -133,6 +133,42 @@ def test_floor_sums_the_runs_steps_and_time_against_the_bare_rate(tmp_path, monk
     assert main(["floor", "--runs", str(tmp_path / "none")]) == 2 and "not a directory" in capsys.readouterr().err
 
 
+def _fake_run(d, algo, env, steps, wall, offline=None):
+    d.mkdir(parents=True)
+    (d / "config.yaml").write_text(f"algo: {algo}\nenv: {env}\nseed: 0\nsteps_per_epoch: {steps // 2}\n"
+                                   "cost_limit_per_step: 0.025\n")
+    (d / "progress.csv").write_text("total_steps,epoch,ep_cv,ep_return,wall_time\n"
+                                    f"{steps // 2},1,1,1,{wall / 2}\n{steps},2,1,1,{wall}\n")
+    if offline:
+        (d / "offline.csv").write_text(f"offline_steps,offline_cv,offline_s\n{offline[0]},5,{offline[1]}\n")
+
+
+def test_floor_projects_a_samples_seconds_per_step_onto_other_runs(tmp_path, monkeypatch, capsys):
+    """--project: each target run's steps at the sample's seconds per step of its task and algorithm (RRL's
+    offline phase at its own rate), an algorithm the sample lacks at its task's rate, a task it lacks left out."""
+    from sgpo_diff.bench import floor
+    from sgpo_diff.bench import train as bench_train
+    from sgpo_diff.bench.__init__ import main
+
+    point, car = "envs_bullet/PointGoal-v0", "envs_bullet/CarGoal-v0"
+    _fake_run(tmp_path / "sample" / "a", "cpo", point, 2000, 100.0)  # 0.05 s per step
+    _fake_run(tmp_path / "sample" / "b", "rrl", point, 2000, 300.0, (1000, 50.0))  # 0.15; offline 0.05
+    _fake_run(tmp_path / "fig" / "a", "cpo", point, 4000, 1.0)  # 4000 x 0.05 = 200 s
+    _fake_run(tmp_path / "fig" / "b", "rrl", point, 4000, 1.0, (2000, 1.0))  # 4000 x 0.15 + 2000 x 0.05 = 700 s
+    _fake_run(tmp_path / "fig" / "c", "ppo", point, 2000, 1.0)  # PointGoal's rate, 400 s / 4000 steps: 200 s
+    _fake_run(tmp_path / "fig" / "d", "cpo", car, 2000, 1.0)  # no CarGoal run in the sample: left out
+    onto = floor.projected([tmp_path / "sample"], [tmp_path / "fig"])
+    assert onto == {point: {"runs": 3, "steps": 12000, "seconds": pytest.approx(1100.0), "fallback": 1}}
+    with pytest.raises(ValueError, match="no run of any task"):
+        floor.projected([tmp_path / "sample"], [tmp_path / "fig" / "d"])
+    monkeypatch.setattr(bench_train, "bare_rate", lambda env, seconds: 20.0)  # floor 12000 / 20 = 600 s
+    assert main(["floor", "--runs", str(tmp_path / "sample"), "--project", str(tmp_path / "fig")]) == 0
+    out = capsys.readouterr().out
+    assert "| PointGoal-v0 | 3 | 12,000 | 20 | 0.17 | 0.31 | 1.83x |" in out and "1 of them, of an algorithm" in out
+    assert main(["train", "--project", str(tmp_path / "fig")]) == 2
+    assert "--project is an option of floor only" in capsys.readouterr().err
+
+
 def test_compare_train_alternates_the_trees_and_runs_each_trees_own_code(tmp_path, monkeypatch):
     """bench compare-train: the trees alternate between rounds, the ratio is of the sums, and a tree's commands
     import that tree's sgpo_diff (its PYTHONPATH first); the trainings themselves are stubbed (a benchmark, never

@@ -198,6 +198,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--env", help="compare-train: the env to train on (e.g. SafetyPointGoal1)")
     parser.add_argument("--threads", type=int, default=1, help="compare: torch threads in each worker (default 1)")
     parser.add_argument("--runs", type=Path, nargs="+", help="floor: run directories (e.g. docs/results/figure5/runs)")
+    parser.add_argument("--project", type=Path, nargs="+", default=[],
+                        help="floor: run directories whose env steps --runs' rates are projected onto (--runs: a "
+                             "sample of short runs trained today)")
     parser.add_argument("--tasks", help="lanes, profile: only the tasks whose ID contains one of these "
                                         "comma-separated names (e.g. SafetyPointGoal1)")
     return parser
@@ -238,11 +241,14 @@ def main(argv: list[str] | None = None) -> int:
             print("error: floor needs --runs DIR [DIR ...], the run directories to measure", file=sys.stderr)
             return 2
         try:
-            print(floor(args.runs, 1.0 if args.quick else 2.0))
+            print(floor(args.runs, 1.0 if args.quick else 2.0, args.project))
         except (FileNotFoundError, ValueError) as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
         return 0
+    if args.project and args.which != "floor":
+        print("error: --project is an option of floor only", file=sys.stderr)
+        return 2
     if args.tasks and args.which not in ("lanes", "profile"):
         print("error: --tasks is an option of lanes and profile only", file=sys.stderr)
         return 2
