@@ -36,22 +36,60 @@ def test_a_part_of_functions_that_call_one_another_counts_the_outer_one_once():
 
 
 def test_per_task_train_bench_gives_a_row_per_task(monkeypatch):
-    """bench train's per-task table: one row per task with the bare env's rate and both algorithms' (the run
-    itself is stubbed: the real one is a benchmark, never a test)."""
+    """bench train's per-task table: one row per task with the bare env's rate and both algorithms', over rounds
+    that alternate which algorithm trains first; each rate is one epoch's steps over the median epoch pooled over
+    the rounds, so one slow run moves no figure far (the runs themselves are stubbed: the real one is a benchmark,
+    never a test)."""
     from sgpo_diff.bench import train as bench_train
 
     calls = []
 
     def fake_measure(num_envs, epochs, spe, algo, env):
         calls.append((algo, env, num_envs))
-        return {"end_to_end": 500.0 if algo == "sgpo" else 600.0}
+        slow = 10.0 if (algo, len(calls)) == ("sgpo", 2) else 1.0  # one slow SGPO run: its epochs 10x as long
+        return {"epoch_wall": [slow * (2.0 if algo == "sgpo" else 1.6)] * epochs}
 
+    bare = iter([900.0, 1000.0, 5000.0, 1000.0, 1100.0, 2000.0])
     monkeypatch.setattr(bench_train, "measure", fake_measure)
-    monkeypatch.setattr(bench_train, "bare_rate", lambda env, seconds: 1000.0)
-    md = bench_train.per_task(2, 1000, ("envs_bullet/PointGoal-v0", "envs_bullet/JackalNav-v0"))
-    assert "| PointGoal-v0 | 1,000 | 600 | 500 | 0.50 | 1.20x |" in md and "| JackalNav-v0 |" in md
-    assert calls == [("cpo", "envs_bullet/PointGoal-v0", 8), ("sgpo", "envs_bullet/PointGoal-v0", 8),
-                     ("cpo", "envs_bullet/JackalNav-v0", 8), ("sgpo", "envs_bullet/JackalNav-v0", 8)]
+    monkeypatch.setattr(bench_train, "bare_rate", lambda env, seconds: next(bare))
+    md = bench_train.per_task(2, 1000, ("envs_bullet/PointGoal-v0", "envs_bullet/JackalNav-v0"), rounds=3)
+    # PointGoal: bare median 1,000; CPO 1000 / 1.6 s = 625; SGPO's epochs (20, 20, 2, 2, 2, 2) have median 2 s
+    assert "| PointGoal-v0 | 1,000 | 625 | 500 | 0.50 | 1.25x |" in md and "| JackalNav-v0 | 1,100 | 625 | 500 |" in md
+    assert "3 alternating rounds" in md
+    order = [("cpo", "sgpo"), ("sgpo", "cpo"), ("cpo", "sgpo")]
+    assert calls == [(a, env, 8) for env in ("envs_bullet/PointGoal-v0", "envs_bullet/JackalNav-v0")
+                     for pair in order for a in pair]
+    with pytest.raises(ValueError, match="rounds must be at least 1"):
+        bench_train.per_task(2, 1000, ("envs_bullet/PointGoal-v0",), rounds=0)
+
+
+def test_train_bench_epochs_are_the_progress_rows_wall_steps():
+    """An epoch's end-to-end seconds: the first measured epoch's rollout and update, then the wall-time column's
+    steps (progress row and checkpoint included); the rate over them is the runs' steps over their whole time."""
+    from sgpo_diff.bench import train as bench_train
+
+    rows = [{"wall_time": "5.0", "rollout_s": "1.5", "update_s": "0.5"},
+            {"wall_time": "7.5", "rollout_s": "1.5", "update_s": "0.5"},
+            {"wall_time": "9.0", "rollout_s": "1.0", "update_s": "0.3"}]
+    assert bench_train.epoch_walls(rows) == [2.0, 2.5, 1.5]
+    assert bench_train.rate(rows, 1000) == 3000 / 6.0
+
+
+def test_train_bench_cli_takes_tasks_and_rounds(monkeypatch, capsys):
+    """``bench train --tasks NAME --rounds R``: the per-task table alone, for the matching tasks, over R rounds; a
+    name no task has, --rounds below 1 or on a bench without rounds are refused with a one-line error."""
+    from sgpo_diff.bench import main
+    from sgpo_diff.bench import train as bench_train
+
+    got = []
+    monkeypatch.setattr(bench_train, "per_task", lambda epochs, spe, tasks, rounds: got.append(
+        (epochs, spe, tasks, rounds)) or "TABLE")
+    assert main(["train", "--tasks", "Jackal,CarGoal", "--rounds", "3"]) == 0 and "TABLE" in capsys.readouterr().out
+    assert got == [(3, 8000, ("envs_bullet/CarGoal-v0", "envs_bullet/JackalNav-v0"), 3)]
+    assert main(["train", "--tasks", "Nope"]) == 2 and "its tasks: envs_bullet/PointGoal-v0" in capsys.readouterr().err
+    assert main(["train", "--rounds", "0"]) == 2 and "at least 1, got 0" in capsys.readouterr().err
+    assert main(["envs", "--rounds", "2"]) == 2 and "compare, compare-train and train only" in capsys.readouterr().err
+    assert got == [(3, 8000, ("envs_bullet/CarGoal-v0", "envs_bullet/JackalNav-v0"), 3)]
 
 
 def test_lanes_bench_runs_its_commands_at_once_and_reads_their_rates(tmp_path, monkeypatch):

@@ -150,10 +150,14 @@ def bench_envs(quick: bool = False) -> str:
     return benchmark.run(seconds=0.5 if quick else 2.0)
 
 
-def bench_train(quick: bool = False) -> str:
+def bench_train(quick: bool = False, only: list[str] | None = None, rounds: int = 2) -> str:
+    """The training benchmark; ``only`` (``--tasks``): the per-task table alone, for the tasks named."""
     from sgpo_diff.bench import train
 
-    return train.run(quick=quick)
+    if only:
+        tasks = train.select_tasks(train.PER_TASK, only, "train")
+        return train.per_task(*((2, 2000) if quick else (3, 8000)), tasks=tasks, rounds=rounds)
+    return train.run(quick=quick, rounds=rounds)
 
 
 def bench_profile(quick: bool = False, only: list[str] | None = None) -> str:
@@ -194,7 +198,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--quick", action="store_true", help="shorter timings (noisier), for smoke runs")
     parser.add_argument("--other", type=Path, help="compare: the root of the other checkout (e.g. a git worktree)")
     parser.add_argument("--rounds", type=int, help="compare: alternating rounds per row (default 5); "
-                                                     "compare-train: rounds (default 2)")
+                                                     "compare-train: rounds (default 2); train: alternating rounds "
+                                                     "of the per-task table (default 2)")
     parser.add_argument("--env", help="compare-train: the env to train on (e.g. SafetyPointGoal1)")
     parser.add_argument("--threads", type=int, default=1, help="compare: torch threads in each worker (default 1)")
     parser.add_argument("--runs", type=Path, nargs="+", help="floor: run directories (e.g. docs/results/figure5/runs)")
@@ -202,12 +207,19 @@ def build_parser() -> argparse.ArgumentParser:
                         help="floor: run directories whose env steps --runs' rates are projected onto (--runs: a "
                              "sample of short runs trained today)")
     parser.add_argument("--tasks", help="lanes, profile: only the tasks whose ID contains one of these "
-                                        "comma-separated names (e.g. SafetyPointGoal1)")
+                                        "comma-separated names (e.g. SafetyPointGoal1); train: the per-task "
+                                        "table alone, for those tasks")
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.rounds is not None and args.rounds < 1:
+        print(f"error: --rounds must be at least 1, got {args.rounds}", file=sys.stderr)
+        return 2
+    if args.rounds is not None and args.which not in ("compare", "compare-train", "train"):
+        print("error: --rounds is an option of compare, compare-train and train only", file=sys.stderr)
+        return 2
     if args.which == "compare":
         from sgpo_diff.bench.compare import compare
 
@@ -249,19 +261,21 @@ def main(argv: list[str] | None = None) -> int:
     if args.project and args.which != "floor":
         print("error: --project is an option of floor only", file=sys.stderr)
         return 2
-    if args.tasks and args.which not in ("lanes", "profile"):
-        print("error: --tasks is an option of lanes and profile only", file=sys.stderr)
+    if args.tasks and args.which not in ("lanes", "profile", "train"):
+        print("error: --tasks is an option of lanes, profile and train only", file=sys.stderr)
         return 2
+    train_rounds = {"rounds": args.rounds or 2} if args.which == "train" else {}
     if args.tasks:
         try:
-            print(f"## {args.which}\n\n{BENCHES[args.which](args.quick, [t for t in args.tasks.split(',') if t])}\n")
+            only = [t for t in args.tasks.split(",") if t]
+            print(f"## {args.which}\n\n{BENCHES[args.which](args.quick, only, **train_rounds)}\n")
         except ValueError as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
         return 0
     for name in BENCHES if args.which == "all" else [args.which]:
         print(f"## {name}\n")
-        print(BENCHES[name](quick=args.quick))
+        print(BENCHES[name](quick=args.quick, **train_rounds))
         print()
     return 0
 

@@ -21,12 +21,19 @@ from sgpo_diff.train import train
 BARE_ENV = "envs_bullet/PointGoal-v0"
 
 
+def epoch_walls(rows: list[dict]) -> list[float]:
+    """Each epoch's end-to-end seconds from ``rows`` (progress.csv rows, the warm-up epoch already left out): the
+    first's rollout and update, then the steps of the wall-time column (everything an epoch does, its progress
+    row and checkpoint included)."""
+    first = rows[0]
+    walls = [float(first["rollout_s"]) + float(first["update_s"])]
+    return walls + [float(b["wall_time"]) - float(a["wall_time"]) for a, b in zip(rows, rows[1:])]
+
+
 def rate(rows: list[dict], steps_per_epoch: int) -> float:
     """Env steps per second over ``rows`` (progress.csv rows, the warm-up epoch already left out): their steps
     over the wall time from the start of the first to the end of the last."""
-    first = rows[0]
-    wall = float(rows[-1]["wall_time"]) - float(first["wall_time"]) + float(first["rollout_s"]) + float(first["update_s"])
-    return len(rows) * steps_per_epoch / wall
+    return len(rows) * steps_per_epoch / sum(epoch_walls(rows))
 
 
 def select_tasks(items: tuple, only: list[str] | None, bench: str, key=lambda item: item) -> tuple:
@@ -56,7 +63,7 @@ def measure(num_envs: int, epochs: int, steps_per_epoch: int, algo: str = "cpo",
     upd = sum(float(r["update_s"]) for r in rows)
     steps = len(rows) * steps_per_epoch
     return {"num_envs": num_envs, "steps": steps, "end_to_end": rate(rows, steps_per_epoch), "rollout": steps / roll,
-            "update_s_per_epoch": upd / len(rows), "total_s": total,
+            "update_s_per_epoch": upd / len(rows), "total_s": total, "epoch_wall": epoch_walls(rows),
             "epoch_s": [float(r["rollout_s"]) + float(r["update_s"]) for r in rows]}
 
 
@@ -92,30 +99,45 @@ def bare_rate(env: str, seconds: float) -> float:
     return single_process(env, seconds)
 
 
-def per_task(epochs: int = 3, steps_per_epoch: int = 8000, tasks: tuple[str, ...] = PER_TASK) -> str:
+def per_task(epochs: int = 3, steps_per_epoch: int = 8000, tasks: tuple[str, ...] = PER_TASK,
+             rounds: int = 2) -> str:
     """SGPO's and CPO's end-to-end steps/s (8 envs, the task's default vector env, first epoch left out) against
-    the bare env's, per task, in one process; a Safety-Gymnasium task without its worker is skipped with a line."""
+    the bare env's, per task, in one process; a Safety-Gymnasium task without its worker is skipped with a line.
+
+    Each of ``rounds`` rounds times the bare env, then trains CPO and SGPO afresh, in alternating order (CPO first
+    in the first round, SGPO first in the second, ...). A rate is the steps of one epoch over the median of the
+    epochs' end-to-end seconds pooled over the rounds (the bare env's: the median of its rounds), so a slow spell
+    of the machine during one run moves no figure far; with one round it is the runs' own rate."""
+    if rounds < 1:
+        raise ValueError(f"rounds must be at least 1, got {rounds}")
     from sgpo_diff import safety_gymnasium as sg
 
     lines = ["| task | bare env (steps/s) | CPO end to end | SGPO end to end | SGPO / bare env | SGPO / CPO time per "
              "step |", "|---|---:|---:|---:|---:|---:|"]
     for env in tasks:
+        bare: list[float] = []
+        walls: dict[str, list[float]] = {"cpo": [], "sgpo": []}
         try:
-            bare = bare_rate(env, 2.0)
-            cpo = measure(8, epochs, steps_per_epoch, "cpo", env=env)["end_to_end"]
-            sgpo = measure(8, epochs, steps_per_epoch, "sgpo", env=env)["end_to_end"]
+            for r in range(rounds):
+                bare.append(bare_rate(env, 2.0))
+                for algo in ("cpo", "sgpo") if r % 2 == 0 else ("sgpo", "cpo"):
+                    walls[algo] += measure(8, epochs, steps_per_epoch, algo, env=env)["epoch_wall"]
         except sg.WorkerError as e:
             lines.append(f"| {env} | skipped: {e} | | | | |")
             continue
-        lines.append(f"| {env.split('/')[-1]} | {bare:,.0f} | {cpo:,.0f} | {sgpo:,.0f} | {sgpo / bare:.2f} | "
+        b = statistics.median(bare)
+        cpo, sgpo = (steps_per_epoch / statistics.median(walls[a]) for a in ("cpo", "sgpo"))
+        lines.append(f"| {env.split('/')[-1]} | {b:,.0f} | {cpo:,.0f} | {sgpo:,.0f} | {sgpo / b:.2f} | "
                      f"{cpo / sgpo:.2f}x |")
-    lines.append(f"\n{epochs} epochs of {steps_per_epoch} steps per run, the first left out; targets: SGPO >= 0.5 of "
-                 "the bare env's rate, SGPO <= 1.2x CPO's time per step.")
+    runs = "one run of each" if rounds == 1 else f"{rounds} alternating rounds of a run of each, median epoch"
+    lines.append(f"\n{epochs} epochs of {steps_per_epoch} steps per run, the first left out; {runs}; targets: SGPO "
+                 ">= 0.5 of the bare env's rate, SGPO <= 1.2x CPO's time per step.")
     return "\n".join(lines)
 
 
-def run(quick: bool = False) -> str:
-    """The Markdown table of ``measure`` for 1, 4 and 8 envs (quick: 3 epochs of 4000 steps, else 5 of 8000)."""
+def run(quick: bool = False, rounds: int = 2) -> str:
+    """The Markdown table of ``measure`` for 1, 4 and 8 envs (quick: 3 epochs of 4000 steps, else 5 of 8000), the
+    SGPO / CPO ratio, the conic safeguard in the loop, and :func:`per_task` over ``rounds`` rounds."""
     epochs, spe = (3, 4000) if quick else (5, 8000)
     lines = ["| algo | env | num_envs | measured steps | end to end (steps/s) | rollout only (steps/s) | "
              "update per epoch (s) | target |", "|---|---|---:|---:|---:|---:|---:|---:|"]
@@ -145,7 +167,7 @@ def run(quick: bool = False) -> str:
                  f"{per(conic):.2f} ms per env step against {per(exact):.3f} ms with the exact solver "
                  f"({per(conic) / per(exact):.0f}x)")
     lines.append("\nPer task (SGPO and CPO against the bare env, one process each):\n")
-    lines.append(per_task(*((2, 2000) if quick else (3, 8000))))
+    lines.append(per_task(*((2, 2000) if quick else (3, 8000)), rounds=rounds))
     return "\n".join(lines)
 
 
