@@ -3,7 +3,8 @@
 
 Modes: ok (a 2-D task, answers correctly), late (answers every reset after STUB_DELAY seconds), junk (prints text
 on stdout at the first step), badjson, badutf8, notdict, nokeys (the first step's answer), wrongid (answers step
-with the id of the request before), nogl (answers render as MuJoCo's renderer fails without an OpenGL back end).
+with the id of the request before), nogl (answers render as MuJoCo's renderer fails without an OpenGL back end). Like the worker it holds one task per
+``slot``; an observation is [slot, steps since the slot's reset], so each env's answers can be told apart.
 """
 
 import json
@@ -35,23 +36,31 @@ def send(msg):
 
 
 previous = None
+steps = {}  # slot -> steps since its reset (a slot's answers say which slot and step they are)
 while True:
     head_len, blob_len = struct.unpack(">II", read_exact(8))
     req = json.loads(read_exact(head_len))
     read_exact(blob_len)
-    cmd, rid = req["cmd"], req.get("id")
-    obs = {"obs": [0.0, 0.0], "info": {"cost": 0.0, "c_step": -0.5, "hazard_dist": 0.7}}
+    cmd, rid, slot = req["cmd"], req.get("id"), req.get("slot", 0)
+    obs = {"obs": [float(slot), float(steps.get(slot, 0))], "info": {"cost": 0.0, "c_step": -0.5, "hazard_dist": 0.7}}
     if cmd == "close":
         send({"ok": True, "id": rid})
         sys.exit(0)
     if cmd == "init":
+        steps[slot] = 0
         send({"observation_space": BOX, "action_space": BOX, "hazard_size": 0.2, "id": rid})
+    elif cmd == "drop":
+        send({"ok": True, "id": rid} if steps.pop(slot, None) is not None else
+             {"error": f"'drop' for slot {slot!r}, which holds no task", "id": rid})
     elif cmd == "reset":
         if MODE == "late":
             time.sleep(DELAY)
-        send({**obs, "id": rid})
+        steps[slot] = 0
+        send({**obs, "obs": [float(slot), 0.0], "id": rid})
     elif cmd == "step":
-        step = {**obs, "reward": 0.0, "terminated": False, "truncated": False, "id": rid}
+        steps[slot] = steps.get(slot, 0) + 1
+        step = {**obs, "obs": [float(slot), float(steps[slot])], "reward": 0.0, "terminated": False,
+                "truncated": False, "id": rid}
         if MODE == "junk":
             os.write(1, b"Some library says hello on stdout\n")
         elif MODE == "badjson":

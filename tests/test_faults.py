@@ -87,6 +87,9 @@ def test_the_safeguard_wrapper_refuses_an_env_of_other_spaces_at_construction(ru
     (["--algo", "sgpo", "--set", "horizons=[1, 150]"], "farthest look-ahead horizon (150) is longer than a rollout"),
     (["--algo", "sgpo", "--set", "sg_fallback=descend", "--set", "guide_grad=through"], "use them with guide_grad=detach"),
     (["--set", "env_kwargs={max_episode_steps: -1}"], "max_episode_steps must be an int >= 1"),
+    (["--set", "env_kwargs={envs_per_worker: 4}"], "envs_per_worker is an option of the Safety-Gymnasium tasks"),
+    (["--env", "SafetyPointGoal1", "--set", "env_kwargs={envs_per_worker: 0}"],
+     "env_kwargs envs_per_worker must be an int >= 1, got 0"),
 ])
 def test_bad_command_lines_are_one_line_before_any_directory_exists(tmp_path, capsys, args, match):
     out = tmp_path / "runs"

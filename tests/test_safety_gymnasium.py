@@ -157,6 +157,53 @@ def test_an_env_made_in_a_thread_keeps_its_worker_after_the_thread_ends(stub):
     env.close()
 
 
+def test_envs_share_workers_in_groups_and_each_gets_its_own_answers(stub):
+    """envs_per_worker=3: the first three envs made share one worker, the fourth starts another. Stepped at once
+    from threads (as ThreadVectorEnv steps them), every env gets the answers of its own task (the stand-in's
+    observation is [slot, steps since reset]); closing an env drops its task and leaves the worker to the others,
+    and the worker ends with its last env."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    envs = [stub("ok", envs_per_worker=3) for _ in range(4)]
+    pids = [e.worker_pid for e in envs]
+    assert pids[0] == pids[1] == pids[2] != pids[3]
+    slots = [e._slot for e in envs]
+    assert slots == [0, 1, 2, 0]
+    for e in envs:
+        np.testing.assert_array_equal(e.reset(seed=0)[0], [e._slot, 0])
+    with ThreadPoolExecutor(4) as pool:
+        for n in range(1, 31):
+            results = list(pool.map(lambda e: e.step(np.zeros(2))[0], envs))
+            assert [r.tolist() for r in results] == [[s, n] for s in slots]
+    envs[1].close()
+    assert _alive(pids[0])
+    assert envs[0].step(np.zeros(2))[0].tolist() == [0, 31] and envs[2].step(np.zeros(2))[0].tolist() == [2, 31]
+    envs[0].close()
+    envs[2].close()
+    assert _wait_gone(pids[0]) and _alive(pids[3])
+    envs[3].close()
+    assert _wait_gone(pids[3])
+
+
+def test_a_shared_worker_that_breaks_fails_every_env_on_it(stub):
+    """A garbled answer stops the worker; every env on it says so at its next request, none hangs."""
+    envs = [stub("badjson", envs_per_worker=2, timeout_s=30.0) for _ in range(2)]
+    assert envs[0].worker_pid == envs[1].worker_pid
+    envs[0].reset(seed=0)
+    with pytest.raises(sg.WorkerError, match="not UTF-8 JSON"):
+        envs[0].step(np.zeros(2))
+    with pytest.raises(sg.WorkerError, match="make a new env"):
+        envs[1].reset(seed=0)
+    for e in envs:
+        e.close()
+
+
+@pytest.mark.parametrize("bad", [0, -1, 2.0, True, "4"])
+def test_envs_per_worker_must_be_a_positive_int(stub, bad):
+    with pytest.raises(ValueError, match="envs_per_worker must be an int >= 1"):
+        stub("ok", envs_per_worker=bad)
+
+
 # ------------------------------------------------------------------ without a worker
 
 
@@ -333,6 +380,27 @@ def test_a_vector_env_steps_each_worker_in_its_own_process_as_single_envs_do(vec
         single = [env.reset(seed=seed)[0]] + [env.step(a[i])[0] for a in actions]
         env.close()
         np.testing.assert_array_equal(np.array(single), np.array(vec)[:, i])
+
+
+@needs_worker
+def test_envs_that_share_workers_step_as_envs_with_a_worker_each():
+    """envs_per_worker=2 with vector=threads: four envs on two workers, the same transitions as a worker each."""
+    from sgpo_diff.rollout import make_vector_env
+
+    actions = np.random.default_rng(3).uniform(-1, 1, (30, 4, 2))
+    out = {}
+    for k in (1, 2):
+        envs = make_vector_env(TASK, 4, "threads", {"envs_per_worker": k})
+        try:
+            assert len(set(envs.get_attr("worker_pid"))) == 4 // k
+            rows = [envs.reset(seed=[1, 2, 3, 4])[0]]
+            for a in actions:
+                obs, reward, _, _, info = envs.step(a)
+                rows.append(np.concatenate([obs, reward[:, None], info["c_step"][:, None]], axis=1))
+        finally:
+            envs.close()
+        out[k] = np.array(rows[1:])
+    np.testing.assert_array_equal(out[1], out[2])
 
 
 @needs_worker

@@ -13,18 +13,20 @@ The worker Python is ``$SGPO_SAFETY_GYMNASIUM_PYTHON`` if set, else the one of `
 Spec (as Safety-Gymnasium's task, plus): ``info["cost"]``, Safety-Gymnasium's own cost of the step (1 or 0);
 ``info["c_step"]`` = r_h - d_h, the hazard size (0.2) minus the xy distance from the agent to the nearest hazard
 centre, so that c_step > 0 exactly when the step costs; ``info["hazard_dist"]`` = d_h. Episodes are truncated at
-1000 steps. A vector env of these envs is stepped in parallel with ``vector: async`` (the tasks' default in
-``configs/tasks.yaml``): each env and each worker is its own process.
+1000 steps. A vector env of these envs is stepped in parallel with ``vector: threads`` (the tasks' default in
+``configs/tasks.yaml``), its envs four to a worker process (``envs_per_worker``, also a default there).
 """
 
 from __future__ import annotations
 
+import collections
 import json
 import os
 import select
 import struct
 import subprocess
 import tempfile
+import threading
 from pathlib import Path
 
 import gymnasium as gym
@@ -94,8 +96,11 @@ GL_MISSING = ("OpenGL", "mjr_makeContext", "gladLoadGL", "EGL", "OSMesa", "GLFW"
 class Worker:
     """One worker process and its pipe: ``request(cmd, **fields) -> (reply, blob)``."""
 
-    def __init__(self, python: Path, timeout_s: float = TIMEOUT_S):
-        self.timeout_s = timeout_s
+    def __init__(self, python: Path, timeout_s: float = TIMEOUT_S, capacity: int = 1):
+        self.python, self.timeout_s, self.capacity = Path(python), timeout_s, capacity
+        self.owner = os.getpid()  # a forked child (AsyncVectorEnv) must not share its parent's pipes
+        self.slots: set[int] = set()  # the slots of the envs that use this worker
+        self.next_slot = 0
         self.stderr = tempfile.TemporaryFile()
         try:
             self.proc = subprocess.Popen([str(python), "-I", str(WORKER), str(os.getpid())], stdin=subprocess.PIPE,
@@ -106,6 +111,12 @@ class Worker:
         self._mark = 0  # an error shows the worker's stderr since its last answer (not the chatter before)
         self._next_id = 0  # every request is numbered and its answer must carry the number
         self.broken: str | None = None  # set once the pipe can no longer be trusted: every later request fails
+        # the envs of a shared worker send from their own threads: requests go out under one lock, the answers
+        # (which come in the order of the requests) are read under another by whichever thread waits, each kept
+        # for the thread whose request it answers
+        self._send_lock, self._read_lock = threading.Lock(), threading.Lock()
+        self._due: collections.deque[tuple[int, str]] = collections.deque()  # (id, cmd) sent, not yet answered
+        self._answers: dict[int, tuple[dict, bytes]] = {}
 
     def _stderr_tail(self, lines: int = 3) -> str:
         self.stderr.seek(self._mark)
@@ -148,39 +159,54 @@ class Worker:
         return error
 
     def request(self, cmd: str, **fields) -> tuple[dict, bytes]:
-        if self.broken:
-            raise WorkerError(f"{self.broken} (the worker was stopped then; make a new env)")
-        self._next_id += 1
-        head = json.dumps({"cmd": cmd, "id": self._next_id, **fields}).encode()
-        try:
-            self.proc.stdin.write(struct.pack(">II", len(head), 0) + head)
-        except (BrokenPipeError, ValueError, OSError):
-            raise self._break(self._dead("")) from None
-        try:
-            head_len, blob_len = struct.unpack(">II", self._read(8))
-            if head_len > MAX_HEAD or blob_len > MAX_BLOB:
-                raise WorkerError(f"Safety-Gymnasium worker (pid {self.pid}) wrote {head_len:,} + {blob_len:,} "
-                                  f"bytes of frame header, which is not the bridge's protocol (something else "
-                                  f"printed to its stdout?)")
-            raw = self._read(head_len)
+        with self._send_lock:
+            if self.broken:
+                raise WorkerError(f"{self.broken} (the worker was stopped then; make a new env)")
+            self._next_id += 1
+            rid = self._next_id
+            head = json.dumps({"cmd": cmd, "id": rid, **fields}).encode()
             try:
-                reply = json.loads(raw.decode("utf-8"))
-            except (UnicodeDecodeError, ValueError):
-                raise WorkerError(f"Safety-Gymnasium worker (pid {self.pid}) answered {cmd!r} with a frame that "
-                                  f"is not UTF-8 JSON: {raw[:60]!r}") from None
-            if not isinstance(reply, dict):
-                raise WorkerError(f"Safety-Gymnasium worker (pid {self.pid}) answered {cmd!r} with a "
-                                  f"{type(reply).__name__}, not an object")
-            if reply.get("id") != self._next_id:
-                raise WorkerError(f"Safety-Gymnasium worker (pid {self.pid}) answered request {reply.get('id')!r} "
-                                  f"where {self._next_id} ({cmd!r}) was due")
-            blob = self._read(blob_len) if blob_len else b""
-        except WorkerError as e:
-            raise self._break(e) from None
+                self.proc.stdin.write(struct.pack(">II", len(head), 0) + head)
+            except (BrokenPipeError, ValueError, OSError):
+                raise self._break(self._dead("")) from None
+            self._due.append((rid, cmd))
+        with self._read_lock:
+            while rid not in self._answers:
+                if self.broken:
+                    raise WorkerError(f"{self.broken} (the worker was stopped then; make a new env)")
+                try:
+                    self._read_answer()
+                except WorkerError as e:
+                    raise self._break(e) from None
+            reply, blob = self._answers.pop(rid)
         if "error" in reply:
             raise WorkerError(f"Safety-Gymnasium worker: {reply['error']}")
         self._mark = self.stderr.seek(0, os.SEEK_END)
         return reply, blob
+
+    def _read_answer(self) -> None:
+        """Read one answer: that of the oldest request not yet answered (WorkerError if it is anything else)."""
+        rid, cmd = self._due[0]
+        head_len, blob_len = struct.unpack(">II", self._read(8))
+        if head_len > MAX_HEAD or blob_len > MAX_BLOB:
+            raise WorkerError(f"Safety-Gymnasium worker (pid {self.pid}) wrote {head_len:,} + {blob_len:,} "
+                              f"bytes of frame header, which is not the bridge's protocol (something else "
+                              f"printed to its stdout?)")
+        raw = self._read(head_len)
+        try:
+            reply = json.loads(raw.decode("utf-8"))
+        except (UnicodeDecodeError, ValueError):
+            raise WorkerError(f"Safety-Gymnasium worker (pid {self.pid}) answered {cmd!r} with a frame that "
+                              f"is not UTF-8 JSON: {raw[:60]!r}") from None
+        if not isinstance(reply, dict):
+            raise WorkerError(f"Safety-Gymnasium worker (pid {self.pid}) answered {cmd!r} with a "
+                              f"{type(reply).__name__}, not an object")
+        if reply.get("id") != rid:
+            raise WorkerError(f"Safety-Gymnasium worker (pid {self.pid}) answered request {reply.get('id')!r} "
+                              f"where {rid} ({cmd!r}) was due")
+        blob = self._read(blob_len) if blob_len else b""
+        self._due.popleft()
+        self._answers[rid] = (reply, blob)
 
     def answer(self, cmd: str, keys: tuple[str, ...], **fields) -> tuple[dict, bytes]:
         """:meth:`request`, and WorkerError (the worker stopped) if the answer lacks one of ``keys``."""
@@ -209,6 +235,50 @@ class Worker:
                 pass
 
 
+_POOL_LOCK = threading.Lock()
+_OPEN: list[Worker] = []  # shared workers that still take envs (fewer than their capacity made so far)
+
+
+def _lease(python: Path, timeout_s: float, per_worker: int) -> tuple[Worker, int]:
+    """A worker and a slot in it for a new env: an open shared worker of this process with the same Python,
+    time-out and capacity, else a new one. A worker takes ``per_worker`` envs in all, in the order they are made
+    (the envs of a vector env made one after the other share workers in groups), and none after that."""
+    if per_worker == 1:
+        worker = Worker(python, timeout_s)
+        worker.slots.add(0)
+        worker.next_slot = 1
+        return worker, 0
+    with _POOL_LOCK:
+        _OPEN[:] = [w for w in _OPEN if w.owner == os.getpid() and not w.broken and w.next_slot < w.capacity]
+        worker = next((w for w in _OPEN if (w.python, w.timeout_s, w.capacity) == (Path(python), timeout_s,
+                                                                                  per_worker)), None)
+        if worker is None:
+            worker = Worker(python, timeout_s, per_worker)
+            _OPEN.append(worker)
+        slot = worker.next_slot
+        worker.next_slot += 1
+        worker.slots.add(slot)
+        if worker.next_slot == worker.capacity:
+            _OPEN.remove(worker)
+        return worker, slot
+
+
+def _release(worker: Worker, slot: int) -> None:
+    """The env of ``slot`` is closed: its task is dropped, and the worker closed with its last env."""
+    with _POOL_LOCK:
+        worker.slots.discard(slot)
+        last = not worker.slots
+        if last and worker in _OPEN:
+            _OPEN.remove(worker)
+    if last:
+        worker.close()
+    elif worker.proc.poll() is None and not worker.broken:
+        try:
+            worker.request("drop", slot=slot)
+        except WorkerError:
+            pass
+
+
 class SafetyGymnasiumEnv(gym.Env):
     """A Safety-Gymnasium task (``task``, e.g. ``SafetyPointGoal1-v0``) run by a worker process.
 
@@ -219,21 +289,28 @@ class SafetyGymnasiumEnv(gym.Env):
     ``width`` x ``height`` from MuJoCo (set ``MUJOCO_GL``, e.g. ``egl``, where there is no display).
     ``skybox``: compile the skybox texture into the task's model (default: only with a ``render_mode``); it is
     only ever drawn, and decoding it is most of a reset's time (worker.WithoutSkybox).
+    ``envs_per_worker``: envs made one after the other in this process share a worker process, this many to a
+    worker (default 1: a worker each). A shared worker steps its envs one after the other, each its own task
+    with its own seed, so the transitions are the same; with ``vector: threads`` the envs of a vector env send
+    their requests at once and each worker works through its queue without waiting between steps.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
 
     def __init__(self, task: str = "SafetyPointGoal1-v0", render_mode: str | None = None, width: int = 256,
-                 height: int = 256, timeout_s: float = TIMEOUT_S, skybox: bool | None = None):
+                 height: int = 256, timeout_s: float = TIMEOUT_S, skybox: bool | None = None,
+                 envs_per_worker: int = 1):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        if isinstance(envs_per_worker, bool) or not isinstance(envs_per_worker, int) or envs_per_worker < 1:
+            raise ValueError(f"envs_per_worker must be an int >= 1, got {envs_per_worker!r}")
         self.task, self.render_mode = task, render_mode
         self._worker = None
-        self._worker = Worker(worker_python(), timeout_s)
+        self._worker, self._slot = _lease(worker_python(), timeout_s, envs_per_worker)
         try:
-            info, _ = self._worker.answer("init", ("observation_space", "action_space", "hazard_size"), task=task,
-                                          render_mode=render_mode, width=width, height=height,
-                                          skybox=None if skybox is None else bool(skybox))
+            info, _ = self._request("init", ("observation_space", "action_space", "hazard_size"), task=task,
+                                    render_mode=render_mode, width=width, height=height,
+                                    skybox=None if skybox is None else bool(skybox))
         except WorkerError:
             self.close()
             raise
@@ -243,11 +320,12 @@ class SafetyGymnasiumEnv(gym.Env):
         if info.get("render_fps"):
             self.metadata = {**self.metadata, "render_fps": info["render_fps"]}
 
-    def _live(self) -> Worker:
+    def _request(self, cmd: str, keys: tuple[str, ...], **fields) -> tuple[dict, bytes]:
+        """This env's request to its worker (to its task's slot)."""
         if self._worker is None:
             raise WorkerError(f"this {self.task} env is closed; make another with gymnasium.make('sgpo_diff/"
                               f"{self.task}')")
-        return self._worker
+        return self._worker.answer(cmd, keys, slot=self._slot, **fields)
 
     @property
     def worker_pid(self) -> int:
@@ -259,7 +337,7 @@ class SafetyGymnasiumEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         # the task's layout comes from this seed; without one, the worker's own stream goes on
-        reply, _ = self._live().answer("reset", ("obs", "info"), seed=None if seed is None else int(seed))
+        reply, _ = self._request("reset", ("obs", "info"), seed=None if seed is None else int(seed))
         return self._obs(reply["obs"]), reply["info"]
 
     def step(self, action):
@@ -268,8 +346,7 @@ class SafetyGymnasiumEnv(gym.Env):
         a = np.asarray(action, dtype=np.float64).reshape(self.action_space.shape)
         if not np.all(np.isfinite(a)):
             raise ValueError(f"action must be finite, got {a}")
-        reply, _ = self._live().answer("step", ("obs", "reward", "terminated", "truncated", "info"),
-                                       action=a.tolist())
+        reply, _ = self._request("step", ("obs", "reward", "terminated", "truncated", "info"), action=a.tolist())
         return (self._obs(reply["obs"]), reply["reward"], reply["terminated"], reply["truncated"],
                 reply["info"])
 
@@ -277,7 +354,7 @@ class SafetyGymnasiumEnv(gym.Env):
         if self.render_mode is None:
             return None
         try:
-            reply, blob = self._live().answer("render", ("frame",))
+            reply, blob = self._request("render", ("frame",))
         except WorkerError as e:
             if any(k in str(e) for k in GL_MISSING):
                 raise WorkerError(f"rendering {self.task} needs an OpenGL back end for MuJoCo and none could be "
@@ -292,16 +369,16 @@ class SafetyGymnasiumEnv(gym.Env):
     def model(self) -> dict:
         """The worker's current MuJoCo model: ``nbody``, ``ngeom``, ``nsensor``, ``ntex`` and ``skybox`` (whether
         it has the skybox texture)."""
-        return self._live().answer("model", ("nbody", "ngeom", "nsensor", "ntex", "skybox"))[0]
+        return self._request("model", ("nbody", "ngeom", "nsensor", "ntex", "skybox"))[0]
 
     def bench(self, steps: int, seed: int = 0) -> float:
         """The bare task's steps/s, measured inside the worker (the same loop as a bridged run)."""
-        return float(self._live().answer("bench", ("steps_per_s",), steps=int(steps), seed=int(seed))[0]["steps_per_s"])
+        return float(self._request("bench", ("steps_per_s",), steps=int(steps), seed=int(seed))[0]["steps_per_s"])
 
     def close(self):
         if self._worker is not None:
-            self._worker.close()
-            self._worker = None
+            worker, self._worker = self._worker, None
+            _release(worker, self._slot)
 
     def __del__(self):
         try:

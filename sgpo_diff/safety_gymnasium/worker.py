@@ -9,7 +9,10 @@ standard library, numpy and safety_gymnasium. It reads requests on stdin and ans
 Numbers travel as JSON floats (repr round-trips float64 exactly); a rendered frame travels as the blob. Requests:
 ``init`` (task, render_mode, width, height, skybox: compile the skybox texture, by default only when
 rendering, see ``WithoutSkybox``), ``reset`` (seed), ``step`` (action), ``render``, ``model`` (the MuJoCo model's
-sizes), ``bench`` (steps, seed: the bare env's steps/s in this process), ``ping``, ``close``. Every step's info
+sizes), ``bench`` (steps, seed: the bare env's steps/s in this process), ``drop`` (forget the task), ``ping``,
+``close``. A worker can hold several tasks, one per ``slot`` (an int in every request but ping and close,
+default 0): each is its own Safety-Gymnasium env, and the requests are answered in the order they came, so the
+envs of one worker are stepped one after the other without a wait between them. Every step's info
 gets ``c_step``, the hazard geometry's step cost r_h - d_h (hazard size minus the xy distance from the agent to
 the nearest hazard centre; > 0 inside a hazard), ``hazard_dist`` (d_h) and ``cost`` (Safety-Gymnasium's own cost
 of the step). An error is answered as
@@ -173,7 +176,7 @@ def main() -> None:
     os.dup2(2, 1)
     sys.stdout = sys.stderr
     warnings.simplefilter("ignore")
-    task = None
+    tasks: dict = {}  # slot -> Task
     while True:
         try:
             head_len, blob_len = struct.unpack(">II", _read_exact(0, 8))
@@ -193,15 +196,24 @@ def main() -> None:
             if cmd == "ping":  # the bridge's own cost per request
                 reply({"ok": True})
                 continue
+            slot = req.get("slot", 0)
             if cmd == "init":
-                task = Task(req["task"], req.get("render_mode"), req.get("width", 256), req.get("height", 256),
-                            req.get("skybox"))
+                if slot in tasks:
+                    raise ValueError(f"slot {slot!r} already holds a task")
+                tasks[slot] = task = Task(req["task"], req.get("render_mode"), req.get("width", 256),
+                                          req.get("height", 256), req.get("skybox"))
                 import safety_gymnasium
 
                 reply({**task.describe(), "version": safety_gymnasium.__version__,
                             "python": sys.version.split()[0]})
-            elif task is None:
-                reply({"error": f"{cmd!r} before init"})
+                continue
+            task = tasks.get(slot)
+            if task is None:
+                reply({"error": f"{cmd!r} before init" if not tasks else f"{cmd!r} for slot {slot!r}, which holds "
+                                                                          f"no task"})
+            elif cmd == "drop":
+                tasks.pop(slot).env.close()
+                reply({"ok": True})
             elif cmd == "reset":
                 reply(task.reset(req.get("seed")))
             elif cmd == "step":
