@@ -3,8 +3,9 @@
 
 Modes: ok (a 2-D task, answers correctly), late (answers every reset after STUB_DELAY seconds), junk (prints text
 on stdout at the first step), badjson, badutf8, notdict, nokeys (the first step's answer), wrongid (answers step
-with the id of the request before), nogl (answers render as MuJoCo's renderer fails without an OpenGL back end). Like the worker it holds one task per
-``slot``; an observation is [slot, steps since the slot's reset], so each env's answers can be told apart.
+with the id of the request before), nogl (answers render as MuJoCo's renderer fails without an OpenGL back end).
+Like the worker it holds one task per ``slot``; an observation is [slot, steps since the slot's reset], so each
+env's answers can be told apart.
 """
 
 import json
