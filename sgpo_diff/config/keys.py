@@ -257,12 +257,15 @@ def validate(cfg: TrainConfig, run_dir: Path | None = None, check_env: bool = Tr
                                                       and cfg.env_kwargs["max_episode_steps"] >= 1):
         raise ConfigError(f"env_kwargs max_episode_steps must be an int >= 1, got {cfg.env_kwargs['max_episode_steps']!r}")
     if "envs_per_worker" in cfg.env_kwargs:  # the Safety-Gymnasium bridge's: envs that share a worker process
-        k = cfg.env_kwargs["envs_per_worker"]
+        from sgpo_diff.safety_gymnasium import check_envs_per_worker
+
         if not cfg.env.startswith("sgpo_diff/Safety"):
             raise ConfigError(f"env_kwargs envs_per_worker is an option of the Safety-Gymnasium tasks "
                               f"(sgpo_diff/Safety...), not of {cfg.env}; leave it out")
-        if isinstance(k, bool) or not isinstance(k, int) or k < 1:
-            raise ConfigError(f"env_kwargs envs_per_worker must be an int >= 1, got {k!r}")
+        try:
+            check_envs_per_worker(cfg.env_kwargs["envs_per_worker"])
+        except ValueError as e:
+            raise ConfigError(f"env_kwargs {e}") from None
     if cfg.num_envs > MAX_ENVS:
         raise ConfigError(f"num_envs must be at most {MAX_ENVS}, got {cfg.num_envs}")
     if check_env:

@@ -239,15 +239,17 @@ _POOL_LOCK = threading.Lock()
 _OPEN: list[Worker] = []  # shared workers that still take envs (fewer than their capacity made so far)
 
 
+def check_envs_per_worker(k) -> int:
+    """``k`` if it is an int >= 1 (not a bool), else ValueError saying so."""
+    if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+        raise ValueError(f"envs_per_worker must be an int >= 1, got {k!r}")
+    return k
+
+
 def _lease(python: Path, timeout_s: float, per_worker: int) -> tuple[Worker, int]:
     """A worker and a slot in it for a new env: an open shared worker of this process with the same Python,
     time-out and capacity, else a new one. A worker takes ``per_worker`` envs in all, in the order they are made
     (the envs of a vector env made one after the other share workers in groups), and none after that."""
-    if per_worker == 1:
-        worker = Worker(python, timeout_s)
-        worker.slots.add(0)
-        worker.next_slot = 1
-        return worker, 0
     with _POOL_LOCK:
         _OPEN[:] = [w for w in _OPEN if w.owner == os.getpid() and not w.broken and w.next_slot < w.capacity]
         worker = next((w for w in _OPEN if (w.python, w.timeout_s, w.capacity) == (Path(python), timeout_s,
@@ -302,8 +304,7 @@ class SafetyGymnasiumEnv(gym.Env):
                  envs_per_worker: int = 1):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        if isinstance(envs_per_worker, bool) or not isinstance(envs_per_worker, int) or envs_per_worker < 1:
-            raise ValueError(f"envs_per_worker must be an int >= 1, got {envs_per_worker!r}")
+        check_envs_per_worker(envs_per_worker)
         self.task, self.render_mode = task, render_mode
         self._worker = None
         self._worker, self._slot = _lease(worker_python(), timeout_s, envs_per_worker)
