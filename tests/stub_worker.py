@@ -1,9 +1,10 @@
 """A stand-in for the Safety-Gymnasium worker that speaks its protocol (standard library only) and misbehaves as
 ``STUB_MODE`` says, for the bridge's tests of stale, garbled and missing answers.
 
-Modes: ok (a 2-D task, answers correctly), late (answers every reset after STUB_DELAY seconds), junk (prints text
-on stdout at the first step), badjson, badutf8, notdict, nokeys (the first step's answer), wrongid (answers step
-with the id of the request before), nogl (answers render as MuJoCo's renderer fails without an OpenGL back end).
+Modes: ok (a 2-D task, answers correctly), late (answers every reset after STUB_DELAY seconds), split (sends the
+first 12 bytes of every reset's answer, the rest after STUB_DELAY seconds), junk (prints text on stdout at the
+first step), badjson, badutf8, notdict, nokeys (the first step's answer), wrongid (answers step with the id of the
+request before), nogl (answers render as MuJoCo's renderer fails without an OpenGL back end).
 Like the worker it holds one task per ``slot``; an observation is [slot, steps since the slot's reset], so each
 env's answers can be told apart.
 """
@@ -57,7 +58,14 @@ while True:
         if MODE == "late":
             time.sleep(DELAY)
         steps[slot] = 0
-        send({**obs, "obs": [float(slot), 0.0], "id": rid})
+        answer = {**obs, "obs": [float(slot), 0.0], "id": rid}
+        if MODE == "split":  # the frame's first bytes, then the rest after STUB_DELAY seconds
+            frame = struct.pack(">II", len(json.dumps(answer).encode()), 0) + json.dumps(answer).encode()
+            os.write(1, frame[:12])
+            time.sleep(DELAY)
+            os.write(1, frame[12:])
+        else:
+            send(answer)
     elif cmd == "step":
         steps[slot] = steps.get(slot, 0) + 1
         step = {**obs, "obs": [float(slot), float(steps[slot])], "reward": 0.0, "terminated": False,

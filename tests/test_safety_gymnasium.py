@@ -142,6 +142,53 @@ def test_step_and_reset_after_close_say_the_env_is_closed(stub):
     env.close()  # closing twice is fine
 
 
+def _ctrl_c_after(seconds: float):
+    """A KeyboardInterrupt in the main thread ``seconds`` from now, as a Ctrl-C gives (SIGALRM raising it)."""
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+    previous = signal.signal(signal.SIGALRM, handler)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    return previous
+
+
+def test_a_ctrl_c_while_an_answer_is_awaited_leaves_the_next_request_its_own_answer(stub):
+    """Interrupted before its answer came, a reset's late answer is read off the pipe by the next request and
+    dropped: the step after it gets its own answer ([slot 0, 1 step]), not the reset's ([0, 0], no reward)."""
+    env = stub("late", delay=0.8)
+    previous = _ctrl_c_after(0.2)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            env.reset(seed=0)
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
+    obs, reward, terminated, truncated, info = env.step(np.zeros(2))
+    assert obs.tolist() == [0.0, 1.0] and reward == 0.0
+    worker = env._worker
+    assert not worker._answers and not worker._abandoned and not worker._due and worker.broken is None
+    assert env.reset(seed=1)[0].tolist() == [0.0, 0.0] and env.step(np.zeros(2))[0].tolist() == [0.0, 1.0]
+    env.close()
+
+
+def test_a_ctrl_c_in_the_middle_of_an_answer_stops_the_worker(stub):
+    """Interrupted after the first bytes of an answer came, the rest of it would be read as the next answer's
+    start: the worker is stopped, and every later request says so."""
+    env = stub("split", delay=0.8)
+    pid = env.worker_pid
+    previous = _ctrl_c_after(0.3)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            env.reset(seed=0)
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
+    with pytest.raises(sg.WorkerError, match="a Ctrl-C cut off the reading of its answer to 'reset' part-way.*"
+                                             "make a new env"):
+        env.step(np.zeros(2))
+    assert _wait_gone(pid)
+    env.close()
+
+
 def test_an_env_made_in_a_thread_keeps_its_worker_after_the_thread_ends(stub):
     import threading
 

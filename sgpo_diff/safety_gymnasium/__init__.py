@@ -117,6 +117,8 @@ class Worker:
         self._send_lock, self._read_lock = threading.Lock(), threading.Lock()
         self._due: collections.deque[tuple[int, str]] = collections.deque()  # (id, cmd) sent, not yet answered
         self._answers: dict[int, tuple[dict, bytes]] = {}
+        self._in_frame = False  # some of the answer being read has come (_read_answer)
+        self._abandoned: set[int] = set()  # requests whose caller stopped waiting (a Ctrl-C): answers read, dropped
 
     def _stderr_tail(self, lines: int = 3) -> str:
         self.stderr.seek(self._mark)
@@ -147,6 +149,7 @@ class Worker:
             if not chunk:
                 raise self._dead("")
             buf += chunk
+            self._in_frame = True
         return buf
 
     def _break(self, error: WorkerError) -> WorkerError:
@@ -170,22 +173,42 @@ class Worker:
             except (BrokenPipeError, ValueError, OSError):
                 raise self._break(self._dead("")) from None
             self._due.append((rid, cmd))
-        with self._read_lock:
-            while rid not in self._answers:
-                if self.broken:
-                    raise WorkerError(f"{self.broken} (the worker was stopped then; make a new env)")
-                try:
-                    self._read_answer()
-                except WorkerError as e:
-                    raise self._break(e) from None
-            reply, blob = self._answers.pop(rid)
+        try:
+            with self._read_lock:
+                while rid not in self._answers:
+                    if self.broken:
+                        raise WorkerError(f"{self.broken} (the worker was stopped then; make a new env)")
+                    try:
+                        self._read_answer()
+                    except WorkerError as e:
+                        raise self._break(e) from None
+                reply, blob = self._answers.pop(rid)
+        except KeyboardInterrupt:
+            # a Ctrl-C while the answer was awaited: the request stays due, and its answer is read off the pipe by
+            # the next request that waits, and dropped (one cut off part-way stopped the worker: _read_answer)
+            self._abandoned.add(rid)
+            self._answers.pop(rid, None)
+            raise
         if "error" in reply:
             raise WorkerError(f"Safety-Gymnasium worker: {reply['error']}")
         self._mark = self.stderr.seek(0, os.SEEK_END)
         return reply, blob
 
     def _read_answer(self) -> None:
-        """Read one answer: that of the oldest request not yet answered (WorkerError if it is anything else)."""
+        """Read one answer: that of the oldest request not yet answered (WorkerError if it is anything else).
+
+        A Ctrl-C (KeyboardInterrupt) before its first byte leaves the pipe as it was; one after it leaves the rest
+        of the frame in the pipe, where it would be read as the next answer, so the worker is stopped then."""
+        cmd, self._in_frame = self._due[0][1], False
+        try:
+            self._read_frame()
+        except KeyboardInterrupt:
+            if self._in_frame:
+                self._break(WorkerError(f"Safety-Gymnasium worker (pid {self.pid}): a Ctrl-C cut off the reading "
+                                        f"of its answer to {cmd!r} part-way"))
+            raise
+
+    def _read_frame(self) -> None:
         rid, cmd = self._due[0]
         head_len, blob_len = struct.unpack(">II", self._read(8))
         if head_len > MAX_HEAD or blob_len > MAX_BLOB:
@@ -206,7 +229,10 @@ class Worker:
                               f"where {rid} ({cmd!r}) was due")
         blob = self._read(blob_len) if blob_len else b""
         self._due.popleft()
-        self._answers[rid] = (reply, blob)
+        if rid in self._abandoned:
+            self._abandoned.discard(rid)
+        else:
+            self._answers[rid] = (reply, blob)
 
     def answer(self, cmd: str, keys: tuple[str, ...], **fields) -> tuple[dict, bytes]:
         """:meth:`request`, and WorkerError (the worker stopped) if the answer lacks one of ``keys``."""
