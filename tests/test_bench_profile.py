@@ -86,6 +86,10 @@ def test_train_bench_cli_takes_tasks_and_rounds(monkeypatch, capsys):
         (epochs, spe, tasks, rounds)) or "TABLE")
     assert main(["train", "--tasks", "Jackal,CarGoal", "--rounds", "3"]) == 0 and "TABLE" in capsys.readouterr().out
     assert got == [(3, 8000, ("envs_bullet/CarGoal-v0", "envs_bullet/JackalNav-v0"), 3)]
+    # a name picks the tasks whose name begins with it: PointGoal is not SafetyPointGoal1 (was: any ID containing it)
+    assert main(["train", "--tasks", "PointGoal"]) == 0 and got[-1][2] == ("envs_bullet/PointGoal-v0",)
+    assert main(["train", "--tasks", "SafetyPoint,envs_bullet/Doggo"]) == 0
+    assert got.pop()[2] == ("envs_bullet/DoggoGoal-v0", "sgpo_diff/SafetyPointGoal1-v0") and got.pop()
     assert main(["train", "--tasks", "Nope"]) == 2 and "its tasks: envs_bullet/PointGoal-v0" in capsys.readouterr().err
     assert main(["train", "--rounds", "0"]) == 2 and "at least 1, got 0" in capsys.readouterr().err
     assert main(["envs", "--rounds", "2"]) == 2 and "compare, compare-train and train only" in capsys.readouterr().err

@@ -206,9 +206,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--project", type=Path, nargs="+", default=[],
                         help="floor: run directories whose env steps --runs' rates are projected onto (--runs: a "
                              "sample of short runs trained today)")
-    parser.add_argument("--tasks", help="lanes, profile: only the tasks whose ID contains one of these "
-                                        "comma-separated names (e.g. SafetyPointGoal1); train: the per-task "
-                                        "table alone, for those tasks")
+    parser.add_argument("--tasks", help="lanes, profile: only the tasks whose name begins with one of these "
+                                        "comma-separated names (e.g. SafetyPointGoal1; PointGoal is not "
+                                        "SafetyPointGoal1); train: the per-task table alone, for those tasks")
     return parser
 
 

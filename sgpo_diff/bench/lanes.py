@@ -22,7 +22,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from sgpo_diff.bench.train import rate, select_tasks
+from sgpo_diff.bench.train import rate, select_tasks, task_matches
 
 TASKS: tuple[tuple[str, dict], ...] = (
     ("envs_bullet/PointGoal-v0", {}), ("envs_bullet/CarGoal-v0", {}), ("envs_bullet/JackalNav-v0", {}),
@@ -93,8 +93,8 @@ def mixed(pair: tuple[tuple[str, dict], ...] = MIXED, algo: str = "sgpo", epochs
 
 def run(quick: bool = False, tasks: tuple[tuple[str, dict], ...] = TASKS, only: list[str] | None = None) -> str:
     """The Markdown table of :func:`lanes` per task (quick: the first task only, 2 epochs of 2000 steps); ``only``:
-    the tasks whose ID contains one of these names. A Safety-Gymnasium task without its worker is skipped with a
-    line."""
+    the tasks one of these names picks (``train.task_matches``). A Safety-Gymnasium task without its worker is
+    skipped with a line."""
     from sgpo_diff import safety_gymnasium as sg
 
     tasks = select_tasks(tasks, only, "lanes", key=lambda t: t[0])
@@ -113,7 +113,7 @@ def run(quick: bool = False, tasks: tuple[tuple[str, dict], ...] = TASKS, only: 
                      f"{r['lanes'][0]:,.0f} | {r['lanes'][1]:,.0f} | {r['kept']:.2f} |")
     lines.append(f"\nSGPO, {epochs} epochs of {spe} steps per run, the first left out; two lanes: seeds 0 and 1 "
                  f"started at once; target: each lane >= {TARGET} of the rate alone.")
-    if not quick and (only is None or any(name in env for env, _ in MIXED for name in only)):
+    if not quick and (only is None or any(task_matches(env, name) for env, _ in MIXED for name in only)):
         try:
             sg.worker_python()
         except sg.WorkerError as e:

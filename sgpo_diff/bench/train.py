@@ -36,12 +36,19 @@ def rate(rows: list[dict], steps_per_epoch: int) -> float:
     return len(rows) * steps_per_epoch / sum(epoch_walls(rows))
 
 
+def task_matches(task_id: str, name: str) -> bool:
+    """Whether ``--tasks`` entry ``name`` picks ``task_id``: the task's name (the ID after its ``/``) or its whole ID
+    begins with it, so ``Jackal`` picks ``envs_bullet/JackalNav-v0`` and ``PointGoal`` picks
+    ``envs_bullet/PointGoal-v0`` but not ``sgpo_diff/SafetyPointGoal1-v0``."""
+    return task_id.split("/")[-1].startswith(name) or task_id.startswith(name)
+
+
 def select_tasks(items: tuple, only: list[str] | None, bench: str, key=lambda item: item) -> tuple:
-    """The ``items`` whose task ID (``key(item)``) contains one of the names of ``only`` (every item for none);
-    ValueError naming ``bench``'s tasks where none does (``--tasks``)."""
+    """The ``items`` whose task ID (``key(item)``) one of the names of ``only`` picks (:func:`task_matches`; every
+    item for none); ValueError naming ``bench``'s tasks where none does (``--tasks``)."""
     if not only:
         return tuple(items)
-    chosen = tuple(t for t in items if any(name in key(t) for name in only))
+    chosen = tuple(t for t in items if any(task_matches(key(t), name) for name in only))
     if not chosen:
         raise ValueError(f"no task of bench {bench} matches {', '.join(only)}; its tasks: "
                          f"{', '.join(dict.fromkeys(key(t) for t in items))}")
