@@ -5,6 +5,7 @@ copies refused. The tests that need the worker are skipped by name when there is
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import csv
 import os
@@ -142,26 +143,28 @@ def test_step_and_reset_after_close_say_the_env_is_closed(stub):
     env.close()  # closing twice is fine
 
 
+@contextlib.contextmanager
 def _ctrl_c_after(seconds: float):
-    """A KeyboardInterrupt in the main thread ``seconds`` from now, as a Ctrl-C gives (SIGALRM raising it)."""
+    """A KeyboardInterrupt in the main thread ``seconds`` into the block, as a Ctrl-C gives (SIGALRM raising it);
+    the block must end with it."""
     def handler(signum, frame):
         raise KeyboardInterrupt
     previous = signal.signal(signal.SIGALRM, handler)
     signal.setitimer(signal.ITIMER_REAL, seconds)
-    return previous
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
 
 
 def test_a_ctrl_c_while_an_answer_is_awaited_leaves_the_next_request_its_own_answer(stub):
     """Interrupted before its answer came, a reset's late answer is read off the pipe by the next request and
     dropped: the step after it gets its own answer ([slot 0, 1 step]), not the reset's ([0, 0], no reward)."""
     env = stub("late", delay=0.8)
-    previous = _ctrl_c_after(0.2)
-    try:
-        with pytest.raises(KeyboardInterrupt):
-            env.reset(seed=0)
-    finally:
-        signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGALRM, previous)
+    with _ctrl_c_after(0.2):
+        env.reset(seed=0)
     obs, reward, terminated, truncated, info = env.step(np.zeros(2))
     assert obs.tolist() == [0.0, 1.0] and reward == 0.0
     worker = env._worker
@@ -175,13 +178,8 @@ def test_a_ctrl_c_in_the_middle_of_an_answer_stops_the_worker(stub):
     start: the worker is stopped, and every later request says so."""
     env = stub("split", delay=0.8)
     pid = env.worker_pid
-    previous = _ctrl_c_after(0.3)
-    try:
-        with pytest.raises(KeyboardInterrupt):
-            env.reset(seed=0)
-    finally:
-        signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGALRM, previous)
+    with _ctrl_c_after(0.3):
+        env.reset(seed=0)
     with pytest.raises(sg.WorkerError, match="a Ctrl-C cut off the reading of its answer to 'reset' part-way.*"
                                              "make a new env"):
         env.step(np.zeros(2))
