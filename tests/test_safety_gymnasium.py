@@ -15,6 +15,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 import warnings
 from pathlib import Path
@@ -144,30 +145,38 @@ def test_step_and_reset_after_close_say_the_env_is_closed(stub):
 
 
 @contextlib.contextmanager
-def _ctrl_c_after(seconds: float):
-    """A KeyboardInterrupt in the main thread ``seconds`` into the block, as a Ctrl-C gives (SIGALRM raising it);
-    the block must end with it."""
+def _ctrl_c_when(ready):
+    """A KeyboardInterrupt in the main thread, as a Ctrl-C gives (SIGALRM raising it), as soon as ``ready()`` holds
+    while the block runs; the block must end with it."""
     def handler(signum, frame):
         raise KeyboardInterrupt
+
+    def watch():
+        deadline = time.monotonic() + 20
+        while not ready() and time.monotonic() < deadline:
+            time.sleep(0.005)
+        os.kill(os.getpid(), signal.SIGALRM)
+
     previous = signal.signal(signal.SIGALRM, handler)
-    signal.setitimer(signal.ITIMER_REAL, seconds)
+    watcher = threading.Thread(target=watch, daemon=True)
     try:
         with pytest.raises(KeyboardInterrupt):
+            watcher.start()
             yield
     finally:
-        signal.setitimer(signal.ITIMER_REAL, 0)
+        watcher.join()
         signal.signal(signal.SIGALRM, previous)
 
 
 def test_a_ctrl_c_while_an_answer_is_awaited_leaves_the_next_request_its_own_answer(stub):
     """Interrupted before its answer came, a reset's late answer is read off the pipe by the next request and
     dropped: the step after it gets its own answer ([slot 0, 1 step]), not the reset's ([0, 0], no reward)."""
-    env = stub("late", delay=0.8)
-    with _ctrl_c_after(0.2):
+    env = stub("late", delay=2.0)
+    worker = env._worker
+    with _ctrl_c_when(lambda: worker._due):  # the reset is sent, its answer 2 s away
         env.reset(seed=0)
     obs, reward, terminated, truncated, info = env.step(np.zeros(2))
     assert obs.tolist() == [0.0, 1.0] and reward == 0.0
-    worker = env._worker
     assert not worker._answers and not worker._abandoned and not worker._due and worker.broken is None
     assert env.reset(seed=1)[0].tolist() == [0.0, 0.0] and env.step(np.zeros(2))[0].tolist() == [0.0, 1.0]
     env.close()
@@ -176,9 +185,9 @@ def test_a_ctrl_c_while_an_answer_is_awaited_leaves_the_next_request_its_own_ans
 def test_a_ctrl_c_in_the_middle_of_an_answer_stops_the_worker(stub):
     """Interrupted after the first bytes of an answer came, the rest of it would be read as the next answer's
     start: the worker is stopped, and every later request says so."""
-    env = stub("split", delay=0.8)
-    pid = env.worker_pid
-    with _ctrl_c_after(0.3):
+    env = stub("split", delay=2.0)
+    pid, worker = env.worker_pid, env._worker
+    with _ctrl_c_when(lambda: worker._in_frame):  # the answer's first bytes are read, the rest 2 s away
         env.reset(seed=0)
     with pytest.raises(sg.WorkerError, match="a Ctrl-C cut off the reading of its answer to 'reset' part-way.*"
                                              "make a new env"):

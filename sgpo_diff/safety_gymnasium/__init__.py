@@ -117,7 +117,7 @@ class Worker:
         self._send_lock, self._read_lock = threading.Lock(), threading.Lock()
         self._due: collections.deque[tuple[int, str]] = collections.deque()  # (id, cmd) sent, not yet answered
         self._answers: dict[int, tuple[dict, bytes]] = {}
-        self._in_frame = False  # some of the answer being read has come (_read_answer)
+        self._in_frame = False  # some of an answer has come and the rest is still to be read (_read_answer)
         self._abandoned: set[int] = set()  # requests whose caller stopped waiting (a Ctrl-C): answers read, dropped
 
     def _stderr_tail(self, lines: int = 3) -> str:
@@ -202,6 +202,7 @@ class Worker:
         cmd, self._in_frame = self._due[0][1], False
         try:
             self._read_frame()
+            self._in_frame = False
         except KeyboardInterrupt:
             if self._in_frame:
                 self._break(WorkerError(f"Safety-Gymnasium worker (pid {self.pid}): a Ctrl-C cut off the reading "
