@@ -197,8 +197,6 @@ def test_a_ctrl_c_in_the_middle_of_an_answer_stops_the_worker(stub):
 
 
 def test_an_env_made_in_a_thread_keeps_its_worker_after_the_thread_ends(stub):
-    import threading
-
     out = {}
     t = threading.Thread(target=lambda: out.setdefault("env", stub("ok")))
     t.start()
@@ -564,8 +562,6 @@ def test_evaluating_a_bridged_run_without_a_worker_is_one_line(tmp_path, monkeyp
 def test_a_real_worker_made_in_a_thread_outlives_the_thread():
     """The worker follows its parent process, not the thread that made it (was: PR_SET_PDEATHSIG killed it when
     that thread ended)."""
-    import threading
-
     out = {}
     t = threading.Thread(target=lambda: out.setdefault("env", sg.SafetyGymnasiumEnv()))
     t.start()
