@@ -147,23 +147,30 @@ def test_step_and_reset_after_close_say_the_env_is_closed(stub):
 @contextlib.contextmanager
 def _ctrl_c_when(ready):
     """A KeyboardInterrupt in the main thread, as a Ctrl-C gives (SIGALRM raising it), as soon as ``ready()`` holds
-    while the block runs; the block must end with it."""
+    while the block runs; the block must end with it. A signal that comes after the block is ignored, so a block
+    that ended first fails its test and nothing else."""
+    armed, done = threading.Event(), threading.Event()
+
     def handler(signum, frame):
-        raise KeyboardInterrupt
+        if armed.is_set():
+            raise KeyboardInterrupt
 
     def watch():
-        deadline = time.monotonic() + 20
-        while not ready() and time.monotonic() < deadline:
+        while not done.is_set() and not ready():
             time.sleep(0.005)
-        os.kill(os.getpid(), signal.SIGALRM)
+        if not done.is_set():
+            os.kill(os.getpid(), signal.SIGALRM)
 
     previous = signal.signal(signal.SIGALRM, handler)
     watcher = threading.Thread(target=watch, daemon=True)
+    armed.set()
     try:
         with pytest.raises(KeyboardInterrupt):
             watcher.start()
             yield
     finally:
+        armed.clear()
+        done.set()
         watcher.join()
         signal.signal(signal.SIGALRM, previous)
 
