@@ -257,9 +257,9 @@ def validate(cfg: TrainConfig, run_dir: Path | None = None, check_env: bool = Tr
                                                       and cfg.env_kwargs["max_episode_steps"] >= 1):
         raise ConfigError(f"env_kwargs max_episode_steps must be an int >= 1, got {cfg.env_kwargs['max_episode_steps']!r}")
     if "envs_per_worker" in cfg.env_kwargs:  # the Safety-Gymnasium bridge's: envs that share a worker process
-        from sgpo_diff.safety_gymnasium import check_envs_per_worker
+        from sgpo_diff.safety_gymnasium import TASKS, check_envs_per_worker
 
-        if not cfg.env.startswith("sgpo_diff/Safety"):
+        if cfg.env not in {f"sgpo_diff/{task}" for task in TASKS}:
             raise ConfigError(f"env_kwargs envs_per_worker is an option of the Safety-Gymnasium tasks "
                               f"(sgpo_diff/Safety...), not of {cfg.env}; leave it out")
         try:
