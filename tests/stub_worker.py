@@ -60,7 +60,8 @@ while True:
         steps[slot] = 0
         answer = {**obs, "obs": [float(slot), 0.0], "id": rid}
         if MODE == "split":  # the frame's first bytes, then the rest after STUB_DELAY seconds
-            frame = struct.pack(">II", len(json.dumps(answer).encode()), 0) + json.dumps(answer).encode()
+            head = json.dumps(answer).encode()
+            frame = struct.pack(">II", len(head), 0) + head
             os.write(1, frame[:12])
             time.sleep(DELAY)
             os.write(1, frame[12:])

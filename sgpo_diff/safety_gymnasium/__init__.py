@@ -278,7 +278,7 @@ def _lease(python: Path, timeout_s: float, per_worker: int) -> tuple[Worker, int
     time-out and capacity, else a new one. A worker takes ``per_worker`` envs in all, in the order they are made
     (the envs of a vector env made one after the other share workers in groups), and none after that."""
     with _POOL_LOCK:
-        _OPEN[:] = [w for w in _OPEN if w.owner == os.getpid() and not w.broken and w.next_slot < w.capacity]
+        _OPEN[:] = [w for w in _OPEN if w.owner == os.getpid() and not w.broken]  # a full worker left at once
         worker = next((w for w in _OPEN if (w.python, w.timeout_s, w.capacity) == (Path(python), timeout_s,
                                                                                   per_worker)), None)
         if worker is None:
